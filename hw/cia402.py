@@ -40,6 +40,10 @@ _POLL_S = 0.001
 #: Heartbeat states (toggle bit masked): boot-up, stopped, operational, pre-operational.
 _NMT_STATE_BYTES = frozenset({0x00, 0x04, 0x05, 0x7F})
 _EMCY_LOG_LEN = 512
+#: Start-up: a drive that has not answered yet is asked again this often (s) unless its
+#: boot-up message comes sooner; the drives still waited for are logged this often (s).
+BOOT_RETRY_S = 0.5
+BOOT_LOG_S = 2.0
 
 
 class Cia402Protocol(DriveProtocol):
@@ -284,8 +288,9 @@ class Cia402Protocol(DriveProtocol):
         self._watching = False
         for node in self.nodes:
             node.nmt.send_command(c.NMT_PRE_OPERATIONAL)
+        device_types = self._await_drives(deadline)
         for i in range(len(self.motors)):
-            self._check_device_type(i)
+            self._check_device_type(i, device_types[i])
             self._configure(i)
         self._nmt_start_all(range(len(self.motors)), deadline)
         for i in range(len(self.motors)):
@@ -376,8 +381,64 @@ class Cia402Protocol(DriveProtocol):
         w(mapping, 0, "<B", len(entries))
         w(comm, 1, "<I", cob_id)
 
-    def _check_device_type(self, i: int) -> None:
-        (dt,) = struct.unpack("<I", self._read(i, c.DEVICE_TYPE, 0)[:4].ljust(4, b"\0"))
+    def _await_drives(self, deadline: float) -> list[int]:
+        """Wait until every drive answers an SDO read of its device type (0x1000), up to
+        `deadline` (the start timeout): drives may still be booting when the host starts.
+
+        A drive's boot-up message (0x700 + n, 0x00), or any heartbeat, makes the host ask it
+        again at once, otherwise every BOOT_RETRY_S; the drives still waited for are logged
+        every BOOT_LOG_S. Returns the device types (motor order); DriveError naming every
+        drive that never answered.
+        """
+        n = len(self.motors)
+        found: list[int | None] = [None] * n
+        t0 = self.clock()
+        next_try = [t0] * n
+        with self._lock:
+            heard = [int(k) for k in self._hb_count]
+        last_err: dict[int, DriveError] = {}
+        next_log = t0 + BOOT_LOG_S
+        while True:
+            for i in range(n):
+                if found[i] is not None:
+                    continue
+                with self._lock:
+                    beats = int(self._hb_count[i])
+                if beats == heard[i] and self.clock() < next_try[i]:
+                    continue
+                heard[i] = beats
+                try:
+                    raw = self._read(i, c.DEVICE_TYPE, 0)
+                except DriveError as err:
+                    last_err[i] = err
+                    next_try[i] = self.clock() + BOOT_RETRY_S
+                    continue
+                (found[i],) = struct.unpack("<I", raw[:4].ljust(4, b"\0"))
+                if i in last_err:
+                    logger.info("%s: answers after %.1f s", self._who(i), self.clock() - t0)
+            pending = [i for i in range(n) if found[i] is None]
+            if not pending:
+                return [int(dt) for dt in found if dt is not None]
+            now = self.clock()
+            names = ", ".join(self._who(i) for i in pending)
+            if now > deadline:
+                raise DriveError(
+                    f"{names}: not booted: no boot-up message (0x700 + node ID) and no answer "
+                    f"to SDO reads of 0x1000 within {now - t0:.1f} s (the start timeout); "
+                    f"last: {last_err[pending[0]]}"
+                )
+            if now >= next_log:
+                logger.warning(
+                    "start-up: still waiting for %d drive(s) to boot after %.1f s: %s",
+                    len(pending),
+                    now - t0,
+                    names,
+                )
+                next_log = now + BOOT_LOG_S
+            self._keep_host_alive()
+            time.sleep(0.01)
+
+    def _check_device_type(self, i: int, dt: int) -> None:
         if dt & 0xFFFF != c.CIA402_PROFILE:
             raise DriveError(
                 f"{self._who(i)}: device type 0x{dt:08X} is not a CiA 402 drive "

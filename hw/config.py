@@ -46,17 +46,24 @@ class MotorKind(enum.Enum):
     DRIVE = "drive"
 
 
+#: The host's node ID unless configured: the highest, never a Care-O-bot drive's.
+HOST_NODE_ID_DEFAULT = 127
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """The CAN bus: python-can interface and channel, bitrate (bit/s), the host's node ID.
 
-    The host heartbeat goes out on 0x700 + host_node_id once per control cycle.
+    The host heartbeat goes out on 0x700 + host_node_id once per control cycle, and every
+    drive's heartbeat consumer (0x1016 sub 1) watches that node ID. 1..127 and no drive's:
+    CiA 301 reads a consumer entry with node ID 0 as unused, so 0 would disable the drives'
+    host watchdog.
     """
 
     interface: str
     channel: str
     bitrate: int = 1_000_000
-    host_node_id: int = 0
+    host_node_id: int = HOST_NODE_ID_DEFAULT
 
     @property
     def spec(self) -> str:
@@ -99,7 +106,8 @@ class ElmoConfig:
     the homing event (HM[2]), per steering motor W1..WM. homing_input: HM[3] (9: DIN1).
     homing_rate: wheel steering rate while searching the switch (rad/s). homing_gain (1/s),
     homing_dead_band (rad): the P-controller that brings each steer to zero afterwards.
-    homing_timeout_s: the whole homing. steer_deceleration, drive_deceleration: (M,) DC
+    homing_timeout_s: the whole homing. homing_escape_s: how long the steers turn before HM is
+    armed (a steer that starts on its switch leaves it first). steer_deceleration, drive_deceleration: (M,) DC
     (counts/s^2; AC is the motor's `acceleration`). status_polls_per_cycle: SR queries per
     cycle, round-robin over the motors (every motor's SR every N/polls cycles).
     """
@@ -111,6 +119,7 @@ class ElmoConfig:
     homing_gain: float = 2.5
     homing_dead_band: float = 0.03
     homing_timeout_s: float = 15.0
+    homing_escape_s: float = 0.5
     steer_deceleration: tuple[float, ...] = ()
     drive_deceleration: tuple[float, ...] = ()
     status_polls_per_cycle: int = 1
@@ -250,10 +259,23 @@ def _bus_from_table(t: _Table) -> BusConfig:
         interface=interface,
         channel=channel,
         bitrate=t.integer("bitrate", 1_000_000, lo=10_000, hi=1_000_000),
-        host_node_id=t.integer("host_node_id", 0, lo=0, hi=127),
+        host_node_id=_host_node_id(t),
     )
     t.check_unknown()
     return bus
+
+
+def _host_node_id(t: _Table) -> int:
+    value = t.get("host_node_id", HOST_NODE_ID_DEFAULT)
+    if value == 0 and not isinstance(value, bool):
+        raise t.fail(
+            "host_node_id",
+            value,
+            "node ID 0 cannot be watched: CiA 301 reads a heartbeat consumer entry (0x1016) "
+            "with node ID 0 as unused, so the drives would never stop when the host dies; "
+            "expected 1..127, not a drive's node ID",
+        )
+    return int(t.integer("host_node_id", HOST_NODE_ID_DEFAULT, lo=1, hi=127))
 
 
 def _drives_from_table(t: _Table, m: int) -> DrivesConfig:
@@ -354,6 +376,7 @@ def _elmo_from_table(t: _Table, m: int, groups: dict[MotorKind, list[MotorConfig
         homing_gain=t.number("homing_gain", 2.5),
         homing_dead_band=t.number("homing_dead_band", 0.03),
         homing_timeout_s=t.number("homing_timeout_s", 15.0),
+        homing_escape_s=t.number("homing_escape_s", 0.5),
         steer_deceleration=tuple(dec[MotorKind.STEER]),
         drive_deceleration=tuple(dec[MotorKind.DRIVE]),
         status_polls_per_cycle=t.integer("status_polls_per_cycle", 1, lo=1, hi=2 * m),
@@ -385,10 +408,18 @@ def hw_config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Hw
         )
     bus = _bus_from_table(_Table(source, "bus", data["bus"]))
     drives = _drives_from_table(_Table(source, "drives", data["drives"]), m)
-    if bus.host_node_id in [mc.node_id for mc in drives.motors]:
-        raise ConfigError(
-            f"{source}: bus.host_node_id = {bus.host_node_id}: collides with a drive's node ID"
-        )
+    for mc in drives.motors:
+        if bus.host_node_id == mc.node_id:
+            raise ConfigError(
+                f"{source}: bus.host_node_id = {bus.host_node_id}: collides with a drive's node "
+                f"ID ({mc.name}, drives.{mc.kind.value}_node_ids); the host heartbeat needs a "
+                "node ID of its own (1..127)"
+            )
+    if "steer_zero" not in data["motors"] and drives.protocol is DriveProtocolKind.ELMO:
+        # the Harmonicas' convention (Care-O-bot's driver): homing ends at encoder angle 0,
+        # and the heading there is the wheel's neutral angle (Platform.ini
+        # WheelNeutralPosition), so heading = encoder angle + neutral angle
+        motors = dataclasses.replace(motors, steer_zero=undercarriage.neutral_steer)
     cfg = HwConfig(source, bus, drives, undercarriage, motors)
     _warn_on_limits(cfg)
     return cfg

@@ -469,7 +469,9 @@ class UndercarriageDriver:
         m = self._m
         angle = fb.position / self._cpr
         rate = fb.velocity / self._cpr
-        steer_angle, drive_angle = self.config.motors.wheel_from_motor(angle[:m], angle[m:])
+        _, drive_angle = self.config.motors.wheel_from_motor(angle[:m], angle[m:])
+        # the heading: encoder angle + the heading at encoder 0 (Harmonicas: the neutral angle)
+        steer_angle = self.config.motors.heading_from_motor(angle[:m])
         steer_rate, drive_rate = self.config.motors.wheel_from_motor(rate[:m], rate[m:])
         age = t - fb.position_time
         fresh = bool(np.all(fb.position_count > self._pos_count_at_sync)) and self._synced

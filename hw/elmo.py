@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Callable
 import math
 import time
 
@@ -42,6 +43,11 @@ HOMING_PERIOD_S = 0.01
 HOMING_ANSWER_TIMEOUT_S = 1.0
 #: Cycles at zero steering rate before the dead band is checked again to end the homing.
 SETTLE_CYCLES = 3
+#: Pause after MO=0 and after MO=1 before the next command (s): the reference's 20 ms.
+MOTOR_SETTLE_S = 0.02
+#: Start-up waits this long (s) for the echo of PX=0, the one set whose reply it requires
+#: (the reference: 300 tries 10 ms apart); the other sets' echoes are optional.
+PX_ECHO_TIMEOUT_S = 3.0
 #: TPDO1 mapping: position actual (i32), velocity sensor actual (i32).
 TPDO1_MAPPING = ((c.POSITION_ACTUAL, 0, 32), (e.VELOCITY_SENSOR_ACTUAL, 0, 32))
 _BG = e.pack_execute("BG")
@@ -79,6 +85,15 @@ class ElmoProtocol(Cia402Protocol):
         self.homing_s = 0.0
         self._homing_base = np.zeros(n, dtype=np.int64)
         self._homing_syncs = 0
+        self._after_motor_on: dict[int, Callable[[], None]] = {}
+        gear = np.concatenate([config.motors.steer_gear, config.motors.drive_gear])
+        try:
+            self._position_range = [
+                e.position_range(mc.counts_per_rev * float(g))
+                for mc, g in zip(self.motors, gear, strict=True)
+            ]
+        except ValueError as err:
+            raise ConfigError(f"{config.source}: {err}") from err
 
     # ------------------------------------------------------------------ receive
     def _on_tpdo2(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
@@ -166,13 +181,16 @@ class ElmoProtocol(Cia402Protocol):
         return "; ".join(parts)
 
     # ------------------------------------------------------------------ interpreter exchange
-    def _command(self, i: int, command: str, index: int, frame: bytes) -> e.InterpreterFrame:
+    def _command(
+        self, i: int, command: str, index: int, frame: bytes, timeout_s: float | None = None
+    ) -> e.InterpreterFrame:
         """Send one interpreter frame to motor i and wait for its reply (sdo_timeout_s)."""
         with self._lock:
             seq0 = self._reply_seq
         text = str(e.decode(frame))
         self.send(self._cmd_ids[i], frame)
-        until = self.clock() + self.config.drives.sdo_timeout_s
+        wait = self.config.drives.sdo_timeout_s if timeout_s is None else timeout_s
+        until = self.clock() + wait
         while True:
             with self._lock:
                 got = self._replies[i].get((command, index))
@@ -184,8 +202,7 @@ class ElmoProtocol(Cia402Protocol):
             if self.clock() > until:
                 raise DriveError(
                     f"{self._who(i)}: no interpreter reply to {text} on TPDO2 "
-                    f"0x{e.TPDO2_BASE + self.motors[i].node_id:03X} within "
-                    f"{self.config.drives.sdo_timeout_s} s"
+                    f"0x{e.TPDO2_BASE + self.motors[i].node_id:03X} within {wait} s"
                 )
             self._keep_host_alive()
             time.sleep(_POLL_S)
@@ -217,6 +234,7 @@ class ElmoProtocol(Cia402Protocol):
         self._keepalive = True
         try:
             n = len(self.motors)
+            self._await_drives(deadline)  # the device type is not checked: not a CiA 402 drive
             for i in range(n):
                 self._configure(i)
             self._nmt_start(list(range(n)), deadline)
@@ -258,6 +276,9 @@ class ElmoProtocol(Cia402Protocol):
         )
         w(c.ABORT_CONNECTION_OPTION, 0, "<h", e.ABORT_QUICK_STOP)
         w(e.ERROR_BEHAVIOUR, 1, "<B", e.ERROR_BEHAVIOUR_STOPPED)
+        # the heartbeat event raises the EMCY (and the abort action): without it a Harmonica
+        # may never react to the host's silence (CanDriveHarmonica::startWatchdog)
+        w(e.EMERGENCY_EVENTS, 0, "<I", e.EMERGENCY_EVENT_HEARTBEAT)
 
     def _nmt_start(self, motors: list[int], deadline: float) -> None:
         """NMT start all (``01 00``); wait for each motor's heartbeat in operational."""
@@ -284,18 +305,65 @@ class ElmoProtocol(Cia402Protocol):
                 time.sleep(_POLL_S)
 
     def _setup_interpreter(self, i: int) -> None:
-        """Velocity mode: MO=0, UM=2, PM=1, AC, DC, JV=0, MO=1."""
+        """Velocity mode as the reference starts it: MO=0, XM[2], XM[1] (the position
+        counter's range), UM=2, PM=1, AC, DC, JV=0, PX=0, then MO=1.
+
+        The sets are not waited for one by one (a Harmonica need not echo them); only the
+        echo of PX=0 is required (PX_ECHO_TIMEOUT_S): the interpreter answers in order, so
+        once it is in, an error reply to any earlier set is too, and names that set.
+        MOTOR_SETTLE_S after MO=0 and MO=1; the caller then checks SR (motor on, no error).
+        """
         mc = self.motors[i]
-        self.set(i, "MO", 0)
-        self.set(i, "UM", int(e.UnitMode.SPEED))
-        self.set(i, "PM", 1)
-        self.set(i, "AC", round(mc.acceleration))
-        self.set(i, "DC", round(self._decel[i]))
-        self.set(i, "JV", 0)
-        try:
-            self.set(i, "MO", 1)
-        except DriveError as err:
-            raise DriveError(f"{err}; {self._status_text(i)}") from err
+        with self._lock:
+            seq0 = self._reply_seq
+        self._post(i, "MO", 0)
+        self._pause(MOTOR_SETTLE_S)
+        high = self._position_range[i]
+        posted = [
+            self._post(i, "XM", high, e.PositionRange.HIGH),
+            self._post(i, "XM", -high, e.PositionRange.LOW),
+            self._post(i, "UM", int(e.UnitMode.SPEED)),
+            self._post(i, "PM", 1),
+            self._post(i, "AC", round(mc.acceleration)),
+            self._post(i, "DC", round(self._decel[i])),
+            self._post(i, "JV", 0),
+        ]
+        self._command(i, "PX", 0, e.pack_set("PX", 0), timeout_s=PX_ECHO_TIMEOUT_S)
+        self._raise_refused(i, [("MO", 0, 0), *posted], seq0)
+        with self._lock:
+            seq1 = self._reply_seq
+        motor_on = self._post(i, "MO", 1)
+        self._pause(MOTOR_SETTLE_S)
+
+        def refused() -> None:
+            self._raise_refused(i, [motor_on], seq1, detail=True)
+
+        self._after_motor_on[i] = refused
+
+    def _post(self, i: int, command: str, value: int, index: int = 0) -> tuple[str, int, int]:
+        """``CMD[index] = value`` to motor i, not waiting for an echo -> (command, index, value)."""
+        self.send(self._cmd_ids[i], e.pack_set(command, value, index))
+        self._keep_host_alive()
+        return command, int(index), value
+
+    def _pause(self, seconds: float) -> None:
+        until = self.clock() + seconds
+        while self.clock() < until:
+            self._keep_host_alive()
+            time.sleep(_POLL_S)
+
+    def _raise_refused(
+        self, i: int, sent: list[tuple[str, int, int]], seq0: int, *, detail: bool = False
+    ) -> None:
+        """DriveError when motor i answered one of `sent` (after reply number seq0) with an
+        error reply (detail: with SR and MF in words)."""
+        with self._lock:
+            got = [self._replies[i].get((cmd, idx)) for cmd, idx, _ in sent]
+        for (cmd, idx, value), reply in zip(sent, got, strict=True):
+            if reply is not None and reply[0] > seq0 and reply[1].error:
+                what = f"{cmd}[{idx}]={value}" if idx else f"{cmd}={value}"
+                text = f"{self._who(i)}: {what} refused: {reply[1]}"
+                raise DriveError(f"{text}; {self._status_text(i)}" if detail else text)
 
     def _status_text(self, i: int) -> str:
         """SR and MF in words, best effort (for error messages)."""
@@ -307,6 +375,9 @@ class ElmoProtocol(Cia402Protocol):
 
     def _check_enabled(self, i: int, when: str) -> None:
         sr, mf = self.read_status(i)
+        refused = self._after_motor_on.pop(i, None)
+        if refused is not None:
+            refused()
         if sr.faulted or not sr.motor_on:
             why = str(sr) if mf is None else f"{sr}; {e.describe_mf(mf)}"
             raise DriveError(f"{self._who(i)}: motor not on {when}: {why}")
@@ -315,28 +386,45 @@ class ElmoProtocol(Cia402Protocol):
     def _home(self, wheels: list[int], deadline: float) -> None:
         """Steering homing of `wheels` (indices W1..WM = 0..M-1; the steer motor has index w).
 
-        Arm HM with the per-robot offset on the homing input, turn the steers at homing_rate
-        (drives counter-driven by the coupling factor, so the wheels do not roll) until each
-        drive reports the event (HM[1] back to 0), then a P-controller brings each steer to 0.
+        Set HM up (the per-robot offset on the homing input), turn the steers at homing_rate
+        (drives counter-driven by the coupling factor, so the wheels do not roll) for
+        homing_escape_s, arm HM, turn on until each drive reports the event (HM[1] back to 0),
+        then a P-controller brings each steer's encoder angle to 0: the neutral heading.
         """
         el, m = self.elmo, self.config.num_wheels
         t0 = self.clock()
         until = min(deadline, t0 + el.homing_timeout_s)
-        for w in wheels:
-            hm = functools.partial(self.set, w, "HM")
-            hm(0, e.HomingIndex.ARM)
-            hm(el.homing_offsets[w], e.HomingIndex.ABSOLUTE)
-            hm(el.homing_input, e.HomingIndex.EVENT)
-            hm(e.HOMING_AFTER_NOTHING, e.HomingIndex.AFTER)
-            hm(e.HOMING_MODE_ABSOLUTE, e.HomingIndex.MODE)
-            hm(1, e.HomingIndex.ARM)
         with self._lock:
-            armed_at = self._reply_seq
+            seq0 = self._reply_seq
             self._homing_base = self._pos_count.copy()
         self._homing_syncs = 0
+        posted: dict[int, list[tuple[str, int, int]]] = {}
+        for w in wheels:
+            hm = functools.partial(self._post, w, "HM")
+            posted[w] = [
+                hm(0, e.HomingIndex.ARM),  # a homing left armed by an earlier run: off
+                hm(el.homing_offsets[w], e.HomingIndex.ABSOLUTE),
+                hm(el.homing_input, e.HomingIndex.EVENT),
+                hm(e.HOMING_AFTER_NOTHING, e.HomingIndex.AFTER),
+                hm(e.HOMING_MODE_ABSOLUTE, e.HomingIndex.MODE),
+            ]
         searching = set(wheels)
         logger.info("homing steers %s at %.2f rad/s", [w + 1 for w in wheels], el.homing_rate)
         try:
+            # turn first, arm afterwards: a steer that starts on its switch leaves it, so the
+            # event is the switch's edge in the search direction (CanCtrlPltfCOb3::initDrives)
+            steer = np.zeros(m)
+            steer[wheels] = el.homing_rate
+            escape_until = self.clock() + el.homing_escape_s
+            while self.clock() < escape_until:
+                self._homing_cycle(steer)
+                time.sleep(HOMING_PERIOD_S)
+            for w in wheels:
+                self._raise_refused(w, posted[w], seq0)
+            with self._lock:
+                armed_at = self._reply_seq  # replies before the arming do not count
+            for w in wheels:
+                posted[w] = [self._post(w, "HM", 1, e.HomingIndex.ARM)]
             while searching:
                 steer = np.zeros(m)
                 steer[sorted(searching)] = el.homing_rate
@@ -344,6 +432,8 @@ class ElmoProtocol(Cia402Protocol):
                 for w in sorted(searching):
                     self.send(self._cmd_ids[w], e.pack_query("HM", e.HomingIndex.ARM))
                 time.sleep(HOMING_PERIOD_S)
+                for w in sorted(searching):
+                    self._raise_refused(w, posted[w], armed_at)
                 with self._lock:
                     for w in sorted(searching):
                         got = self._replies[w].get(("HM", int(e.HomingIndex.ARM)))

@@ -45,6 +45,10 @@ ERROR_BEHAVIOUR = 0x1029
 ERROR_BEHAVIOUR_STOPPED = 2
 #: 0x6007 abort connection option: 3 quick stop (the Harmonica: motor off).
 ABORT_QUICK_STOP = 3
+#: Elmo's "emergency events" object: which events raise an EMCY; bit 3 the heartbeat event
+#: (Care-O-bot's driver writes 0x08 beside 0x1016/0x6007, CanDriveHarmonica.cpp).
+EMERGENCY_EVENTS = 0x2F21
+EMERGENCY_EVENT_HEARTBEAT = 0x08
 
 INDEX_MASK = 0x3FFF
 ERROR_FLAG = 0x4000
@@ -56,7 +60,7 @@ _FULL = struct.Struct("<2sHi")
 EXECUTE_COMMANDS = frozenset({"BG", "ST"})
 #: The commands the driver uses (and the emulator understands).
 KNOWN_COMMANDS = frozenset(
-    {"MO", "UM", "PM", "AC", "DC", "SD", "JV", "BG", "ST", "SR", "MF", "PX", "VX", "HM", "EC"}
+    {"MO", "UM", "PM", "AC", "DC", "SD", "JV", "BG", "ST", "SR", "MF", "PX", "VX", "HM", "EC", "XM"}
 )
 
 
@@ -86,6 +90,25 @@ class HomingIndex(enum.IntEnum):
     MODE = 5
 
 
+class PositionRange(enum.IntEnum):
+    """XM[i]: the position counter's modulo range (PX counts from XM[1] up to XM[2])."""
+
+    LOW = 1
+    HIGH = 2
+
+
+def position_range(counts_per_wheel_turn: float) -> int:
+    """XM[2] as Care-O-bot's driver computes it: int(counts per wheel turn * 3) * 5000 (the
+    counter then wraps only after 15000 wheel turns); ValueError when it exceeds int32."""
+    high = int(counts_per_wheel_turn * 3) * 5000
+    if not 0 < high < 2**31:
+        raise ValueError(
+            f"position range XM[2] = {high}: {counts_per_wheel_turn} counts per wheel turn "
+            "* 15000 does not fit an int32"
+        )
+    return high
+
+
 HOMING_AFTER_NOTHING = 2
 HOMING_MODE_ABSOLUTE = 0
 #: HM[3] of Care-O-bot 3: the homing switch on digital input 1.
@@ -93,15 +116,18 @@ HOMING_EVENT_DIN1 = 9
 
 
 class InterpreterError(enum.IntEnum):
-    """Error codes in failed replies as the emulator sends them (a real Harmonica sends its
-    own EC values; the host reports the number and, when known here, the name)."""
+    """Error codes (EC) of failed replies, named as in Elmo's command reference (SimplIQ
+    error-code table, see docs/elmo.md); the emulator sends these, a real Harmonica may send
+    others: the host reports the number and, when known here, the name."""
 
-    UNKNOWN_COMMAND = 2
+    BAD_COMMAND = 2
     BAD_INDEX = 3
-    MOTOR_MUST_BE_OFF = 21
-    MOTOR_MUST_BE_ON = 57
-    MOTOR_FAILURE_LATCHED = 58
-    BAD_MODE = 64
+    NOT_IN_THIS_UNIT_MODE = 12
+    OPERAND_OUT_OF_RANGE = 21
+    MOTOR_COULD_NOT_START = 48
+    MOTOR_MUST_BE_OFF = 57
+    MOTOR_MUST_BE_ON = 58
+    BAD_UNIT_MODE = 60
 
 
 def error_text(code: int) -> str:

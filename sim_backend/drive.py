@@ -221,8 +221,12 @@ class EmulatedDrive:
 
     # ------------------------------------------------------------------ heartbeat consumer
     def on_heartbeat(self, producer: int, now: float) -> None:
+        """A heartbeat of node `producer` (0x700 + producer). CiA 301: a consumer entry with
+        node ID 0 (or time 0) is unused, so such an entry watches nothing, as on a real drive
+        (a heartbeat on 0x700 arms no watchdog)."""
         entry = self.u(c.CONSUMER_HEARTBEAT, 1)
-        if entry & 0xFFFF and (entry >> 16) & 0x7F == producer:
+        node = (entry >> 16) & 0x7F
+        if entry & 0xFFFF and node != 0 and node == producer:
             self._host_hb_last = now
 
     def check_host_heartbeat(self, now: float) -> HeartbeatLoss | None:
@@ -235,12 +239,19 @@ class EmulatedDrive:
         if timeout <= 0 or now <= deadline:
             return None
         last, self._host_hb_last = self._host_hb_last, None
+        if not self._host_loss_event_enabled():
+            logger.warning("node %d: host heartbeat lost, no event configured", self.node_id)
+            return None
         self.node.emcy.send(c.EMCY_HEARTBEAT_LOST, 0x11)
         self._react_to_host_loss()
         loss = HeartbeatLoss(last, deadline, now, self.state)
         self.heartbeat_losses.append(loss)
         logger.warning("node %d: host heartbeat lost, %s", self.node_id, self.state.value)
         return loss
+
+    def _host_loss_event_enabled(self) -> bool:
+        """Whether the consumer's timeout raises the EMCY and the reaction (CiA 402: always)."""
+        return True
 
     def _react_to_host_loss(self) -> None:
         """CiA 402: the abort connection option code 0x6007 (1 fault, 2 disable, 3 quick stop)."""

@@ -2,7 +2,7 @@
 
 What the host (`hw.elmo`) uses is emulated: SDO (heartbeat producer 0x1017, TPDO1 mapping to
 0x6064/0x6069, the watchdog 0x1016/0x6007/0x1029), NMT, TPDO1 on SYNC, and the interpreter
-(MO, UM, PM, AC, DC, SD, JV, BG, ST, PX, VX, HM[1..5], SR, MF, EC) with the replies of
+(MO, UM, PM, AC, DC, SD, JV, BG, ST, PX, VX, HM[1..5], XM[1..2], SR, MF, EC) with the replies of
 `hw.elmo_codec`. The incremental encoder counts from 0 at power-on; the homing switch sits on
 DIN1 at `switch_counts` (motor counts, true frame, once per `counts_per_turn`) and, when HM is
 armed on event 9, loads HM[2] into PX at the exact switch position.
@@ -11,8 +11,9 @@ Failures: `fail_drive(DriveErrorCode)` (SR bit 0 + code), `fail_motor(MotorFailu
 MF bits); both switch the motor off and persist while `fault_condition` is set (MO=1 is refused
 until the simulator clears it). `enter_fault(code)` maps the simulator's CiA 402 style fault
 codes onto these (see `FAULT_OF_CODE`), so `--fault fault:N=0x...` works with either protocol.
-The host watchdog: when the host heartbeat (0x1016 sub 1) stops, the drive sends EMCY 0x8130,
-switches the motor off (0x6007 = 1..3) and goes to NMT stopped (0x1029 sub 1 = 2).
+The host watchdog: when the host heartbeat (0x1016 sub 1, a node ID other than 0) stops and
+the heartbeat event is enabled (0x2F21 bit 3), the drive sends EMCY 0x8130, switches the motor
+off (0x6007 = 1..3) and goes to NMT stopped (0x1029 sub 1 = 2).
 
 Not thread-safe by itself: `sim_backend.sim.SimUndercarriage` calls it under one lock.
 """
@@ -61,7 +62,10 @@ class ElmoDrive(EmulatedDrive):
 
     switch_counts: where DIN1 (the homing switch) closes, motor counts in the simulator's
     absolute frame (None: no switch, a drive motor); counts_per_turn: motor counts per
-    steering turn (the switch closes once per turn).
+    steering turn (the switch closes once per turn); switch_width: motor counts (signed) over
+    which DIN1 stays closed beyond switch_counts, in the search direction. The event is the
+    switch passed; armed while DIN1 is already closed, the drive takes the event at once,
+    where it stands (the wrong place: why the host turns before it arms).
     """
 
     def __init__(
@@ -71,6 +75,7 @@ class ElmoDrive(EmulatedDrive):
         *,
         switch_counts: float | None = None,
         counts_per_turn: float = 0.0,
+        switch_width: float = 0.0,
     ):
         self._raw: int | None = None
         self._abs = 0
@@ -80,6 +85,7 @@ class ElmoDrive(EmulatedDrive):
         self.mf = 0
         self.switch_counts = switch_counts
         self.counts_per_turn = counts_per_turn
+        self.switch_width = switch_width
         super().__init__(node_id, network)
         od = self.node.object_dictionary
         od.add_object(
@@ -91,6 +97,7 @@ class ElmoDrive(EmulatedDrive):
         arr.add_member(_var("Number of entries", e.ERROR_BEHAVIOUR, 0, odm.UNSIGNED8, "ro", 1))
         arr.add_member(_var("Communication error", e.ERROR_BEHAVIOUR, 1, odm.UNSIGNED8, "rw", 0))
         od.add_object(arr)
+        od.add_object(_var("Emergency events", e.EMERGENCY_EVENTS, 0, odm.UNSIGNED32, "rw", 0))
         self._reset_interpreter()
         self._zero_pending = True
         self.current_limit = False
@@ -107,6 +114,7 @@ class ElmoDrive(EmulatedDrive):
         self.jv = 0
         self.target = 0
         self.hm = [0] * 6
+        self.xm = [0, 0, 0]
         self.ec = 0
         self._sync_state()
 
@@ -152,6 +160,26 @@ class ElmoDrive(EmulatedDrive):
         self.homing_events.append(round(at))
         logger.info("node %d: homing event at %d counts", self.node_id, round(at))
 
+    def din1_closed(self) -> bool:
+        """Whether the homing switch is closed now (inside its width past the switch)."""
+        if self.switch_counts is None or self.counts_per_turn <= 0 or not self.switch_width:
+            return False
+        t, w = self.counts_per_turn, self.switch_width
+        past = (self._abs - self.switch_counts) % t if w > 0 else (self.switch_counts - self._abs) % t
+        return 0 < past < abs(w)
+
+    def _arm_homing(self) -> None:
+        """HM[1] = 1: on a closed switch the event happens now, at the current position."""
+        if self.hm[e.HomingIndex.EVENT] != e.HOMING_EVENT_DIN1 or not self.din1_closed():
+            return
+        self.hm[e.HomingIndex.ARM] = 0
+        if self.hm[e.HomingIndex.MODE] == e.HOMING_MODE_ABSOLUTE:
+            self._shift = self.hm[e.HomingIndex.ABSOLUTE] - self._abs
+        else:
+            self._shift += self.hm[e.HomingIndex.ABSOLUTE]
+        self.homing_events.append(self._abs)
+        logger.info("node %d: homing armed on the closed switch: event at %d", self.node_id, self._abs)
+
     def _on_read(self, index: int, subindex: int, od: object) -> int | None:
         if index == e.VELOCITY_SENSOR_ACTUAL:
             return self.velocity
@@ -189,7 +217,7 @@ class ElmoDrive(EmulatedDrive):
             return e.pack_reply(cmd, idx, int(code), error=True)
 
         if cmd not in e.KNOWN_COMMANDS:
-            return fail(InterpreterError.UNKNOWN_COMMAND)
+            return fail(InterpreterError.BAD_COMMAND)
         if cmd in e.EXECUTE_COMMANDS:
             if val is not None:
                 return fail(InterpreterError.BAD_INDEX)
@@ -197,7 +225,7 @@ class ElmoDrive(EmulatedDrive):
                 if not self.mo:
                     return fail(InterpreterError.MOTOR_MUST_BE_ON)
                 if self.um != e.UnitMode.SPEED:
-                    return fail(InterpreterError.BAD_MODE)
+                    return fail(InterpreterError.NOT_IN_THIS_UNIT_MODE)
                 self.target = self.jv
             else:
                 self.target = 0
@@ -213,6 +241,8 @@ class ElmoDrive(EmulatedDrive):
     def _get(self, cmd: str, idx: int) -> int | None:
         if cmd == "HM":
             return self.hm[idx] if 1 <= idx <= 5 else None
+        if cmd == "XM":
+            return self.xm[idx] if idx in (1, 2) else None
         if idx != 0:
             return None
         values = {
@@ -236,28 +266,37 @@ class ElmoDrive(EmulatedDrive):
             if not 1 <= idx <= 5:
                 return InterpreterError.BAD_INDEX
             self.hm[idx] = val
+            if idx == e.HomingIndex.ARM and val == 1:
+                self._arm_homing()
+            return None
+        if cmd == "XM":  # stored; the modulo counting itself is not emulated (15000 turns)
+            if idx not in (1, 2):
+                return InterpreterError.BAD_INDEX
+            if self.mo:
+                return InterpreterError.MOTOR_MUST_BE_OFF
+            self.xm[idx] = val
             return None
         if idx != 0 or cmd in ("SR", "MF", "VX", "EC"):
             return InterpreterError.BAD_INDEX
         if cmd == "MO":
             if val not in (0, 1):
-                return InterpreterError.BAD_INDEX
+                return InterpreterError.OPERAND_OUT_OF_RANGE
             if val == 1:
                 if self.fault_condition:
-                    return InterpreterError.MOTOR_FAILURE_LATCHED
+                    return InterpreterError.MOTOR_COULD_NOT_START
                 self.drive_error, self.mf = None, 0  # the cause is gone: MO=1 clears them
             self.mo, self.target = val, 0
         elif cmd == "UM":
             if self.mo:
                 return InterpreterError.MOTOR_MUST_BE_OFF
             if val not in [int(u) for u in e.UnitMode]:
-                return InterpreterError.BAD_MODE
+                return InterpreterError.BAD_UNIT_MODE
             self.um = val
         elif cmd == "PM":
             self.pm = val
         elif cmd in ("AC", "DC", "SD"):
             if val <= 0:
-                return InterpreterError.BAD_INDEX
+                return InterpreterError.OPERAND_OUT_OF_RANGE
             setattr(self, cmd.lower(), val)
         elif cmd == "JV":
             self.jv = val
@@ -327,6 +366,11 @@ class ElmoDrive(EmulatedDrive):
             self.drive_error, self.mf = None, 0
             self._zero_pending = True
             self._sync_state()
+
+    def _host_loss_event_enabled(self) -> bool:
+        """0x2F21 bit 3 (the heartbeat event): without it, no EMCY and no reaction (the
+        conservative reading of Elmo's emergency-events object)."""
+        return bool(self.u(e.EMERGENCY_EVENTS) & e.EMERGENCY_EVENT_HEARTBEAT)
 
     def _react_to_host_loss(self) -> None:
         """The Harmonica on the host's silence: motor off (0x6007 = 1..3), NMT stopped

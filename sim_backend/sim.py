@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import heapq
 import logging
+import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import can
@@ -81,20 +82,43 @@ class _Delayed:
     data: bytes = field(compare=False)
 
 
-def homing_switch_steer(config: HwConfig) -> np.ndarray:
-    """(M,) wheel steering angles (rad) of the homing switches of Elmo drives, where the
-    configured homing offsets put them (SimUndercarriage's default home_switch_steer).
+#: Wheel rad over which the emulated homing switch stays closed past its edge, in the
+#: search direction (the host's turn before arming, 0.5 rad at 1 rad/s, leaves it).
+SWITCH_WIDTH_RAD = 0.1
+#: A simulation that should home quickly starts this far (wheel rad) before the switch in the
+#: search direction: the steers turn homing_escape_s (0.5 s) unarmed, then meet the switch.
+HOMING_LEAD_RAD = 0.8
 
-    A simulation started a little past them (``initial_steer=homing_switch_steer(c) + 0.1``)
-    homes in a second instead of a steering turn.
+
+def homing_switch_steer(config: HwConfig) -> np.ndarray:
+    """(M,) true wheel headings (rad) of the homing switches of Elmo drives, placed by the
+    reference's convention (Care-O-bot's cob_base_drive_chain): at the switch the drive loads
+    the homing offset into PX, and heading = encoder angle + the wheel's neutral angle
+    (Platform.ini WheelNeutralPosition, here `[undercarriage] neutral_steer`). Computed from
+    the offsets, scaling and neutral angles, never from the driver's own reading
+    (`MotorScaling.steer_zero`), so that a driver reading the heading differently is caught.
+
+    cob3-3: offsets 25412, 26771, 25459, 26831 counts (CanCtrl.ini EncOffsetIncr), 4096 counts
+    * 12.6667 per steering turn, signs -1, +1, -1, +1, neutral 180, 180, 0, 0 degrees: the
+    switches at about 3.7, 5.8, 183.3 and 186.2 degrees.
     """
     if config.drives.elmo is None:
         raise PpfError("homing_switch_steer: the drives are not Elmo (protocol != 'elmo')")
     m = config.num_wheels
     cpr = np.array([mc.counts_per_rad for mc in config.drives.motors[:m]])
     offsets = np.asarray(config.drives.elmo.homing_offsets, dtype=np.float64)
-    steer, _ = config.motors.wheel_from_motor(offsets / cpr, np.zeros(m))
-    return steer
+    encoder, _ = config.motors.wheel_from_motor(offsets / cpr, np.zeros(m))
+    return np.asarray(config.undercarriage.neutral_steer + encoder)
+
+
+def homing_start_steer(config: HwConfig) -> np.ndarray:
+    """(M,) wheel headings HOMING_LEAD_RAD before the switches in the search direction:
+    ``SimUndercarriage(config, bus, initial_steer=homing_start_steer(config))`` homes in
+    about a second instead of up to a steering turn."""
+    elmo = config.drives.elmo
+    if elmo is None:
+        raise PpfError("homing_start_steer: the drives are not Elmo (protocol != 'elmo')")
+    return homing_switch_steer(config) - math.copysign(HOMING_LEAD_RAD, elmo.homing_rate)
 
 
 class SimUndercarriage:
@@ -108,8 +132,10 @@ class SimUndercarriage:
         Not closed by `stop()` unless own_bus=True.
     initial_steer : (M,) wheel steering angles at start (rad); default the neutral angles.
     measurement_delay : s between the physics and what the TPDOs report (default 10 ms).
-    home_switch_steer : (M,) wheel steering angles (rad) of the homing switches of Elmo
-        drives (protocol = "elmo"); default where the configured homing offsets put them.
+    home_switch_steer : (M,) true wheel headings (rad) of the homing switches of Elmo drives
+        (protocol = "elmo"); default `homing_switch_steer` (the reference's convention).
+    boot_delay : {node ID: s} drives that power up late (silent until then: no boot-up
+        message, no SDO answer); math.inf: never.
     """
 
     def __init__(
@@ -124,6 +150,7 @@ class SimUndercarriage:
         own_bus: bool = False,
         clock: Callable[[], float] | None = None,
         home_switch_steer: ArrayLike | None = None,
+        boot_delay: Mapping[int, float] | None = None,
     ):
         self.config = config
         self.bus = bus
@@ -142,6 +169,10 @@ class SimUndercarriage:
         self.drives = self._make_drives(config, home_switch_steer)
         self._by_node = {d.node_id: d for d in self.drives}
         self._inject = {d.node_id: _Injection() for d in self.drives}
+        self._boot_delay = dict(boot_delay or {})
+        unknown = sorted(set(self._boot_delay) - set(self._by_node))
+        if unknown:
+            raise ValueError(f"boot_delay: no drive with node ID {unknown}")
         steer0 = config.undercarriage.neutral_steer if initial_steer is None else initial_steer
         vmax = np.array([mc.max_velocity for mc in motors]) / self._cpr
         self.physics = UndercarriagePhysics(
@@ -175,10 +206,13 @@ class SimUndercarriage:
         from sim_backend.elmo_drive import ElmoDrive
 
         m, sc = config.num_wheels, config.motors
-        offsets = np.asarray(config.drives.elmo.homing_offsets, dtype=np.float64)
-        if home_switch_steer is not None:
-            motor, _ = sc.motor_from_wheel(home_switch_steer, np.zeros(m))
-            offsets = motor * self._cpr[:m]
+        switch = homing_switch_steer(config) if home_switch_steer is None else home_switch_steer
+        # the physics' motor angles are sign * gear * true heading (absolute frame)
+        motor, _ = sc.motor_from_wheel(switch, np.zeros(m))
+        switch_counts = motor * self._cpr[:m]
+        search = np.sign(config.drives.elmo.homing_rate) * sc.steer_sign
+        width, _ = sc.motor_from_wheel(np.full(m, SWITCH_WIDTH_RAD), np.zeros(m))
+        width_counts = np.abs(width) * self._cpr[:m] * search
         drives: list[EmulatedDrive] = []
         for i, mc in enumerate(motors):
             if i < m:
@@ -187,8 +221,9 @@ class SimUndercarriage:
                     ElmoDrive(
                         mc.node_id,
                         self._network,
-                        switch_counts=float(offsets[i]),
+                        switch_counts=float(switch_counts[i]),
                         counts_per_turn=turn,
+                        switch_width=float(width_counts[i]),
                     )
                 )
             else:
@@ -201,7 +236,10 @@ class SimUndercarriage:
         with self._lock:
             self._started_at = self.clock()
             for d in self.drives:
-                d.boot()
+                if d.node_id in self._boot_delay:
+                    self._inject[d.node_id].silent = True  # powered off: hears and says nothing
+                else:
+                    d.boot()
             self._sample(self._started_at)
         self._running.set()
         for name, target in (("ppf-sim-rx", self._rx_loop), ("ppf-sim-clock", self._clock_loop)):
@@ -354,6 +392,12 @@ class SimUndercarriage:
             item = heapq.heappop(self._delayed)
             self._emit(item.can_id, item.data)
         elapsed = now - self._started_at
+        for node, delay in list(self._boot_delay.items()):
+            if elapsed >= delay:
+                del self._boot_delay[node]
+                self._inject[node].silent = False
+                self._by_node[node].boot()
+                logger.info("simulator: node %d powered up after %.1f s", node, elapsed)
         while self._schedule and self._schedule[0][0] <= elapsed:
             _, _, spec, clear = heapq.heappop(self._schedule)
             if clear:

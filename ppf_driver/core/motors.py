@@ -1,12 +1,16 @@
 """Motor-level scaling: wheel-level rad and rad/s <-> motor-shaft rad and rad/s.
 
 motor = sign * gear * wheel, per motor; signs and gear ratios come from configuration.
+Steering angles are headings: heading = steer_zero + steering motor angle / (sign * gear),
+where steer_zero is the heading at which the steering encoder reads 0 (0 for drives whose
+encoder counts from the heading's zero; Care-O-bot's Harmonicas: the neutral angles, because
+their homing ends at encoder 0 with the wheels at the neutral heading, see docs/elmo.md).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -16,18 +20,22 @@ from ppf_driver.core.validation import FloatArray, as_finite_array
 
 @dataclass(frozen=True, eq=False)
 class MotorScaling:
-    """Per wheel module: steer and drive motor signs (+1/-1) and gear ratios (motor/wheel)."""
+    """Per wheel module: steer and drive motor signs (+1/-1), gear ratios (motor/wheel) and
+    steer_zero (M,), the heading (rad) at steering encoder angle 0 (default 0)."""
 
     steer_sign: FloatArray
     drive_sign: FloatArray
     steer_gear: FloatArray
     drive_gear: FloatArray
+    steer_zero: FloatArray | None = None
 
     def __post_init__(self) -> None:
         m = np.asarray(self.steer_sign).shape[0] if np.ndim(self.steer_sign) == 1 else -1
         if m < 1:
             raise ValueError(f"steer_sign: expected a list of +1/-1, got {self.steer_sign!r}")
-        for name in ("steer_sign", "drive_sign", "steer_gear", "drive_gear"):
+        if self.steer_zero is None:
+            object.__setattr__(self, "steer_zero", np.zeros(m))
+        for name in ("steer_sign", "drive_sign", "steer_gear", "drive_gear", "steer_zero"):
             arr = as_finite_array(getattr(self, name), name, (m,))
             if name.endswith("sign") and not np.all(np.isin(arr, (-1.0, 1.0))):
                 raise ValueError(f"{name}: every entry must be +1 or -1, got {arr.tolist()}")
@@ -62,18 +70,33 @@ class MotorScaling:
         d = as_finite_array(drive, "drive_motor", (self.num_wheels,))
         return s / (self.steer_sign * self.steer_gear), d / (self.drive_sign * self.drive_gear)
 
+    def heading_from_motor(self, steer_motor_angle: ArrayLike) -> FloatArray:
+        """(M,) steering motor angles (rad, encoder frame) -> wheel headings (rad)."""
+        s = as_finite_array(steer_motor_angle, "steer_motor", (self.num_wheels,))
+        return self._zero + s / (self.steer_sign * self.steer_gear)
+
+    def motor_from_heading(self, heading: ArrayLike) -> FloatArray:
+        """(M,) wheel headings (rad) -> steering motor angles (rad, encoder frame)."""
+        h = as_finite_array(heading, "heading", (self.num_wheels,))
+        return (h - self._zero) * self.steer_sign * self.steer_gear
+
+    @property
+    def _zero(self) -> FloatArray:
+        return cast(FloatArray, self.steer_zero)  # never None after __post_init__
+
     def to_toml_table(self) -> dict[str, Any]:
         return {
             k: [float(v) for v in getattr(self, k)]
-            for k in ("steer_sign", "drive_sign", "steer_gear", "drive_gear")
+            for k in ("steer_sign", "drive_sign", "steer_gear", "drive_gear", "steer_zero")
         }
 
     @classmethod
     def from_toml_table(cls, table: dict[str, Any], *, where: str = "motors") -> MotorScaling:
-        keys = {"steer_sign", "drive_sign", "steer_gear", "drive_gear"}
+        keys = {"steer_sign", "drive_sign", "steer_gear", "drive_gear", "steer_zero"}
         if not isinstance(table, dict):
             raise ValueError(f"{where}: expected a table, got {table!r}")
-        unknown, missing = sorted(set(table) - keys), sorted(keys - set(table))
+        unknown = sorted(set(table) - keys)
+        missing = sorted(keys - set(table) - {"steer_zero"})
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(keys)}")
         if missing:

@@ -37,15 +37,13 @@ from ppf_driver.service.codecs import OdomMessage
 from ppf_driver.service.config import DEFAULT_CONFIG, DriverConfig, config_from_document
 from ppf_driver.service.zenoh_config import loopback_config
 from sim_backend.physics import GroundTruth
-from sim_backend.sim import SimUndercarriage, homing_switch_steer
+from sim_backend.sim import SimUndercarriage, homing_start_steer
 from tests.helpers import free_port
 
 Protocol = Literal["cia402", "elmo"]
 PROTOCOLS: tuple[Protocol, ...] = ("cia402", "elmo")
 ELMO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "care-o-bot-3-elmo.toml"
 CONFIG_OF: dict[Protocol, Path] = {"cia402": DEFAULT_CONFIG, "elmo": ELMO_CONFIG}
-#: How far past its homing switch each simulated Elmo steer starts (rad; homing turns onto it).
-PAST_THE_SWITCH = 0.1
 
 DEADLINE = 20.0  # s; reached only when a test fails
 SEND_PERIOD = 0.05  # s between repeated commands (20 Hz, well inside the 0.5 s stale timeout)
@@ -276,7 +274,7 @@ def start_rig(protocol: Protocol = "cia402", **overrides: dict[str, Any]) -> Rig
     spy = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     initial_steer = None
     if protocol == "elmo":
-        initial_steer = homing_switch_steer(config.hw) + PAST_THE_SWITCH
+        initial_steer = homing_start_steer(config.hw)  # homes in about a second
     sim = SimUndercarriage(
         config.hw,
         can.Bus(interface="virtual", channel=channel),

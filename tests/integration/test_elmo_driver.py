@@ -4,9 +4,11 @@ The loop is stepped in lock-step (one cycle, then wait for the answers), so noth
 on the speed of the shared machine; a spy bus on the channel sees every frame. The simulator's
 ground truth is the judge of homing and motion.
 
-Most tests home quickly: the configured homing offsets put each switch 0.2 rad from the
-module's zero and the wheels start 0.15 rad beyond it (a real Care-O-bot 3 turns up to one
-steering turn; `test_homing_with_the_cob3_3_offsets` uses its offsets).
+Most tests home quickly: the configured homing offsets put each switch 0.2 rad (encoder
+angle) from the module's neutral heading and the wheels start `HOMING_LEAD_RAD` before it in
+the search direction (a real Care-O-bot 3 turns up to one steering turn;
+`test_homing_with_the_cob3_3_offsets` uses its offsets). Headings follow the reference's
+convention: encoder angle + neutral angle (W1, W2 at pi after homing, W3, W4 at 0).
 """
 
 from __future__ import annotations
@@ -28,7 +30,13 @@ from hw.driver import UndercarriageDriver
 from hw.elmo_codec import DriveErrorCode, MotorFailure
 from hw.types import DriveChainState, FaultCause, MotorState
 from ppf_driver.errors import DriveError
-from sim_backend.sim import SimUndercarriage
+from sim_backend.sim import (
+    HOMING_LEAD_RAD,
+    SWITCH_WIDTH_RAD,
+    SimUndercarriage,
+    homing_start_steer,
+    homing_switch_steer,
+)
 from tests.integration.driver_rig import DriverRig as Rig
 
 M = 4
@@ -43,6 +51,7 @@ ROOMY = {
     "pdo_max_missed": 3,
 }
 COB3_3_OFFSETS = np.array([25412, 26771, 25459, 26831])
+NEUTRAL = np.array([math.pi, math.pi, 0.0, 0.0])  # cob3-3 Platform.ini WheelNeutralPosition
 
 
 def config(channel: str, **drives: object) -> HwConfig:
@@ -58,7 +67,7 @@ def config(channel: str, **drives: object) -> HwConfig:
 def open_rig(cfg: HwConfig, channel: str, **sim_kw) -> tuple[Rig, can.BusABC]:
     sim_bus = can.Bus(interface="virtual", channel=channel)
     spy = can.Bus(interface="virtual", channel=channel)
-    sim_kw.setdefault("initial_steer", np.full(M, SWITCH + 0.15))
+    sim_kw.setdefault("initial_steer", homing_start_steer(cfg))
     sim = SimUndercarriage(cfg, sim_bus, **sim_kw).start()
     return Rig(cfg, sim, UndercarriageDriver(cfg), spy), sim_bus
 
@@ -86,7 +95,7 @@ def wrap(a: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------- start-up
-def test_start_homes_every_steer_to_zero_and_enables_every_motor(rig: Rig):
+def test_start_homes_every_steer_to_its_neutral_heading_and_enables_every_motor(rig: Rig):
     assert rig.drv.state is DriveChainState.OPERATIONAL
     assert all(d.mo == 1 and d.um == 2 for d in rig.sim.drives)  # type: ignore[attr-defined]
     for node in (1, 3, 5, 7):
@@ -95,7 +104,9 @@ def test_start_homes_every_steer_to_zero_and_enables_every_motor(rig: Rig):
     meas = rig.drv.measurements()
     truth = rig.sim.ground_truth()
     dead_band = rig.cfg.drives.elmo.homing_dead_band  # type: ignore[union-attr]
-    assert np.all(np.abs(meas.steer_angle) < dead_band + 0.005)
+    assert np.all(np.abs(wrap(meas.steer_angle - NEUTRAL)) < dead_band + 0.005)
+    # truly there (the physics), W1 and W2 turned round: the reference's meaning
+    assert np.all(np.abs(wrap(truth.steer - NEUTRAL)) < dead_band + 0.005)
     # the drive loaded the offset at the switch: measured = true angle (to an encoder count)
     assert np.abs(wrap(meas.steer_angle - truth.steer)).max() < 3 / STEER_CPR + 1e-3
     assert all(s.state is MotorState.ENABLED for s in rig.drv.motor_status())
@@ -104,7 +115,8 @@ def test_start_homes_every_steer_to_zero_and_enables_every_motor(rig: Rig):
 
 def test_the_drives_are_counter_driven_while_the_steers_search_the_switch():
     channel = f"ppf-elmo-{uuid.uuid4().hex[:12]}"
-    r, sim_bus = open_rig(config(channel), channel, initial_steer=np.full(M, SWITCH + 0.6))
+    cfg = config(channel)
+    r, sim_bus = open_rig(cfg, channel, initial_steer=homing_start_steer(cfg) + 0.4)
     samples = []
     try:
         th = threading.Thread(target=r.drv.start, kwargs={"timeout_s": 20.0})
@@ -128,16 +140,20 @@ def test_the_drives_are_counter_driven_while_the_steers_search_the_switch():
 
 
 def test_homing_with_the_cob3_3_offsets():
-    """The cob3-3 profile as shipped: the switches where its offsets say, PX loaded there."""
+    """The cob3-3 profile as shipped: the switches where its offsets and neutral angles say
+    (written out here from CanCtrl.ini and Platform.ini), PX loaded there."""
     channel = f"ppf-elmo-{uuid.uuid4().hex[:12]}"
     cfg = config(channel, homing_offsets=COB3_3_OFFSETS.tolist())
-    switch = COB3_3_OFFSETS / (STEER_SIGN * STEER_CPR)  # wheel rad, about +-3.1
-    r, sim_bus = open_rig(cfg, channel, initial_steer=switch + 0.1)
+    switch = NEUTRAL + COB3_3_OFFSETS / (STEER_SIGN * STEER_CPR)  # heading = encoder + neutral
+    np.testing.assert_allclose(np.degrees(wrap(switch)), [3.7, 5.8, -176.7, -173.8], atol=0.1)
+    np.testing.assert_allclose(wrap(homing_switch_steer(cfg) - switch), 0.0, atol=1e-9)
+    r, sim_bus = open_rig(cfg, channel, initial_steer=switch + HOMING_LEAD_RAD)
     try:
         r.drv.start(timeout_s=20.0)
         r.step(n=5)
         meas, truth = r.drv.measurements(), r.sim.ground_truth()
-        assert np.all(np.abs(meas.steer_angle) < 0.035)
+        assert np.all(np.abs(wrap(meas.steer_angle - NEUTRAL)) < 0.035)
+        assert np.all(np.abs(wrap(truth.steer - NEUTRAL)) < 0.035)
         assert np.abs(wrap(meas.steer_angle - truth.steer)).max() < 3 / STEER_CPR + 1e-3
     finally:
         close_rig(r, sim_bus)
@@ -163,7 +179,8 @@ def test_start_without_homing_keeps_the_power_on_zero():
     try:
         r.drv.start(timeout_s=20.0)
         r.step(n=3)
-        assert np.all(np.abs(r.drv.measurements().steer_angle) < 1e-3)  # counts from 0
+        # counts from 0 at power-on, read as the neutral heading (the reference's meaning)
+        assert np.all(np.abs(r.drv.measurements().steer_angle - NEUTRAL) < 1e-3)
         assert all(not d.homing_events for d in r.sim.drives)  # type: ignore[attr-defined]
     finally:
         close_rig(r, sim_bus)
@@ -341,6 +358,6 @@ def test_a_rebooted_steer_is_configured_and_homed_again(rig: Rig):
     assert len(drive.homing_events) == 2  # type: ignore[attr-defined]
     rig.step(n=5)
     meas, truth = rig.drv.measurements(), rig.sim.ground_truth()
-    assert abs(meas.steer_angle[1]) < 0.035
+    assert abs(wrap(meas.steer_angle[1] - NEUTRAL[1])) < 0.035
     assert np.abs(wrap(meas.steer_angle - truth.steer)).max() < 3 / STEER_CPR + 1e-3
     assert rig.drv.faults() == []
