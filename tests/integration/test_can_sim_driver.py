@@ -83,7 +83,8 @@ def test_one_sync_per_cycle_and_every_drive_answers(rig: Rig):
     time.sleep(0.05)
     ids = [m.arbitration_id for m in rig.frames()]
     assert ids.count(0x080) == n
-    assert ids.count(0x700) == n  # host heartbeat
+    assert ids.count(0x700 + rig.cfg.bus.host_node_id) == n  # host heartbeat (node 127)
+    assert 0x700 not in ids
     for node in range(1, 9):
         assert ids.count(0x200 + node) == n
         assert ids.count(0x180 + node) == n and ids.count(0x280 + node) == n

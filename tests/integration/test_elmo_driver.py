@@ -198,7 +198,7 @@ def test_one_sync_per_cycle_jv_bg_per_motor_and_round_robin_sr(rig: Rig):
     time.sleep(0.05)
     frames = rig.frames()
     ids = [m.arbitration_id for m in frames]
-    assert ids.count(0x080) == n and ids.count(0x700) == n
+    assert ids.count(0x080) == n and ids.count(0x700 + rig.cfg.bus.host_node_id) == n
     for node in range(1, 9):
         to_drive = [bytes(m.data) for m in frames if m.arbitration_id == 0x300 + node]
         assert sum(d[:2] == b"JV" for d in to_drive) == n
