@@ -117,7 +117,7 @@ def test_start_configures_each_drive_by_sdo_in_order(rig):
     got = downloads(resp.written[3])
     expected_head = [
         (0x1017, 0, 100),  # producer heartbeat 100 ms
-        (0x1016, 1, 0x000000FA),  # consumer: host node 0, 250 ms
+        (0x1016, 1, 0x007F00FA),  # consumer: host node 127, 250 ms
         (0x6007, 0, 3),  # quick stop on heartbeat loss
         (0x605A, 0, 2),
         (0x6060, 0, 3),  # profile velocity
@@ -175,9 +175,9 @@ def test_start_names_the_node_when_an_sdo_write_is_aborted(rig):
 
 def test_start_names_the_node_that_does_not_answer(rig):
     proto, resp = rig
-    resp.silent.add(4)
-    with pytest.raises(DriveError, match=r"node 4 \(drive2\).*does not answer"):
-        proto.start(deadline=1e9)
+    resp.silent.add(4)  # waited for until the deadline (a drive may still be booting)
+    with pytest.raises(DriveError, match=r"node 4 \(drive2\): not booted.*does not answer"):
+        proto.start(deadline=proto.clock() + 0.02)
 
 
 def test_start_rejects_a_device_that_is_not_cia402(rig):
@@ -214,7 +214,7 @@ def test_cyclic_frames_are_exact(rig):
         0x206,
         0x208,
         0x080,
-        0x700,
+        0x77F,  # host heartbeat, node 127
     ]
     assert resp.sent[8][1] == b"" and resp.sent[9][1] == b"\x05"
     resp.sent.clear()
@@ -275,7 +275,7 @@ def test_recover_reconfigures_a_restarted_drive_only(rig):
     resp.statusword[2] = 0x0240
     resp.statusword[4] = 0x0218  # node 4 faulted
     proto.recover(deadline=1e9)
-    assert (0x1016, 1, 0xFA) in downloads(resp.written[2])
+    assert (0x1016, 1, (127 << 16) | 0xFA) in downloads(resp.written[2])
     assert downloads(resp.written[1]) == []  # untouched, already enabled
     assert [v for i, s, v in downloads(resp.written[4]) if i == 0x6040] == [0, 0x80, 6, 7, 0x0F]
 
@@ -288,16 +288,16 @@ def test_recover_keeps_the_host_heartbeat_going_but_start_does_not():
     proto = Cia402Protocol(cfg, resp, clock)
     resp.proto = proto
     proto.start(deadline=1e9)
-    assert 0x700 not in [cob for cob, _ in resp.sent]  # drives arm at the first cycle
+    assert 0x77F not in [cob for cob, _ in resp.sent]  # drives arm at the first cycle
     resp.sent.clear()
     resp.statusword[2] = 0x0218
     t0 = clock.t
     proto.recover(deadline=1e9)
     elapsed = clock.t - t0
-    beats = [d for cob, d in resp.sent if cob == 0x700]
+    beats = [d for cob, d in resp.sent if cob == 0x77F]
     assert elapsed > 0.2  # longer than the 62.5 ms keep-alive period, several times
     assert all(d == b"\x05" for d in beats)
     assert len(beats) >= int(elapsed / 0.0625) - 1  # every 1/4 of the 250 ms consumer time
     resp.sent.clear()
     proto.write_setpoints(np.zeros(8, dtype=np.int64), enable=True)
-    assert 0x700 not in [cob for cob, _ in resp.sent]  # only while recovering
+    assert 0x77F not in [cob for cob, _ in resp.sent]  # only while recovering

@@ -82,7 +82,11 @@ def test_with_bus_overrides_interface_and_channel():
         ({"drives": {"host_heartbeat_timeout_ms": 0}}, r"host_heartbeat_timeout_ms = 0"),
         ({"drives": {"spare": 1}}, r"\[drives\] unknown key\(s\) \['spare'\]"),
         ({"bus": {"channel": "can0"}}, r"bus\.channel = 'can0'.*IFACE:CHANNEL"),
-        ({"bus": {"host_node_id": 3}}, r"host_node_id = 3.*collides"),
+        ({"bus": {"host_node_id": 3}}, r"bus\.host_node_id = 3: collides .*\(steer2, "),
+        ({"bus": {"host_node_id": 0}}, r"bus\.host_node_id = 0: node ID 0 cannot be watched"),
+        ({"bus": {"host_node_id": 128}}, r"bus\.host_node_id = 128: expected an integer in"),
+        ({"bus": {"host_node_id": True}}, r"bus\.host_node_id = True"),
+        ({"motors": {"steer_zero": [0.0, 1.0]}}, r"motors.*steer_zero"),
         ({"bus": {"bitrate": "fast"}}, r"bus\.bitrate = 'fast'"),
         ({"motors": {"steer_sign": [1.0, 1.0, 2.0, 1.0]}}, r"motors.*steer_sign"),
     ],
@@ -111,3 +115,26 @@ def test_a_missing_section_is_named():
     del data["drives"]
     with pytest.raises(ConfigError, match=r"missing section \[drives\]"):
         load_hw_config(data)
+
+
+def test_host_node_id_defaults_to_127_and_is_written_as_configured():
+    data = doc()
+    del data["bus"]["host_node_id"]
+    assert load_hw_config(data).bus.host_node_id == 127
+    assert load_hw_config(doc(bus={"host_node_id": 42})).bus.host_node_id == 42
+
+
+ELMO = Path(__file__).resolve().parents[2] / "config" / "care-o-bot-3-elmo.toml"
+
+
+def test_steer_zero_is_the_neutral_heading_for_elmo_drives_and_zero_for_cia402():
+    assert list(load_hw_config(doc()).motors.steer_zero) == [0.0] * 4
+    elmo = tomllib.loads(ELMO.read_text())
+    assert load_hw_config(elmo).motors.steer_zero == pytest.approx([math.pi, math.pi, 0, 0])
+    del elmo["motors"]["steer_zero"]  # the default for Elmo: the neutral angles
+    cfg = load_hw_config(elmo)
+    assert cfg.motors.steer_zero == pytest.approx(cfg.undercarriage.neutral_steer)
+    heading = cfg.motors.heading_from_motor([0.0, 0.0, 0.0, 0.0])
+    assert heading == pytest.approx([math.pi, math.pi, 0.0, 0.0])
+    back = cfg.motors.motor_from_heading(heading + 0.5)
+    assert back == pytest.approx(0.5 * cfg.motors.steer_sign * cfg.motors.steer_gear)

@@ -96,6 +96,8 @@ class Harmonicas:
                     (index, sub, int.from_bytes(data[4 : 4 + size], "little"))
                 )
                 self.reply(0x580 + node, b"\x60" + head + b"\0\0\0\0")
+            elif data[0] & 0xE0 == 0x40:  # upload request: the device type (a drive answers)
+                self.reply(0x580 + node, b"\x43" + head + struct.pack("<I", 0x00020192))
         elif 0x300 < cob < 0x380:
             self.interpret(cob - 0x300, data)
 
@@ -156,9 +158,10 @@ def test_start_sdo_setup_per_drive_in_order(rig):
             (0x1A00, 2, 0x60690020),  # velocity sensor actual, 32 bit
             (0x1A00, 0, 2),
             (0x1800, 1, 0x180 + node),
-            (0x1016, 1, (0 << 16) | 1000),  # consumer: host node 0, 1000 ms
+            (0x1016, 1, (127 << 16) | 1000),  # consumer: host node 127, 1000 ms
             (0x6007, 0, 3),
             (0x1029, 1, 2),
+            (0x2F21, 0, 0x08),  # the heartbeat event raises the EMCY (and the stop)
         ]
 
 
@@ -168,13 +171,18 @@ def test_start_nmt_start_all_once_then_velocity_mode_per_motor(rig):
     assert [d for c, d in resp.sent if c == 0x000] == [b"\x01\x00"]
     for i, node in enumerate(NODES):
         ac = 1_000_000 if i < 4 else 500_000
+        turn = 4096 * (12.6667 if i < 4 else 30.0)  # counts per wheel turn
+        xm = int(turn * 3) * 5000  # the reference's XM[2]: 15000 wheel turns
         assert resp.frames_to(node) == [
             b"MO\x00\x00" + i32(0),
+            b"XM\x02\x00" + i32(xm),
+            b"XM\x01\x00" + i32(-xm),
             b"UM\x00\x00" + i32(2),
             b"PM\x00\x00" + i32(1),
             b"AC\x00\x00" + i32(ac),
             b"DC\x00\x00" + i32(ac),
             b"JV\x00\x00" + i32(0),
+            b"PX\x00\x00" + i32(0),
             b"MO\x00\x00" + i32(1),
             b"SR\x00\x00",
         ]
@@ -183,7 +191,7 @@ def test_start_nmt_start_all_once_then_velocity_mode_per_motor(rig):
     kinds = [
         "sdo" if 0x600 < c < 0x680 else "nmt" if c == 0 else "int"
         for c, _ in resp.sent
-        if c != 0x700  # the host heartbeat goes on while start-up blocks
+        if c != 0x77F  # the host heartbeat (node 127) goes on while start-up blocks
     ]
     first_nmt = kinds.index("nmt")
     assert set(kinds[:first_nmt]) == {"sdo"} and "sdo" not in kinds[first_nmt:]
@@ -199,7 +207,7 @@ def test_cycle_jv_then_bg_per_motor_one_status_query_one_sync_and_heartbeat(rig)
     expected = []
     for node, v in zip(NODES, velocity.tolist(), strict=True):
         expected += [(0x300 + node, b"JV\x00\x00" + i32(v)), (0x300 + node, b"BG\x00\x00")]
-    expected += [(0x301, b"SR\x00\x00"), (0x080, b""), (0x700, b"\x05")]
+    expected += [(0x301, b"SR\x00\x00"), (0x080, b""), (0x77F, b"\x05")]
     assert resp.sent == expected
 
 
@@ -304,8 +312,8 @@ def test_refused_motor_on_names_node_command_error_and_status(rig):
 def test_silent_interpreter_names_node_and_reply_channel(rig):
     proto, resp = rig
     resp.mute.add(7)
-    with pytest.raises(
-        DriveError, match=r"node 7 \(steer4\): no interpreter reply to MO=0 on TPDO2 0x287"
+    with pytest.raises(  # PX=0 is the set whose echo the start-up needs (3 s, the reference)
+        DriveError, match=r"node 7 \(steer4\): no interpreter reply to PX=0 on TPDO2 0x287"
     ):
         proto.start(deadline=1e12)
 
@@ -418,9 +426,9 @@ def test_malformed_interpreter_reply_is_dropped_and_counted(rig):
 def test_error_reply_is_counted_and_described(rig):
     proto, resp = rig
     proto.start(deadline=1e12)
-    resp.reply(0x288, b"BG\x00\x40" + i32(57))
+    resp.reply(0x288, b"BG\x00\x40" + i32(58))
     assert proto.interpreter_errors == 1
-    assert "BG: error: motor must be on (EC 57)" in proto.describe(7)
+    assert "BG: error: motor must be on (EC 58)" in proto.describe(7)
 
 
 def test_homing_holds_the_steers_while_the_positions_are_stale():
@@ -446,7 +454,9 @@ def test_homing_holds_the_steers_while_the_positions_are_stale():
     with pytest.raises(DriveError, match=r"homing: steer still at"):
         proto.start(deadline=1e12)
     jv = [struct.unpack("<i", f[4:])[0] for f in resp.frames_to(1) if f[:2] == b"JV"]
-    p_steps = [v for v in jv[2:] if v != 0]
+    # after the escape turn and the search (nonzero), 3 settling cycles at 0, then P steps
+    settle = next(k for k in range(1, len(jv)) if jv[k] == 0 and jv[k - 1] != 0)
+    p_steps = [v for v in jv[settle:] if v != 0]
     # two P steps: one on fresh positions, one whose answer never came; then the steer is held
     assert len(p_steps) == 2, jv
     assert jv[-3:] == [0, 0, 0], jv

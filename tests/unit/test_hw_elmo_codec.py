@@ -49,7 +49,11 @@ def test_decode_replies():
     assert e.decode(b"HM\x01\x00\x00\x00\x00\x00") == e.InterpreterFrame("HM", 1, 0, False)
     err = e.decode(b"MO\x00\x40\x3a\x00\x00\x00")
     assert err == e.InterpreterFrame("MO", 0, 58, True)
-    assert str(err) == "MO: error: motor failure latched (EC 58)"
+    assert str(err) == "MO: error: motor must be on (EC 58)"  # Elmo's EC table
+    assert e.error_text(57) == "motor must be off (EC 57)"
+    assert e.error_text(21) == "operand out of range (EC 21)"
+    assert e.error_text(48) == "motor could not start (EC 48)"
+    assert e.error_text(999) == "interpreter error code 999"
     assert str(e.decode(b"HM\x02\x00\x44\x63\x00\x00")) == "HM[2]=25412"
     assert e.pack_reply("MO", 0, 58, error=True) == b"MO\x00\x40\x3a\x00\x00\x00"
     assert e.pack_reply("BG", 0, None) == b"BG\x00\x00"

@@ -104,10 +104,13 @@ def test_host_heartbeat_consumer(drive):
     assert sdo(d, net, "2b07600003000000")[0] == 0x60  # 0x6007 = 3: quick stop
     d.node.nmt.on_command(0, b"\x01\x05", 0.0)
     enable(d)
+    d.on_heartbeat(producer=0, now=10.0)  # CiA 301: a node-ID-0 entry is unused
+    assert d.check_host_heartbeat(11.0) is None and d.heartbeat_losses == []
+    assert sdo(d, net, "23161001fa007f00")[0] == 0x60  # 0x1016:1 = node 127, 250 ms
     assert d.check_host_heartbeat(10.0) is None  # not armed before the first heartbeat
     d.on_heartbeat(producer=9, now=10.0)  # another producer: ignored
     assert d.check_host_heartbeat(11.0) is None
-    d.on_heartbeat(producer=0, now=10.0)
+    d.on_heartbeat(producer=127, now=10.0)
     assert d.check_host_heartbeat(10.25) is None
     net.out.clear()
     loss = d.check_host_heartbeat(10.2501)
