@@ -304,14 +304,16 @@ class ElmoProtocol(Cia402Protocol):
                 self._keep_host_alive()
                 time.sleep(_POLL_S)
 
-    def _setup_interpreter(self, i: int) -> None:
+    def _setup_interpreter(self, i: int, zero_position: bool = True) -> None:
         """Velocity mode as the reference starts it: MO=0, XM[2], XM[1] (the position
-        counter's range), UM=2, PM=1, AC, DC, JV=0, PX=0, then MO=1.
+        counter's range), UM=2, PM=1, AC, DC, JV=0, PX=0 (zero_position; a recovery keeps a
+        homed counter), then MO=1.
 
         The sets are not waited for one by one (a Harmonica need not echo them); only the
         echo of PX=0 is required (PX_ECHO_TIMEOUT_S): the interpreter answers in order, so
-        once it is in, an error reply to any earlier set is too, and names that set.
-        MOTOR_SETTLE_S after MO=0 and MO=1; the caller then checks SR (motor on, no error).
+        once it is in, an error reply to any earlier set is too, and names that set (without
+        PX=0 the SR answer of `_check_enabled` plays that part). MOTOR_SETTLE_S after MO=0 and
+        MO=1; the caller then checks SR (motor on, no error).
         """
         mc = self.motors[i]
         with self._lock:
@@ -328,8 +330,11 @@ class ElmoProtocol(Cia402Protocol):
             self._post(i, "DC", round(self._decel[i])),
             self._post(i, "JV", 0),
         ]
-        self._command(i, "PX", 0, e.pack_set("PX", 0), timeout_s=PX_ECHO_TIMEOUT_S)
-        self._raise_refused(i, [("MO", 0, 0), *posted], seq0)
+        posted.insert(0, ("MO", 0, 0))
+        if zero_position:
+            self._command(i, "PX", 0, e.pack_set("PX", 0), timeout_s=PX_ECHO_TIMEOUT_S)
+            self._raise_refused(i, posted, seq0)
+            posted = []
         with self._lock:
             seq1 = self._reply_seq
         motor_on = self._post(i, "MO", 1)
@@ -337,6 +342,8 @@ class ElmoProtocol(Cia402Protocol):
 
         def refused() -> None:
             self._raise_refused(i, [motor_on], seq1, detail=True)
+            # the reply to MO=1 has replaced the one to MO=0 (same letters and index)
+            self._raise_refused(i, [p for p in posted if p[0] != "MO"], seq0)
 
         self._after_motor_on[i] = refused
 
@@ -556,7 +563,8 @@ class ElmoProtocol(Cia402Protocol):
         # last heard may be stale (a drive that was silent may have stopped on its watchdog)
         self._nmt_start(list(range(n)), deadline)
         for i in range(n):
-            self._setup_interpreter(i)
+            # a homed steer keeps its position counter; a rebooted drive counts from 0 anyway
+            self._setup_interpreter(i, zero_position=i in booted)
         for i in range(n):
             self._check_enabled(i, "after the fault reset (MO=0, MO=1)")
         rehome = [i for i in booted if i < self.config.num_wheels]

@@ -361,3 +361,29 @@ def test_a_rebooted_steer_is_configured_and_homed_again(rig: Rig):
     assert abs(wrap(meas.steer_angle[1] - NEUTRAL[1])) < 0.035
     assert np.abs(wrap(meas.steer_angle - truth.steer)).max() < 3 / STEER_CPR + 1e-3
     assert rig.drv.faults() == []
+
+
+@pytest.mark.parametrize("escape_s", [0.5, 0.001])
+def test_a_steer_starting_on_its_switch_leaves_it_before_the_homing_is_armed(escape_s: float):
+    """Each steer starts 0.05 rad inside its closed switch. Turning first (0.5 s, the
+    reference's order) it leaves the switch unarmed and homes on the switch's edge a turn
+    later: measured = true heading. Armed at once (escape 1 ms, the old order) a drive takes
+    the event where it stands: every heading is off by the 0.05 rad, which this test sees."""
+    channel = f"ppf-elmo-{uuid.uuid4().hex[:12]}"
+    cfg = config(channel, homing_timeout_s=14.0, homing_escape_s=escape_s)
+    rate_sign = math.copysign(1.0, cfg.drives.elmo.homing_rate)  # type: ignore[union-attr]
+    inside = homing_switch_steer(cfg) + rate_sign * 0.05
+    assert 0.05 < SWITCH_WIDTH_RAD
+    r, sim_bus = open_rig(cfg, channel, initial_steer=inside)
+    try:
+        assert all(r.sim.drive(n).din1_closed() for n in (1, 3, 5, 7))  # type: ignore[attr-defined]
+        r.drv.start(timeout_s=30.0)
+        r.step(n=5)
+        error = np.abs(wrap(r.drv.measurements().steer_angle - r.sim.ground_truth().steer))
+        if escape_s >= 0.5:
+            assert error.max() < 3 / STEER_CPR + 1e-3, error
+            assert np.all(np.abs(wrap(r.sim.ground_truth().steer - NEUTRAL)) < 0.035)
+        else:
+            assert np.all(error > 0.04), f"arming on the closed switch went unnoticed: {error}"
+    finally:
+        close_rig(r, sim_bus)
