@@ -107,9 +107,10 @@ class ElmoConfig:
     homing_rate: wheel steering rate while searching the switch (rad/s). homing_gain (1/s),
     homing_dead_band (rad): the P-controller that brings each steer to zero afterwards.
     homing_timeout_s: the whole homing. homing_escape_s: how long the steers turn before HM is
-    armed (a steer that starts on its switch leaves it first). steer_deceleration, drive_deceleration: (M,) DC
-    (counts/s^2; AC is the motor's `acceleration`). status_polls_per_cycle: SR queries per
-    cycle, round-robin over the motors (every motor's SR every N/polls cycles).
+    armed (a steer that starts on its switch leaves it first). steer_deceleration,
+    drive_deceleration: (M,) DC (counts/s^2; AC is the motor's `acceleration`).
+    status_polls_per_cycle: SR queries per cycle, round-robin over the motors (every motor's
+    SR every N/polls cycles).
     """
 
     homing: bool

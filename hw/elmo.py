@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Callable
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 

@@ -111,8 +111,9 @@ class WheelMeasurements:
     """The latest measured wheel states (wheel level, signs and gears removed), shape (M,) each.
 
     steer_angle (rad, the heading: `MotorScaling.heading_from_motor`), steer_rate (rad/s),
-    drive_angle (rad), drive_rate (rad/s; the drive motor's rate, which includes the steer-drive coupling: the
-    rolling rate is `ppf_driver.core.rolling_from_drive_rates(uc, drive_rate, steer_rate)`).
+    drive_angle (rad), drive_rate (rad/s; the drive motor's rate, which includes the
+    steer-drive coupling: the rolling rate is
+    `ppf_driver.core.rolling_from_drive_rates(uc, drive_rate, steer_rate)`).
     steer_age, drive_age: seconds since that motor's feedback arrived, at `timestamp`
     (inf before the first). fresh: all 2M motors answered the last SYNC.
     """

@@ -165,7 +165,8 @@ class ElmoDrive(EmulatedDrive):
         if self.switch_counts is None or self.counts_per_turn <= 0 or not self.switch_width:
             return False
         t, w = self.counts_per_turn, self.switch_width
-        past = (self._abs - self.switch_counts) % t if w > 0 else (self.switch_counts - self._abs) % t
+        beyond = self._abs - self.switch_counts if w > 0 else self.switch_counts - self._abs
+        past = beyond % t
         return 0 < past < abs(w)
 
     def _arm_homing(self) -> None:
@@ -178,7 +179,7 @@ class ElmoDrive(EmulatedDrive):
         else:
             self._shift += self.hm[e.HomingIndex.ABSOLUTE]
         self.homing_events.append(self._abs)
-        logger.info("node %d: homing armed on the closed switch: event at %d", self.node_id, self._abs)
+        logger.info("node %d: armed on the closed switch: event at %d", self.node_id, self._abs)
 
     def _on_read(self, index: int, subindex: int, od: object) -> int | None:
         if index == e.VELOCITY_SENSOR_ACTUAL:

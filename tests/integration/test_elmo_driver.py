@@ -373,7 +373,7 @@ def test_a_steer_starting_on_its_switch_leaves_it_before_the_homing_is_armed(esc
     cfg = config(channel, homing_timeout_s=14.0, homing_escape_s=escape_s)
     rate_sign = math.copysign(1.0, cfg.drives.elmo.homing_rate)  # type: ignore[union-attr]
     inside = homing_switch_steer(cfg) + rate_sign * 0.05
-    assert 0.05 < SWITCH_WIDTH_RAD
+    assert SWITCH_WIDTH_RAD > 0.05
     r, sim_bus = open_rig(cfg, channel, initial_steer=inside)
     try:
         assert all(r.sim.drive(n).din1_closed() for n in (1, 3, 5, 7))  # type: ignore[attr-defined]
