@@ -33,7 +33,7 @@ import can
 import numpy as np
 
 from hw.cia402_codec import frame_bits
-from hw.config import DEFAULT_CONFIG_PATH, load_hw_config
+from hw.config import DEFAULT_CONFIG_PATH, HOST_NODE_ID_DEFAULT, load_hw_config
 from hw.driver import UndercarriageDriver
 from sim_backend.sim import SimUndercarriage
 
@@ -46,7 +46,7 @@ CONFIGS = {"cia402": DEFAULT_CONFIG_PATH, "elmo": ROOT / "config" / "care-o-bot-
 def kind_of(cob: int) -> str:
     if cob == 0x080:
         return "SYNC"
-    if cob == 0x700:
+    if cob == 0x700 + HOST_NODE_ID_DEFAULT:  # the shipped profiles' host node ID
         return "host heartbeat"
     if 0x701 <= cob <= 0x77F:
         return "drive heartbeats"

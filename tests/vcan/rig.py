@@ -8,7 +8,8 @@ file and in memory. The analysis functions are pure (frames in, figures out).
 
 Wire facts used (CiA 301/402, the layout of `hw.cia402_codec`): SYNC 0x080; RPDO1 0x200+node
 (controlword u16, target velocity i32 counts/s); TPDO1 0x180+node (position i32, velocity i32);
-TPDO2 0x280+node (statusword u16); EMCY 0x080+node; heartbeats 0x700+node, the host's 0x700.
+TPDO2 0x280+node (statusword u16); EMCY 0x080+node; heartbeats 0x700+node, the host's
+0x700 + host_node_id (0x77F: node 127).
 """
 
 from __future__ import annotations
@@ -293,8 +294,7 @@ class Cycle:
     """The frames of one control cycle, ending with its SYNC at sync_t.
 
     setpoints: node -> the (controlword, target velocity) RPDO1 frames sent since the
-    previous SYNC (one per drive and cycle is right). host_heartbeats: 0x700 frames in the
-    same window (the host's heartbeat follows the SYNC, so it belongs to the previous cycle).
+    previous SYNC (one per drive and cycle is right).
     """
 
     sync_t: float

@@ -24,7 +24,7 @@ from hw.config import hw_config_from_dict
 from hw.driver import UndercarriageDriver
 from hw.elmo_codec import DriveErrorCode
 from hw.types import DriveChainState, FaultCause
-from sim_backend.sim import SimUndercarriage
+from sim_backend.sim import SimUndercarriage, homing_start_steer
 
 pytestmark = pytest.mark.vcan
 
@@ -54,7 +54,7 @@ def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) 
     )
     cfg = hw_config_from_dict(data, "vcan-elmo.toml")
     sim = SimUndercarriage(
-        cfg, open_bus(cfg.bus), own_bus=True, initial_steer=np.full(M, SWITCH + 0.15)
+        cfg, open_bus(cfg.bus), own_bus=True, initial_steer=homing_start_steer(cfg)
     ).start()
     observer = open_bus(cfg.bus)
     drv = UndercarriageDriver(cfg)
@@ -95,7 +95,8 @@ def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) 
             assert sum(1 for m in frames if m.arbitration_id == 0x300 + node) == 2 * n + n // 8
         assert drv.faults() == []
         meas = drv.measurements()
-        assert np.all(np.abs(meas.steer_angle) < 0.04), meas.steer_angle  # homed to zero
+        neutral = cfg.undercarriage.neutral_steer  # homed to encoder 0: the neutral heading
+        assert np.all(np.abs(meas.steer_angle - neutral) < 0.04), meas.steer_angle
         # an SR drive error is found by the round-robin and named
         sim.drive(2).fail_drive(DriveErrorCode.UNDER_VOLTAGE)  # type: ignore[attr-defined]
         for _ in range(40):

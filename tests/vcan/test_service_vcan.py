@@ -99,6 +99,8 @@ DRIVE_NODES = (2, 4, 6, 8)
 NODES = STEER_NODES + DRIVE_NODES
 #: The drives' host heartbeat consumer time in the test configuration (ms).
 HOST_HEARTBEAT_TIMEOUT_MS = max(3000, round(4000 * PERIOD_S)) if EMULATED else 250
+#: The host heartbeat: 0x700 + [bus] host_node_id (127 in the shipped profiles).
+HOST_HEARTBEAT = 0x77F
 #: Velocity command of the tests (m/s, pure vx: every wheel rolls at vx / r).
 VX = 0.2
 #: Below this |velocity| (counts/s) a drive counts as stopped (sim_backend STANDSTILL_COUNTS).
@@ -487,7 +489,7 @@ def test_cycles_command_and_killed_service(make_rig: Rig, say: Any) -> None:
 
     ok = _wait_for_every_emcy_8130(r, t_kill)
     after = r.observer.frames(t_kill)
-    host_hb = [f.t for f in r.observer.frames() if f.can_id == 0x700 and not f.own]
+    host_hb = [f.t for f in r.observer.frames() if f.can_id == HOST_HEARTBEAT and not f.own]
     last_hb = host_hb[-1]  # the killed service's last heartbeat (it came before the kill)
     emcy_t = {
         rig.node_of(f.can_id, 0x80): f.t - last_hb
@@ -529,8 +531,9 @@ def test_cycles_command_and_killed_service(make_rig: Rig, say: Any) -> None:
 
 ELMO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "care-o-bot-3-elmo.toml"
 #: The Elmo test's homing switches sit this far (rad) before the simulator's start angles (the
-#: neutral ones) in the search direction: the homing finds them at once, then turns to zero.
-ELMO_SWITCH_BEFORE_START = 0.15
+#: neutral ones) in the search direction: the homing turns 0.5 s unarmed (about 0.5 rad), arms,
+#: finds them soon after, then turns back to encoder 0 (the neutral heading).
+ELMO_SWITCH_BEFORE_START = 0.8
 
 
 def _elmo_overrides() -> dict[str, dict[str, object]]:
@@ -545,7 +548,8 @@ def _elmo_overrides() -> dict[str, dict[str, object]]:
     m = hw.num_wheels
     start = np.asarray(hw.undercarriage.neutral_steer, dtype=np.float64)
     switch = start + np.sign(hw.drives.elmo.homing_rate) * ELMO_SWITCH_BEFORE_START
-    motor, _ = hw.motors.motor_from_wheel(switch, np.zeros(m))
+    # the reference's convention: heading = neutral + encoder angle (the sim places it so)
+    motor, _ = hw.motors.motor_from_wheel(switch - start, np.zeros(m))
     cpr = np.array([mc.counts_per_rad for mc in hw.drives.motors[:m]])
     out = _service_overrides()
     out["drives"] = dict(out["drives"]) | {
