@@ -145,7 +145,7 @@ def test_service_started_the_elmo_drives_and_homed(make_rig: Callable[..., Rig])
 @pytest.mark.slow
 def test_demo_with_the_elmo_profile_driven_from_outside(tmp_path: Path) -> None:
     """`ppf-driver demo --config config/care-o-bot-3-elmo.toml --headless` as a subprocess:
-    homing from the neutral angles (about 8 s), then an outside client drives it."""
+    homing from the neutral angles (about 5 s), then an outside client drives it."""
     port = free_port()
     zenoh_file = zenoh_loopback_file(tmp_path, port)
     proc = subprocess.Popen(
