@@ -76,6 +76,15 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(config.summary(), indent=2))
         return 0
     log.info("configuration: %s", json.dumps(config.summary()))
+    if config.hw.bus.interface == "socketcan":
+        from ppf_driver.service.link import wait_for_link
+
+        try:
+            wait_for_link(config.hw.bus.channel, config.service.start_timeout_s)
+        except PpfError as err:
+            log.error("start-up failed: %s", err)
+            print(f"ppf-driver: start-up failed: {err}", file=sys.stderr)
+            return 1
     sim = start_sim(config.hw) if args.sim else None
     try:
         return serve(DriverService(config, zenoh_config=zenoh_config))
