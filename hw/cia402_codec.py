@@ -71,6 +71,25 @@ PROFILE_ACCELERATION = 0x6083
 PROFILE_DECELERATION = 0x6084
 QUICK_STOP_DECELERATION = 0x6085
 TARGET_VELOCITY = 0x60FF
+IDENTITY = 0x1018  # sub 1 vendor ID, 2 product code, 3 revision, 4 serial number
+SHUTDOWN_OPTION = 0x605B
+DISABLE_OPERATION_OPTION = 0x605C
+HALT_OPTION = 0x605D
+FAULT_REACTION_OPTION = 0x605E
+VELOCITY_DEMAND = 0x606B
+VELOCITY_WINDOW = 0x606D
+VELOCITY_WINDOW_TIME = 0x606E
+VELOCITY_THRESHOLD = 0x606F
+VELOCITY_THRESHOLD_TIME = 0x6070
+SUPPORTED_DRIVE_MODES = 0x6502
+#: 0x6502 bits of the modes the driver uses: 2 profile velocity (mode 3), 8 cyclic sync velocity (9).
+SUPPORTED_MODE_BIT = {3: 1 << 2, 9: 1 << 8}
+#: Statusword bits beside the state: 10 target reached, 12 speed zero (pv) / drive follows (csv).
+SW_TARGET_REACHED = 1 << 10
+SW_SPEED_ZERO = 1 << 12
+#: SDO abort codes (CiA 301) the emulated drive uses.
+SDO_ABORT_NO_SUBINDEX = 0x06090011
+SDO_ABORT_VALUE_RANGE = 0x06090030
 
 #: Device type 0x1000: low 16 bits hold the device profile number.
 CIA402_PROFILE = 402

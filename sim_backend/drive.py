@@ -61,12 +61,34 @@ class HeartbeatLoss:
     reaction: Cia402State
 
 
+class ConformantLocalNode(canopen.LocalNode):
+    """canopen's SDO server, with CiA 301's answer to a sub-index of a plain variable.
+
+    canopen's LocalNode ignores the sub-index of a VAR object (0x6041:5 reads the statusword);
+    a drive answers abort 0x06090011 "sub-index does not exist".
+    """
+
+    def _find_object(self, index: int, subindex: int) -> object:
+        obj = super()._find_object(index, subindex)
+        if isinstance(obj, odm.ODVariable) and obj.subindex != subindex:
+            raise SdoAbortedError(c.SDO_ABORT_NO_SUBINDEX)
+        return obj
+
+
+@dataclass
+class _EventTpdo:
+    """What an event-driven TPDO (transmission type 254/255) last sent, and when (s)."""
+
+    data: bytes | None = None
+    sent_at: float = float("-inf")
+
+
 class EmulatedDrive:
     """A CiA 402 drive on `network` with `node_id`; motion is read out by the simulator."""
 
     def __init__(self, node_id: int, network: canopen.Network):
         self.node_id = node_id
-        self.node = canopen.LocalNode(node_id, cia402_object_dictionary(node_id))
+        self.node = ConformantLocalNode(node_id, cia402_object_dictionary(node_id))
         network.add_node(self.node)
         network.unsubscribe(0, self.node.nmt.on_command)  # the simulator routes NMT
         self.node.add_read_callback(self._on_read)
@@ -76,6 +98,7 @@ class EmulatedDrive:
         self.target_velocity = 0
         self.position = 0  # counts (int32), set by the simulator at each SYNC
         self.velocity = 0  # counts/s
+        self.velocity_demand = 0  # counts/s: the profile generator's output (0x606B)
         self.error_code = 0
         self.fault_condition = False  # the injected cause persists: fault reset fails
         self._latched: list[tuple[int, int, int]] | None = None
@@ -85,11 +108,14 @@ class EmulatedDrive:
         self._host_hb_last: float | None = None
         self.heartbeat_losses: list[HeartbeatLoss] = []
         self.sync_count = 0
+        self._event_tpdos = [_EventTpdo() for _ in range(4)]
 
     # ------------------------------------------------------------------ OD access
     def _on_read(self, index: int, subindex: int, od: object) -> int | None:
         if index == c.STATUSWORD:
-            return c.STATUSWORD_OF_STATE.get(self.state, 0)
+            return self.statusword()
+        if index == c.VELOCITY_DEMAND:
+            return self.velocity_demand
         if index == c.POSITION_ACTUAL:
             return self.position
         if index == c.VELOCITY_ACTUAL:
@@ -118,6 +144,35 @@ class EmulatedDrive:
         """An OD value as stored (or its default)."""
         raw = self.node.get_data(index, sub)
         return int.from_bytes(raw, "little", signed=signed)
+
+    def statusword(self) -> int:
+        """0x6041: the state's bits, and bits 10 and 12 of the velocity modes.
+
+        Profile velocity (3): bit 10 target reached (|actual - target| within the velocity
+        window 0x606D), bit 12 speed zero (|actual| within the velocity threshold 0x606F).
+        Cyclic synchronous velocity (9): bit 12 "drive follows the command value" while
+        operation is enabled, bit 10 reserved (0). Window and threshold times are taken as 0.
+        """
+        word = c.STATUSWORD_OF_STATE.get(self.state, 0)
+        mode = self.u(c.MODES_OF_OPERATION, signed=True)
+        if mode == 9:
+            return word | (c.SW_SPEED_ZERO if self.state is S.OPERATION_ENABLED else 0)
+        target = self.target_velocity if self.state is S.OPERATION_ENABLED else 0
+        if abs(self.velocity - target) <= self.u(c.VELOCITY_WINDOW):
+            word |= c.SW_TARGET_REACHED
+        if abs(self.velocity) <= self.u(c.VELOCITY_THRESHOLD):
+            word |= c.SW_SPEED_ZERO
+        return word
+
+    def emcy(self, code: int, register: int, data: bytes = b"") -> None:
+        """Send an EMCY, unless NMT stopped (CiA 301: no EMCY in that state)."""
+        if self.node.nmt.state != "STOPPED":
+            self.node.emcy.send(code, register, data)
+
+    @property
+    def sdo_allowed(self) -> bool:
+        """CiA 301: the SDO server is served in pre-operational and operational only."""
+        return self.node.nmt.state != "STOPPED"
 
     # ------------------------------------------------------------------ state machine
     def apply_controlword(self, cw: int) -> None:
@@ -165,7 +220,7 @@ class EmulatedDrive:
         self.fault_condition = True
         self.state = S.FAULT
         self.error_code = code
-        self.node.emcy.send(code, 0x01, data)
+        self.emcy(code, 0x01, data)
 
     def motion(self) -> tuple[float, float]:
         """(target velocity counts/s, ramp counts/s^2) the drive demands of its motor now."""
@@ -235,7 +290,7 @@ class EmulatedDrive:
         if timeout <= 0 or now <= deadline:
             return None
         last, self._host_hb_last = self._host_hb_last, None
-        self.node.emcy.send(c.EMCY_HEARTBEAT_LOST, 0x11)
+        self.emcy(c.EMCY_HEARTBEAT_LOST, 0x11)
         self._react_to_host_loss()
         loss = HeartbeatLoss(last, deadline, now, self.state)
         self.heartbeat_losses.append(loss)
@@ -256,6 +311,7 @@ class EmulatedDrive:
     # ------------------------------------------------------------------ PDOs
     def _parse_maps(self) -> None:
         self._rpdos = [self._parse(c.RPDO_COMM + k, c.RPDO_MAP + k) for k in range(4)]
+        self._event_tpdos = [_EventTpdo() for _ in range(4)]
         self._tpdos = [self._parse(c.TPDO_COMM + k, c.TPDO_MAP + k) for k in range(4)]
         self._maps_dirty = False
 
@@ -322,6 +378,31 @@ class EmulatedDrive:
         if self._latched:
             latched, self._latched = self._latched, None
             self._apply(latched)
+        return frames
+
+    def event_tpdos(self, now: float) -> list[tuple[int, bytes]]:
+        """Event-driven TPDOs (transmission type 254/255) due at `now` (s).
+
+        One goes out when its data changed and its inhibit time (sub 3, 100 us) has passed
+        since it last went out, or when its event timer (sub 5, ms, 0 = off) expires.
+        """
+        if not self.nmt_operational:
+            return []
+        if self._maps_dirty:
+            self._parse_maps()
+        frames = []
+        for k, pdo in enumerate(self._tpdos):
+            if pdo.cob_id & c.COB_ID_INVALID or pdo.transmission < 254:
+                continue
+            last = self._event_tpdos[k]
+            inhibit = self.u(c.TPDO_COMM + k, 3) * 1e-4
+            timer = self.u(c.TPDO_COMM + k, 5) * 1e-3
+            data = pdo.codec.pack(*(self._value(i, s) for i, s in pdo.objects))
+            changed = data != last.data and now - last.sent_at >= inhibit
+            expired = timer > 0 and now - last.sent_at >= timer
+            if changed or expired:
+                self._event_tpdos[k] = _EventTpdo(data, now)
+                frames.append((pdo.cob_id & 0x7FF, data))
         return frames
 
     def _value(self, index: int, sub: int) -> int:

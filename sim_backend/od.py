@@ -13,6 +13,11 @@ from hw import cia402_codec as c
 
 #: Device type: profile 402, "servo drive" additional information 0x0002.
 DEVICE_TYPE_VALUE = 0x0002_0000 | c.CIA402_PROFILE
+#: Identity 0x1018 of the emulated drive. The vendor ID is not one CiA assigned ("PPFD"): a
+#: real drive reports its maker's; the serial number is the node ID.
+VENDOR_ID = 0x5050_4644
+PRODUCT_CODE = 0x0000_0402
+REVISION_NUMBER = 0x0001_0000
 _RW, _RO = "rw", "ro"
 
 
@@ -54,9 +59,30 @@ def cia402_object_dictionary(node_id: int) -> ObjectDictionary:
         _var("Profile deceleration", c.PROFILE_DECELERATION, 0, u32, _RW, 100_000),
         _var("Quick stop deceleration", c.QUICK_STOP_DECELERATION, 0, u32, _RW, 1_000_000),
         _var("Target velocity", c.TARGET_VELOCITY, 0, i32, _RW, 0),
-        _var("Supported drive modes", 0x6502, 0, u32, _RO, (1 << 2) | (1 << 8)),
+        _var("Supported drive modes", c.SUPPORTED_DRIVE_MODES, 0, u32, _RO, (1 << 2) | (1 << 8)),
+        _var("Shutdown option code", c.SHUTDOWN_OPTION, 0, i16, _RW, 0),
+        _var("Disable operation option code", c.DISABLE_OPERATION_OPTION, 0, i16, _RW, 1),
+        _var("Halt option code", c.HALT_OPTION, 0, i16, _RW, 1),
+        _var("Fault reaction option code", c.FAULT_REACTION_OPTION, 0, i16, _RW, 2),
+        _var("Velocity demand value", c.VELOCITY_DEMAND, 0, i32, _RO, 0),
+        _var("Velocity window", c.VELOCITY_WINDOW, 0, u16, _RW, 200),
+        _var("Velocity window time", c.VELOCITY_WINDOW_TIME, 0, u16, _RW, 0),
+        _var("Velocity threshold", c.VELOCITY_THRESHOLD, 0, u16, _RW, 50),
+        _var("Velocity threshold time", c.VELOCITY_THRESHOLD_TIME, 0, u16, _RW, 0),
     ):
         od.add_object(var)
+    _record(
+        od,
+        "Identity object",
+        c.IDENTITY,
+        [
+            _var("Highest sub-index", c.IDENTITY, 0, u8, "const", 4),
+            _var("Vendor-ID", c.IDENTITY, 1, u32, _RO, VENDOR_ID),
+            _var("Product code", c.IDENTITY, 2, u32, _RO, PRODUCT_CODE),
+            _var("Revision number", c.IDENTITY, 3, u32, _RO, REVISION_NUMBER),
+            _var("Serial number", c.IDENTITY, 4, u32, _RO, node_id),
+        ],
+    )
     arr = ODArray("Consumer heartbeat time", c.CONSUMER_HEARTBEAT)
     arr.add_member(_var("Number of entries", c.CONSUMER_HEARTBEAT, 0, u8, _RO, 1))
     arr.add_member(_var("Consumer heartbeat time 1", c.CONSUMER_HEARTBEAT, 1, u32, _RW, 0))
@@ -74,9 +100,11 @@ def cia402_object_dictionary(node_id: int) -> ObjectDictionary:
                 f"{kind}{k + 1} communication parameter",
                 comm + k,
                 [
-                    _var("Highest sub-index", comm + k, 0, u8, _RO, 2),
+                    _var("Highest sub-index", comm + k, 0, u8, _RO, 5),
                     _var("COB-ID", comm + k, 1, u32, _RW, cob),
                     _var("Transmission type", comm + k, 2, u8, _RW, 255),
+                    _var("Inhibit time", comm + k, 3, u16, _RW, 0),  # 100 us units
+                    _var("Event timer", comm + k, 5, u16, _RW, 0),  # ms
                 ],
             )
             entries = defaults[k]

@@ -287,7 +287,7 @@ class SimUndercarriage:
                     d.on_heartbeat(cob - c.HEARTBEAT_BASE, now)
         elif c.SDO_RX_BASE < cob < c.SDO_RX_BASE + 0x80:
             drive = self._by_node.get(cob - c.SDO_RX_BASE)
-            if drive is not None and not self._inject[drive.node_id].silent:
+            if drive is not None and drive.sdo_allowed and not self._inject[drive.node_id].silent:
                 self._network.notify(cob, bytearray(data), msg.timestamp)
                 self._rpdo_dirty = True
         else:
@@ -341,9 +341,14 @@ class SimUndercarriage:
     def _tick(self, now: float) -> None:
         self._advance(now)
         actual = self.physics.vel * self._cpr
+        demand = self.physics.demand * self._cpr
         for i, d in enumerate(self.drives):
             d.after_physics(float(actual[i]))
+            d.velocity_demand = round(float(demand[i]))
             d.check_host_heartbeat(now)  # a silent drive's own watchdog still runs
+            if not self._inject[d.node_id].silent:
+                for cob, data in d.event_tpdos(now):
+                    self._emit(cob, data)
         self._update_targets()
         for task in self._periodic:
             if task.active and now >= task.due:

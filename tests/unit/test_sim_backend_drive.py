@@ -51,7 +51,8 @@ def test_boot_up_message_and_defaults(drive):
     d, net = drive
     assert net.out[0] == (0x705, b"\x00")
     assert sdo(d, net, "4000100000000000") == bytes.fromhex("4300100092010200")  # device type
-    assert sdo(d, net, "4041600000000000")[:6] == bytes.fromhex("4b4160004002")  # SOD
+    # switch on disabled, at rest: bits 10 (target reached) and 12 (speed zero) set
+    assert sdo(d, net, "4041600000000000")[:6] == bytes.fromhex("4b4160004016")
     assert sdo(d, net, "4000140100000000") == bytes.fromhex("4300140105020000")  # RPDO1 0x205
 
 
@@ -139,7 +140,7 @@ def test_pdos_follow_the_mapping_the_host_writes(drive):
     d.position = -2
     assert d.on_sync() == []  # pre-operational: no PDOs
     d.node.nmt.on_command(0, b"\x01\x00", 0.0)
-    assert d.on_sync() == [(0x185, bytes.fromhex("feffffff4002"))]
+    assert d.on_sync() == [(0x185, bytes.fromhex("feffffff4016"))]  # at rest: bits 10, 12
     cobs = d.rpdo_cob_ids()
     assert cobs == {0x205: 0}
     d.on_rpdo(0, bytes.fromhex("0600e8030000"))
