@@ -383,6 +383,51 @@ class Cia402Protocol(DriveProtocol):
                 f"{self._who(i)}: device type 0x{dt:08X} is not a CiA 402 drive "
                 f"(profile {dt & 0xFFFF}, expected {c.CIA402_PROFILE})"
             )
+        self._log_identity(i)
+        self._check_mode_support(i)
+
+    def _read_u32_or_none(self, i: int, index: int, sub: int) -> int | None:
+        """An UNSIGNED32 by SDO; None if the drive aborts (the object does not exist)."""
+        try:
+            data = self._read(i, index, sub)
+        except DriveError as err:
+            if isinstance(err.__cause__, canopen.SdoAbortedError):
+                return None
+            raise
+        return int.from_bytes(data[:4].ljust(4, b"\0"), "little")
+
+    def _log_identity(self, i: int) -> None:
+        """Vendor, product and revision from 0x1018 (mandatory in CiA 301), logged once."""
+        vendor, product, revision = (
+            self._read_u32_or_none(i, c.IDENTITY, sub) for sub in (1, 2, 3)
+        )
+        if vendor is None:
+            logger.warning("%s: no identity object 0x1018 (CiA 301 requires it)", self._who(i))
+            return
+        parts = [f"vendor 0x{vendor:08X}"]
+        parts += [
+            f"{n} 0x{v:08X}"
+            for n, v in (("product", product), ("revision", revision))
+            if v is not None
+        ]
+        logger.info("%s: %s", self._who(i), ", ".join(parts))
+
+    def _check_mode_support(self, i: int) -> None:
+        """The configured mode must be among the drive's supported modes (0x6502), if listed."""
+        mode = int(self.config.drives.mode)
+        supported = self._read_u32_or_none(i, c.SUPPORTED_DRIVE_MODES, 0)
+        if supported is None:
+            logger.warning(
+                "%s: no supported drive modes 0x6502; trusting mode %d", self._who(i), mode
+            )
+            return
+        bit = c.SUPPORTED_MODE_BIT.get(mode)
+        if bit is not None and not supported & bit:
+            raise DriveError(
+                f"{self._who(i)}: the drive does not support mode {mode} "
+                f"({self.config.drives.mode.name.lower()}): 0x6502 = 0x{supported:08X}; "
+                "set [drives].mode to one it supports"
+            )
 
     def _nmt_start_all(self, motors: range | list[int], deadline: float) -> None:
         with self._lock:

@@ -82,7 +82,7 @@ VELOCITY_WINDOW_TIME = 0x606E
 VELOCITY_THRESHOLD = 0x606F
 VELOCITY_THRESHOLD_TIME = 0x6070
 SUPPORTED_DRIVE_MODES = 0x6502
-#: 0x6502 bits of the modes the driver uses: 2 profile velocity (mode 3), 8 cyclic sync velocity (9).
+#: 0x6502 bits of the modes the driver uses: 2 profile velocity (3), 8 cyclic sync velocity (9).
 SUPPORTED_MODE_BIT = {3: 1 << 2, 9: 1 << 8}
 #: Statusword bits beside the state: 10 target reached, 12 speed zero (pv) / drive follows (csv).
 SW_TARGET_REACHED = 1 << 10

@@ -340,6 +340,7 @@ class SimUndercarriage:
 
     def _tick(self, now: float) -> None:
         self._advance(now)
+        self._sample(now)  # a drive's actual values run without SYNC (0x6064/0x606C by SDO)
         actual = self.physics.vel * self._cpr
         demand = self.physics.demand * self._cpr
         for i, d in enumerate(self.drives):

@@ -50,6 +50,8 @@ class Responder:
         self.silent: set[int] = set()
         self.abort: dict[tuple[int, int, int], int] = {}
         self.device_type = 0x00020192
+        self.identity = {1: 0x0000_009A, 2: 0x0001_2345, 3: 0x0002_0003}  # 0x1018 subs
+        self.supported_modes = (1 << 2) | (1 << 8)  # 0x6502: pv and csv
         self.fault_persists: set[int] = set()
 
     def reply(self, cob: int, data: bytes) -> None:
@@ -74,6 +76,12 @@ class Responder:
                     self.reply(
                         0x580 + node, b"\x43" + head + self.device_type.to_bytes(4, "little")
                     )
+                elif index == 0x1018 and sub in self.identity:
+                    value = self.identity[sub].to_bytes(4, "little")
+                    self.reply(0x580 + node, b"\x43" + head + value)
+                elif index == 0x6502:
+                    value = self.supported_modes.to_bytes(4, "little")
+                    self.reply(0x580 + node, b"\x43" + head + value)
                 elif index == 0x6041:
                     sw = self.statusword[node].to_bytes(2, "little")
                     self.reply(0x580 + node, b"\x4b" + head + sw + b"\0\0")
@@ -185,6 +193,33 @@ def test_start_rejects_a_device_that_is_not_cia402(rig):
     resp.device_type = 0x00000191  # CiA 401 I/O module
     with pytest.raises(DriveError, match=r"node 1 \(steer1\).*not a CiA 402"):
         proto.start(deadline=1e9)
+
+
+def test_start_logs_each_drives_identity(rig, caplog):
+    proto, resp = rig
+    with caplog.at_level("INFO", logger="hw.cia402"):
+        proto.start(deadline=1e9)
+    assert (
+        "node 3 (steer2): vendor 0x0000009A, product 0x00012345, revision 0x00020003"
+        in caplog.text
+    )
+
+
+def test_start_goes_on_without_an_identity_object_but_warns(rig, caplog):
+    proto, resp = rig
+    for sub in (1, 2, 3):
+        resp.abort[(2, 0x1018, sub)] = 0x06020000  # object does not exist
+    proto.start(deadline=1e9)
+    assert "node 2 (drive1): no identity object 0x1018" in caplog.text
+
+
+def test_start_refuses_a_drive_without_the_configured_mode(rig):
+    proto, resp = rig
+    resp.supported_modes = 1 << 8  # cyclic sync velocity only; the profile uses mode 3
+    with pytest.raises(DriveError, match=r"node 1 \(steer1\).*does not support mode 3.*0x6502"):
+        proto.start(deadline=1e9)
+    # nothing enabled: no controlword was written to any drive
+    assert all(index != 0x6040 for w in resp.written.values() for index, _s, _v in w)
 
 
 def test_start_names_the_node_stuck_in_fault(rig):
