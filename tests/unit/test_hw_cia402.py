@@ -196,12 +196,11 @@ def test_start_rejects_a_device_that_is_not_cia402(rig):
 
 
 def test_start_logs_each_drives_identity(rig, caplog):
-    proto, resp = rig
+    proto, _resp = rig
     with caplog.at_level("INFO", logger="hw.cia402"):
         proto.start(deadline=1e9)
     assert (
-        "node 3 (steer2): vendor 0x0000009A, product 0x00012345, revision 0x00020003"
-        in caplog.text
+        "node 3 (steer2): vendor 0x0000009A, product 0x00012345, revision 0x00020003" in caplog.text
     )
 
 
