@@ -34,6 +34,7 @@ from typing import IO, Any
 import can
 
 from hw import cia402_codec as c
+from hw.candump import CandumpWriter
 from hw.elmo_codec import RPDO2_BASE as ELMO_RPDO2_BASE
 from ppf_driver.service.config import DEFAULT_CONFIG
 from ppf_driver.service.zenoh_config import loopback_settings
@@ -65,7 +66,8 @@ class BusObserver:
         self.log_path = log_path
         self.poll_s = poll_s
         self._bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False)
-        self._writer: can.Listener | None = can.Logger(str(log_path))
+        # candump -l format; error frames keep their class (python-can's writer loses it)
+        self._writer: can.Listener | None = CandumpWriter(str(log_path), channel=channel)
         self._frames: list[Frame] = []
         self._times: list[float] = []
         self._lock = threading.Lock()
@@ -86,7 +88,11 @@ class BusObserver:
     def _run(self) -> None:
         while self._running.is_set():
             msg = self._bus.recv(timeout=0.1)
-            if msg is not None and not msg.is_error_frame:
+            if msg is not None and msg.is_error_frame:
+                with self._lock:  # logged (bus-off shows in the log), not a data frame
+                    if self._writer is not None:
+                        self._writer(msg)
+            elif msg is not None:
                 # on vcan every frame is local (python-can marks them all sent, "T" in the
                 # log); for the observer they are received
                 msg.is_rx = True
