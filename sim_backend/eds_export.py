@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         if EDS_PATH.read_text() != text:
             print(
-                f"{EDS_PATH} is out of date: run python -m sim_backend.eds_export", file=sys.stderr
+                f"{EDS_PATH} is stale: run python -m sim_backend.eds_export", file=sys.stderr
             )
             return 1
         return 0
