@@ -38,6 +38,7 @@ from ppf_driver.core import (
 )
 from ppf_driver.core.base_controller import BaseController
 from ppf_driver.errors import PpfError
+from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.command_filter import CommandFilter, CommandState, screen_twist
 from ppf_driver.service.config import DriverConfig
 from ppf_driver.service.loop import FixedRateLoop
@@ -115,6 +116,7 @@ class DriverService:
             status_provider=self._status,
             clock=clock,
             twist_screen=partial(screen_twist, config.command_filter),
+            arbiter=Arbiter(config.arbitration) if config.arbitration.enabled else None,
         )
         self.loop = FixedRateLoop(
             config.service.period_s,
@@ -298,6 +300,7 @@ class DriverService:
                     counters=self.filter.counters(),
                 )
                 | {"drive_chain": state.value, "bus": self.driver.bus_state.value}
+                | {"arbitration": self.zenoh.arbitration_active()}
             )
         # Also at once when the drive chain or the e-stop changes: ppf/status never reports a
         # healthy base for up to _STATUS_EVERY cycles after a fault.

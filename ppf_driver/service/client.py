@@ -6,6 +6,7 @@ from ppf_driver.service.zenoh_config import loopback_config
 with PpfClient(loopback_config(connect=[7448])) as client:
     client.send_twist(0.2, 0.0, 0.1)                       # JSON on ppf/cmd_vel
     client.send_twist(0.2, 0.0, 0.1, encoding="cdr-rmw")   # as a ROS 2 node with rmw_zenoh
+    client.send_twist(0.2, 0.0, 0.1, source="nav")         # JSON under another source name
     client.subscribe_odom(lambda odom: print(odom.x, odom.y))
     print(client.get_status()["zenoh"]["received"])
     client.estop(True)
@@ -14,7 +15,9 @@ with PpfClient(loopback_config(connect=[7448])) as client:
 from __future__ import annotations
 
 import logging
+import os
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -29,6 +32,7 @@ from ppf_driver.service.codecs import (
     twist_to_cdr,
     twist_to_json,
 )
+from ppf_driver.service.rmw_attachment import GID_BYTES, attachment_to_bytes
 from ppf_driver.service.zenoh_io import ZenohKeys
 
 _log = logging.getLogger(__name__)
@@ -42,7 +46,9 @@ class PpfClient:
     config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)).
     keys: the service's keys (same prefix / ROS topic). ros_domain: the ROS_DOMAIN_ID used for
     ``encoding="cdr-rmw"`` when keys.ros_domain is None. source: the name sent with JSON
-    commands.
+    commands (and e-stops). rmw_gid: the 16-byte publisher GID sent in the rmw_zenoh
+    attachment of ``cdr-rmw`` commands (the service's arbitration tells senders apart by it);
+    default: a random one per client, as each rmw_zenoh publisher has its own.
     """
 
     def __init__(
@@ -52,9 +58,14 @@ class PpfClient:
         keys: ZenohKeys | None = None,
         ros_domain: int = 0,
         source: str = "ppf-client",
+        rmw_gid: bytes | None = None,
     ) -> None:
         self.keys = keys or ZenohKeys()
         self.source = source
+        self.rmw_gid = os.urandom(GID_BYTES) if rmw_gid is None else bytes(rmw_gid)
+        if len(self.rmw_gid) != GID_BYTES:
+            raise ValueError(f"PpfClient: rmw_gid must be {GID_BYTES} bytes, got {rmw_gid!r}")
+        self._rmw_sequence = 0
         self._ros_domain = ros_domain
         try:
             self._session = zenoh.open(config)
@@ -75,21 +86,33 @@ class PpfClient:
         encoding: Encoding = "json",
         big_endian: bool = False,
         stamp: float | None = None,
+        source: str | None = None,
+        rmw_attachment: bool = True,
     ) -> None:
-        """Send a velocity command (m/s, m/s, rad/s) in one of the three conventions."""
+        """Send a velocity command (m/s, m/s, rad/s) in one of the three conventions.
+
+        source: the JSON ``source`` for this command (default: the client's). rmw_attachment:
+        send the rmw_zenoh attachment (sequence number, time stamp, `rmw_gid`) with a
+        ``cdr-rmw`` command, as rmw_zenoh does; False sends none (an anonymous sender).
+        """
+        attachment = None
         if encoding == "json":
-            payload = twist_to_json(vx, vy, wz, source=self.source, stamp=stamp)
+            name = self.source if source is None else source
+            payload = twist_to_json(vx, vy, wz, source=name, stamp=stamp)
             key = self.keys.cmd_vel
         elif encoding == "cdr-bridge":
             payload, key = twist_to_cdr(vx, vy, wz, big_endian=big_endian), self.keys.cmd_vel_bridge
         elif encoding == "cdr-rmw":
             payload = twist_to_cdr(vx, vy, wz, big_endian=big_endian)
             key = self.keys.cmd_vel_rmw_publish(self._ros_domain)
+            if rmw_attachment:
+                self._rmw_sequence += 1
+                attachment = attachment_to_bytes(self._rmw_sequence, time.time_ns(), self.rmw_gid)
         else:
             raise ValueError(
                 f"send_twist: encoding must be 'json', 'cdr-bridge' or 'cdr-rmw', got {encoding!r}"
             )
-        self.put(key, payload)
+        self._session.put(key, payload, attachment=attachment)
 
     def estop(self, stop: bool = True) -> None:
         """Engage (True) or release (False) the e-stop."""

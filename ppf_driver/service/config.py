@@ -5,6 +5,7 @@ Sections and who parses them:
     [undercarriage] [motors] [bus] [drives]   hw.config (geometry, scaling, CAN, drives)
     [controller]                              ppf_driver.core.controllers.ControllerParams
     [command_filter]                          ppf_driver.service.command_filter.FilterConfig
+    [arbitration]                             ppf_driver.service.arbitration.ArbitrationConfig
     [service]                                 ServiceSettings (loop rate, telemetry, shutdown)
     [zenoh]                                   ZenohSettings (prefix, ROS 2 topic, config file)
     [dashboard] [teleop]                      kept as tables for the dashboard and teleop
@@ -17,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from ppf_driver.config_tables import check_known_keys
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
 from ppf_driver.core.stability import unstable_laws
 from ppf_driver.errors import ConfigError
+from ppf_driver.service.arbitration import ArbitrationConfig
 from ppf_driver.service.command_filter import FilterConfig
 
 log = logging.getLogger(__name__)
@@ -39,6 +41,7 @@ _KNOWN_SECTIONS = {
     "drives",
     "controller",
     "command_filter",
+    "arbitration",
     "service",
     "zenoh",
     "dashboard",
@@ -94,6 +97,7 @@ class DriverConfig:
     zenoh: ZenohSettings
     dashboard: dict[str, Any]
     teleop: dict[str, Any]
+    arbitration: ArbitrationConfig = field(default_factory=ArbitrationConfig)
 
     @property
     def undercarriage(self) -> Any:
@@ -113,6 +117,7 @@ class DriverConfig:
                 "controller": self.service.controller.value,
                 "telemetry_divisor": self.service.telemetry_divisor,
             },
+            "arbitration": self.arbitration.to_dict(),
             "bus": self.hw.bus.spec if hasattr(self.hw.bus, "spec") else str(self.hw.bus),
             "protocol": self.hw.drives.protocol.value,
             "zenoh": {
@@ -242,6 +247,10 @@ def config_from_document(
             + " (raise rate_hz, or soften the gains)"
         )
     zenoh_settings = _zenoh_from(_table(doc, "zenoh", source), f"{source}: zenoh", base)
+    try:
+        arbitration = ArbitrationConfig.from_mapping(_table(doc, "arbitration", source))
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from err
     return DriverConfig(
         source=source,
         document=doc,
@@ -252,6 +261,7 @@ def config_from_document(
         zenoh=zenoh_settings,
         dashboard=_table(doc, "dashboard", source),
         teleop=_table(doc, "teleop", source),
+        arbitration=arbitration,
     )
 
 

@@ -34,6 +34,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
+from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import (
     CommandEncoding,
     EstopCommand,
@@ -44,6 +45,7 @@ from ppf_driver.service.codecs import (
     twist_from_json,
 )
 from ppf_driver.service.command_filter import CommandFilter, InputBatch, RejectReason, reason_for
+from ppf_driver.service.rmw_attachment import attachment_from_bytes
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 
 _log = logging.getLogger(__name__)
@@ -249,6 +251,16 @@ class _Publisher(threading.Thread):
             _log.exception("telemetry publisher thread failed")
 
 
+def _rmw_sender(sample: zenoh.Sample) -> str | None:
+    """The publisher GID (hex) from an rmw_zenoh attachment; None if absent or unreadable."""
+    if sample.attachment is None:
+        return None
+    try:
+        return attachment_from_bytes(sample.attachment.to_bytes()).gid_hex
+    except CommandError:
+        return None
+
+
 StatusProvider = Callable[[], Mapping[str, Any]]
 #: Screens a decoded velocity command: (reason, log line) if it can never be driven, else None.
 TwistScreen = Callable[[TwistCommand], tuple[RejectReason, str] | None]
@@ -267,6 +279,9 @@ class ZenohIO:
     twist_screen: checks each decoded velocity command before it enters the latest-value slot
     (the service passes the command filter's screen_twist); a command it rejects is counted as
     a rejection and never displaces a valid one the loop has not taken yet.
+    arbiter: arbitration between senders (arbitration.py); a command it rejects never enters
+    the latest-value slot, so it never reaches the filter nor refreshes its stale timer.
+    None: no arbitration, the latest command wins whoever sent it.
 
     Use as a context manager, or open() ... close().
     """
@@ -280,6 +295,7 @@ class ZenohIO:
         clock: Callable[[], float] = time.monotonic,
         background_publish: bool = True,
         twist_screen: TwistScreen | None = None,
+        arbiter: Arbiter | None = None,
     ) -> None:
         self.keys = keys or ZenohKeys()
         self._config = load_config(config) if isinstance(config, str | Path) else config
@@ -287,6 +303,8 @@ class ZenohIO:
         self._clock = clock
         self._background = background_publish
         self._twist_screen = twist_screen
+        self._arbiter = arbiter
+        self._arb_lock = threading.Lock()  # offer + slot put in arrival order
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -396,14 +414,22 @@ class ZenohIO:
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
 
-    def _put_twist(self, command: TwistCommand) -> None:
+    def _put_twist(self, command: TwistCommand, sender: str | None = None) -> None:
+        """sender: the rmw GID (hex) if known; else the command's own source names it."""
         with self._lock:
             self._received[command.encoding.value] += 1
         rejection = self._twist_screen(command) if self._twist_screen is not None else None
         if rejection is not None:
             self._rejects.add(*rejection)
             return
-        self._twist.put((command, self._clock()))
+        if self._arbiter is None:
+            self._twist.put((command, self._clock()))
+            return
+        with self._arb_lock:
+            now = self._clock()
+            source = sender if sender is not None else command.source
+            if self._arbiter.offer(command.encoding, source, now).accepted:
+                self._twist.put((command, now))
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
         self._guard("cmd_vel", lambda: self._put_twist(twist_from_json(sample.payload.to_bytes())))
@@ -420,7 +446,8 @@ class ZenohIO:
         self._guard(
             "cmd_vel rmw",
             lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_RMW)
+                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_RMW),
+                _rmw_sender(sample),
             ),
         )
 
@@ -454,12 +481,28 @@ class ZenohIO:
             out["zid"] = str(self._session.zid())
         return out
 
+    def arbitration(self) -> dict[str, Any]:
+        """The arbiter's state (JSON-ready): active input and source, counts per source."""
+        if self._arbiter is None:
+            return {"enabled": False}
+        with self._arb_lock:
+            return self._arbiter.snapshot(self._clock())
+
+    def arbitration_active(self) -> dict[str, str] | None:
+        """{"input", "source"} of the sender that drives now, None if none (or no arbiter)."""
+        if self._arbiter is None:
+            return None
+        with self._arb_lock:
+            active = self._arbiter.active(self._clock())
+        return None if active is None else {"input": active[0], "source": active[1]}
+
     def _on_status_query(self, query: zenoh.Query) -> None:
         with self._lock:
             self._queries += 1
         try:
             status: dict[str, Any] = dict(self._status_provider() if self._status_provider else {})
             status["zenoh"] = self.stats()
+            status["arbitration"] = self.arbitration()
             payload = encode_json(status)
         except Exception as err:  # the provider's bug: answer with an error, keep serving
             _log.exception("status provider failed")
