@@ -59,6 +59,11 @@ class Verdict(Enum):
     OVERRIDDEN = "overridden"  # an active input of higher (or equal, earlier) priority wins
 
 
+def quoted(text: str) -> str:
+    """`printable(text)` in single quotes, for log lines."""
+    return f"'{printable(text)}'"
+
+
 def printable(text: str, limit: int = _SOURCE_CHARS) -> str:
     """`text` safe for one log line: control and other non-printable characters escaped."""
     out = "".join(c if c.isprintable() else f"\\x{ord(c):02x}" for c in text[:limit])
@@ -369,10 +374,10 @@ class Arbiter:
         if self._driver != (inp.name, source):
             was = "nobody"
             if self._driver is not None:
-                was = f"input {self._driver[0]!r}, source {printable(self._driver[1])!r}"
+                was = f"input {self._driver[0]!r}, source {quoted(self._driver[1])}"
             self._info.note(
                 now,
-                f"now driving: input {inp.name!r}, source {printable(source)!r} (was {was})",
+                f"now driving: input {inp.name!r}, source {quoted(source)} (was {was})",
                 _log.info,
             )
             self._driver = (inp.name, source)
@@ -441,8 +446,8 @@ class Arbiter:
         logged.add(key)
         self._warn.note(
             now,
-            f"input {name!r}: commands from {printable(source)!r} rejected, "
-            f"{printable(holder or '')!r} holds the input (first sender holds it until silent "
+            f"input {name!r}: commands from {quoted(source)} rejected, "
+            f"{quoted(holder or '')} holds the input (first sender holds it until silent "
             f"for {self._inputs[name].timeout:g} s)",
             _log.warning,
         )
