@@ -1,0 +1,95 @@
+"""Arbitration figures: two senders at 50 Hz on the running service, arbitration on and off.
+
+The probes of tests/reliability/arbitration_probe.py (the tests assert what must hold; this
+prints what was measured), each on a fresh rig (service + simulated base on a python-can
+virtual bus in this process, loopback Zenoh, one client per sender), once with the packaged
+``[arbitration]`` and once with ``enabled = false`` (the latest command wins, as before).
+
+    .venv/bin/python benchmarks/bench_arbitration.py [--json FILE]
+
+Flips: changes of the sender whose command the filter held, from one ppf/state (50 Hz) to
+the next, per second. Direction error: largest angle between the true (vx, vy) and the first
+sender's direction while the base moves. Takeover / release: from the last put of the sender
+that stops to the first cycle with the other sender's command in force.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.integration.conftest import start_rig
+from tests.reliability import arbitration_probe as ap
+
+
+def _f(x: float, fmt: str = ".2f") -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+
+def run(enabled: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, fn in (
+        ("opposite", ap.probe_opposite),
+        ("perpendicular", ap.probe_perpendicular),
+        ("takeover", ap.probe_takeover),
+        ("priority", ap.probe_priority),
+    ):
+        rig = start_rig(arbitration={"enabled": enabled})
+        try:
+            result = fn(rig)
+        finally:
+            rig.close()
+        if isinstance(result, tuple):
+            result = result[0]
+        fields = {k: v for k, v in vars(result).items() if not k.startswith("status")}
+        out[name] = fields
+        print(f"  {name:<14} {fields}", flush=True)
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, help="write the raw figures here")
+    args = parser.parse_args()
+    figures: dict[str, Any] = {}
+    for enabled in (False, True):
+        label = "arbitration on" if enabled else "arbitration off (latest wins)"
+        print(f"{label}, load {os.getloadavg()[0]:.1f}", flush=True)
+        figures["on" if enabled else "off"] = run(enabled)
+    print()
+    print("| probe | without arbitration | with arbitration |")
+    print("|---|---|---|")
+    off, on = figures["off"], figures["on"]
+    for key in ("opposite", "perpendicular"):
+        print(
+            f"| {key}: flips/s, vx min..max (m/s), |vy| max, direction error (deg) "
+            f"| {_f(off[key]['flips_per_s'], '.1f')}, {_f(off[key]['vx_min'])}.."
+            f"{_f(off[key]['vx_max'])}, {_f(off[key]['vy_max_abs'], '.3f')}, "
+            f"{_f(off[key]['direction_error_deg'], '.1f')} "
+            f"| {_f(on[key]['flips_per_s'], '.1f')}, {_f(on[key]['vx_min'])}.."
+            f"{_f(on[key]['vx_max'])}, {_f(on[key]['vy_max_abs'], '.3f')}, "
+            f"{_f(on[key]['direction_error_deg'], '.1f')} |"
+        )
+    print(
+        f"| takeover after the first sender stops (s) | {_f(off['takeover']['takeover_s'], '.3f')}"
+        f" | {_f(on['takeover']['takeover_s'], '.3f')} |"
+    )
+    for k in ("override_s", "release_s", "held_teleop_error"):
+        print(
+            f"| priority: {k} | {_f(off['priority'][k], '.3f')} | {_f(on['priority'][k], '.3f')} |"
+        )
+    print(f"load {os.getloadavg()}")
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
