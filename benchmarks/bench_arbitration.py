@@ -69,13 +69,16 @@ def main() -> int:
     off, on = figures["off"], figures["on"]
     for key in ("opposite", "perpendicular"):
         print(
-            f"| {key}: flips/s, vx min..max (m/s), |vy| max, direction error (deg) "
+            f"| {key}: flips/s, vx min..max (m/s), |vy| max, direction error (deg), "
+            f"odometry over the window "
             f"| {_f(off[key]['flips_per_s'], '.1f')}, {_f(off[key]['vx_min'])}.."
             f"{_f(off[key]['vx_max'])}, {_f(off[key]['vy_max_abs'], '.3f')}, "
-            f"{_f(off[key]['direction_error_deg'], '.1f')} "
+            f"{_f(off[key]['direction_error_deg'], '.1f')}, odom ({_f(off[key]['odom_dx'])}, "
+            f"{_f(off[key]['odom_dy'])}) m "
             f"| {_f(on[key]['flips_per_s'], '.1f')}, {_f(on[key]['vx_min'])}.."
             f"{_f(on[key]['vx_max'])}, {_f(on[key]['vy_max_abs'], '.3f')}, "
-            f"{_f(on[key]['direction_error_deg'], '.1f')} |"
+            f"{_f(on[key]['direction_error_deg'], '.1f')}, odom ({_f(on[key]['odom_dx'])}, "
+            f"{_f(on[key]['odom_dy'])}) m |"
         )
     print(
         f"| takeover after the first sender stops (s) | {_f(off['takeover']['takeover_s'], '.3f')}"

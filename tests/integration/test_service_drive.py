@@ -75,7 +75,8 @@ def test_each_encoding_moves_the_base_as_commanded(rig: Rig, encoding: Encoding)
 
 
 def test_latest_command_wins_across_encodings(rig: Rig) -> None:
-    """A JSON sender, then a CDR one: the base follows the newest command, whoever sent it."""
+    """A JSON sender, then a CDR one: the base follows the CDR one once the JSON input has
+    been silent for its timeout (arbitration: json's priority 50 is above the bridge's 10)."""
     first, second = (0.25, 0.0, 0.0), (0.0, 0.2, 0.0)
     rig.drive_until(first, rig.reaches(first), "the JSON command", "json")
     rig.drive_until(second, rig.reaches(second), "the CDR command", "cdr-bridge")

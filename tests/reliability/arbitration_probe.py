@@ -3,15 +3,19 @@
 Shared by tests/reliability/test_arbitration.py (which asserts) and
 benchmarks/bench_arbitration.py (which prints the figures, with arbitration on and off).
 Each sender is a PpfClient of its own (its own Zenoh session) in a thread of its own,
-putting at 50 Hz on absolute deadlines. The judge is the simulator's ground truth (sampled
-every 10 ms) and the service's own ppf/state (which sender's command the filter held in
-each cycle) and ppf/status (the per-source counts).
+putting at 50 Hz, each put at a random point of its 20 ms period (seeded): two senders that
+know nothing of each other, nor of the service's loop. (Two senders locked in phase with the
+loop give one of them every cycle, and which one is luck; with random phases and without
+arbitration every cycle is a coin toss, as measured in issue 12: 22-29 flips a second.)
+The judge is the simulator's ground truth (sampled every 10 ms), the service's ppf/odom, its
+ppf/state (whose command the filter held in each cycle) and ppf/status (counts per source).
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import random
 import threading
 import time
 from dataclasses import dataclass, field
@@ -37,10 +41,12 @@ class Sender(threading.Thread):
         twist: tuple[float, float, float],
         encoding: Encoding = "json",
         rate_hz: float = RATE_HZ,
+        seed: int | None = None,
     ) -> None:
         super().__init__(name=f"ppf-sender-{name}", daemon=True)
         self.client = PpfClient(loopback_config(connect=[rig.port]), source=name)
         self.twist, self.encoding, self.period = twist, encoding, 1.0 / rate_hz
+        self._random = random.Random(name if seed is None else seed)
         self.sent = 0
         self.first_put = math.nan
         self.last_put = math.nan
@@ -51,13 +57,15 @@ class Sender(threading.Thread):
         due = time.monotonic()
         try:
             while not self._halt.is_set():
+                at = due + self._random.uniform(0.0, self.period)
+                if self._halt.wait(max(0.0, at - time.monotonic())):
+                    break
                 self.client.send_twist(*self.twist, encoding=self.encoding)
                 self.last_put = time.monotonic()
                 if self.sent == 0:
                     self.first_put = self.last_put
                 self.sent += 1
                 due += self.period
-                self._halt.wait(max(0.0, due - time.monotonic()))
         except BaseException as err:  # reported by stop()
             self.error = err
 
@@ -149,7 +157,10 @@ class Probe:
     vx_max: float = math.nan
     vy_max_abs: float = math.nan
     takeover_s: float = math.nan  # the first sender's last put to the second's first cycle
+    odom_dx: float = math.nan  # m travelled in x and y over the window (service's ppf/odom)
+    odom_dy: float = math.nan
     status: dict[str, Any] = field(default_factory=dict)
+    state: dict[str, Any] = field(default_factory=dict)  # the last ppf/state of the window
 
     def counts(self, input_name: str, source: str) -> dict[str, Any]:
         """ppf/status arbitration counters of one source ({} if absent)."""
@@ -176,16 +187,20 @@ def _two_senders(
         eventually(rig.reaches(first))
         b.start()
         eventually(lambda: b.sent > 0)
-        t0 = time.monotonic() + 0.2
-        time.sleep(0.2 + seconds)
-        t1 = time.monotonic()
+        time.sleep(0.2)
+        t0, odom0 = time.monotonic(), rig.telemetry.last_odom()
+        time.sleep(seconds)
+        t1, odom1 = time.monotonic(), rig.telemetry.last_odom()
         twists, sources = rec.window(t0, t1)
         probe = Probe(name, seconds=t1 - t0)
         probe.flips_per_s = flips(sources) / (t1 - t0)
         probe.direction_error_deg = direction_error_deg(twists, first)
         probe.vx_min, probe.vx_max = float(np.min(twists[:, 0])), float(np.max(twists[:, 0]))
         probe.vy_max_abs = float(np.max(np.abs(twists[:, 1])))
+        if odom0 is not None and odom1 is not None:
+            probe.odom_dx, probe.odom_dy = odom1.x - odom0.x, odom1.y - odom0.y
         probe.status = rig.status()
+        probe.state = rig.telemetry.last_state() or {}
         return probe
     finally:
         a.close()

@@ -21,8 +21,10 @@ TIMEOUT = 0.5  # the packaged timeout of every input (s)
 def test_opposite_senders_the_base_follows_the_first_only(rig: Rig) -> None:
     p = ap.probe_opposite(rig)
     assert p.flips_per_s == 0.0, f"the held command changed sender {p.flips_per_s:.1f} times/s"
-    assert p.vx_min > 0.25, f"the base slowed to vx = {p.vx_min:.3f} m/s (alpha sends +0.3)"
+    assert p.vx_min > 0.28, f"the base slowed to vx = {p.vx_min:.3f} m/s (alpha sends +0.3)"
     assert p.vy_max_abs < 0.02
+    # Odometry (the service's own, from the wheels): alpha's 0.3 m/s all the way.
+    assert p.odom_dx > 0.95 * 0.3 * p.seconds, f"{p.odom_dx:.3f} m in {p.seconds:.2f} s"
     alpha, bravo = p.counts("json", "alpha"), p.counts("json", "bravo")
     assert bravo["conflict"] >= 50 and bravo["accepted"] == 0, bravo
     assert alpha["conflict"] == 0 and alpha["accepted"] > 100, alpha
@@ -30,6 +32,7 @@ def test_opposite_senders_the_base_follows_the_first_only(rig: Rig) -> None:
     assert arb["active"] == {"input": "json", "source": "alpha"}
     assert arb["inputs"]["json"]["holder"] == "alpha"
     assert arb["conflicts"] == bravo["conflict"]
+    assert p.state["arbitration"] == {"input": "json", "source": "alpha"}  # ppf/state too
     # ppf/status keeps its fields; the configuration shows the inputs.
     assert {"mode", "health", "drives", "commands", "configuration", "zenoh"} <= set(p.status)
     assert p.status["configuration"]["arbitration"]["inputs"]["json"]["priority"] == 50
@@ -39,6 +42,9 @@ def test_perpendicular_senders_no_diagonal(rig: Rig) -> None:
     p = ap.probe_perpendicular(rig)
     assert p.direction_error_deg < 3.0, f"{p.direction_error_deg:.1f} deg off alpha's +x"
     assert p.vy_max_abs < 0.02, f"vy = {p.vy_max_abs:.3f} m/s: bravo's +y leaked in"
+    heading = math.degrees(math.atan2(p.odom_dy, p.odom_dx))
+    assert abs(heading) < 1.0, f"odometry went {heading:.1f} deg off +x"
+    assert p.odom_dx > 0.95 * 0.3 * p.seconds
     assert p.flips_per_s == 0.0
 
 
