@@ -6,9 +6,9 @@ takes the time ``now`` (s, the clock the arrival times are taken with).
 An *input* is a class of senders: one command key (an encoding), optionally narrowed to a set
 of source names (JSON ``source`` field, or rmw_zenoh GIDs as 32 hex digits). Each input has a
 priority and a timeout (s). A *source* is one sender on an input: its JSON ``source`` name,
-its rmw_zenoh publisher GID, or the input's one anonymous source (the bridge's CDR carries no
-identity; a JSON command without ``source`` and an rmw sample without a readable attachment
-are anonymous too).
+its rmw_zenoh publisher GID, or the input's one anonymous source, named after the encoding
+(``cdr-bridge``: the bridge's CDR carries no identity; ``json``: a JSON command without
+``source``; ``cdr-rmw``: an rmw sample without a readable attachment).
 
 Rules (`Arbiter.offer`), for a command from `source` on input `i` at time `now`:
 
@@ -41,9 +41,6 @@ from ppf_driver.errors import ConfigError
 from ppf_driver.service.codecs import CommandEncoding
 
 _log = logging.getLogger(__name__)
-
-ANONYMOUS = "anonymous"
-"""The source name of a sender without identity (bridge CDR, rmw without attachment)."""
 
 OTHER_SOURCES = "(other)"
 """Counters of sources past `max_sources` on one input are added up under this name."""

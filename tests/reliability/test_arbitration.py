@@ -11,7 +11,11 @@ perpendicular senders: every assertion below fails there.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 
+from ppf_driver.service.client import PpfClient
+from ppf_driver.service.zenoh_config import loopback_config
 from tests.integration.conftest import Rig
 from tests.reliability import arbitration_probe as ap
 
@@ -74,3 +78,45 @@ def test_a_higher_input_overrides_a_lower_one_and_releases_it(rig: Rig) -> None:
     assert p.reached_rmw_again, "rmw never drove again after teleop went silent"
     assert TIMEOUT < p.release_s < TIMEOUT + 0.3, p.release_s
     assert p.status_after["arbitration"]["active"] == {"input": "rmw", "source": p.gid}
+
+
+def test_a_rejected_sender_never_refreshes_the_stale_timer(make_rig: Callable[..., Rig]) -> None:
+    """With the json input's timeout (2 s) above the stale timeout (0.5 s): the holder stops,
+    bravo streams on; the base must stop on the stale timer and stand until the input is free."""
+    rig = make_rig(arbitration={"inputs": {"json": {"timeout": 2.0}}})
+    first, second = (0.3, 0.0, 0.0), (0.0, 0.3, 0.0)
+    a = ap.Sender(rig, "alpha", first)
+    b = ap.Sender(rig, "bravo", second)
+    try:
+        a.start()
+        assert ap.eventually(rig.reaches(first))
+        b.start()
+        time.sleep(0.5)
+        a.stop()
+        stopped = a.last_put
+        rig.wait_standing("the base to stop on the stale timer while bravo streams")
+        assert time.monotonic() < stopped + 2.0, "the base did not stop before the takeover"
+        state = rig.telemetry.last_state()
+        assert state is not None and state["command"]["state"] == "stale"
+        assert state["command"]["source"] == "alpha"
+        while time.monotonic() < stopped + 1.9:
+            assert rig.standing(), "the base moved before bravo could take the input"
+            time.sleep(0.02)
+        assert ap.eventually(rig.reaches(second)), "bravo never drove after the timeout"
+        assert time.monotonic() > stopped + 2.0
+    finally:
+        a.close()
+        b.close()
+
+
+def test_the_estop_is_not_arbitrated(rig: Rig) -> None:
+    """alpha holds the json input; an e-stop from any client (here bravo's) stops the base."""
+    a = ap.Sender(rig, "alpha", (0.3, 0.0, 0.0))
+    try:
+        a.start()
+        assert ap.eventually(rig.reaches((0.3, 0.0, 0.0)))
+        with PpfClient(loopback_config(connect=[rig.port]), source="bravo") as bravo:
+            rig.wait_for(rig.standing, "the base to stop", action=lambda: bravo.estop(True))
+            assert rig.status()["arbitration"]["active"] == {"input": "json", "source": "alpha"}
+    finally:
+        a.close()

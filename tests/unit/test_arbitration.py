@@ -313,3 +313,16 @@ def test_rmw_attachment_matches_zenohs_own_serializer() -> None:
 def test_rmw_attachment_rejects_other_shapes(data: bytes) -> None:
     with pytest.raises(MalformedCommandError, match="rmw attachment"):
         attachment_from_bytes(data)
+
+
+def test_the_arbiter_is_pure() -> None:
+    """A fresh interpreter imports the module without zenoh, can or viser."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, ppf_driver.service.arbitration; "
+        "print(sorted(m for m in ('zenoh', 'can', 'viser') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
