@@ -326,3 +326,35 @@ def test_the_arbiter_is_pure() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+_toml_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3)
+    ),
+    max_leaves=10,
+)
+_input_tables = st.dictionaries(
+    st.sampled_from(["encoding", "priority", "timeout", "sources", "x"]),
+    _toml_values | st.sampled_from(["json", "cdr-rmw", "cdr-bridge", 5, 0.5, ["a"]]),
+    max_size=4,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(["enabled", "log_interval", "max_sources", "inputs", "y"]),
+        _toml_values
+        | st.dictionaries(st.sampled_from(["json", "rmw", "new", ""]), _input_tables, max_size=3),
+        max_size=4,
+    )
+)
+def test_any_table_loads_or_is_a_config_error(table: dict[str, object]) -> None:
+    try:
+        cfg = ArbitrationConfig.from_mapping(table)
+    except ConfigError:
+        return
+    for enc in CommandEncoding:
+        assert cfg.input_for(enc, "whoever").encoding is enc
