@@ -159,6 +159,7 @@ class Probe:
     takeover_s: float = math.nan  # the first sender's last put to the second's first cycle
     odom_dx: float = math.nan  # m travelled in x and y over the window (service's ppf/odom)
     odom_dy: float = math.nan
+    odom_dt: float = math.nan  # s between those two ppf/odom messages (their own stamps)
     status: dict[str, Any] = field(default_factory=dict)
     state: dict[str, Any] = field(default_factory=dict)  # the last ppf/state of the window
 
@@ -199,6 +200,7 @@ def _two_senders(
         probe.vy_max_abs = float(np.max(np.abs(twists[:, 1])))
         if odom0 is not None and odom1 is not None:
             probe.odom_dx, probe.odom_dy = odom1.x - odom0.x, odom1.y - odom0.y
+            probe.odom_dt = odom1.t - odom0.t
         probe.status = rig.status()
         probe.state = rig.telemetry.last_state() or {}
         return probe

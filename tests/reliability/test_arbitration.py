@@ -28,7 +28,7 @@ def test_opposite_senders_the_base_follows_the_first_only(rig: Rig) -> None:
     assert p.vx_min > 0.28, f"the base slowed to vx = {p.vx_min:.3f} m/s (alpha sends +0.3)"
     assert p.vy_max_abs < 0.02
     # Odometry (the service's own, from the wheels): alpha's 0.3 m/s all the way.
-    assert p.odom_dx > 0.95 * 0.3 * p.seconds, f"{p.odom_dx:.3f} m in {p.seconds:.2f} s"
+    assert p.odom_dx > 0.95 * 0.3 * p.odom_dt, f"{p.odom_dx:.3f} m in {p.odom_dt:.2f} s"
     alpha, bravo = p.counts("json", "alpha"), p.counts("json", "bravo")
     assert bravo["conflict"] >= 50 and bravo["accepted"] == 0, bravo
     assert alpha["conflict"] == 0 and alpha["accepted"] > 100, alpha
@@ -48,7 +48,7 @@ def test_perpendicular_senders_no_diagonal(rig: Rig) -> None:
     assert p.vy_max_abs < 0.02, f"vy = {p.vy_max_abs:.3f} m/s: bravo's +y leaked in"
     heading = math.degrees(math.atan2(p.odom_dy, p.odom_dx))
     assert abs(heading) < 1.0, f"odometry went {heading:.1f} deg off +x"
-    assert p.odom_dx > 0.95 * 0.3 * p.seconds
+    assert p.odom_dx > 0.95 * 0.3 * p.odom_dt, f"{p.odom_dx:.3f} m in {p.odom_dt:.2f} s"
     assert p.flips_per_s == 0.0
 
 
