@@ -48,7 +48,7 @@ def run(enabled: bool) -> dict[str, Any]:
             rig.close()
         if isinstance(result, tuple):
             result = result[0]
-        fields = {k: v for k, v in vars(result).items() if not k.startswith("status")}
+        fields = {k: v for k, v in vars(result).items() if not k.startswith(("status", "state"))}
         out[name] = fields
         print(f"  {name:<14} {fields}", flush=True)
     return out
