@@ -3,8 +3,8 @@
 Threads: Zenoh runs the subscriber and queryable callbacks on its own threads. They only decode,
 arbitrate between senders (arbitration.py, under a lock, in arrival order; a rejected sender's
 command is dropped here) and store the newest message in a lock-protected latest-value slot
-(never a queue); the control
-loop takes the slots once per cycle (`take_inputs`) and hands them to the pure CommandFilter.
+(never a queue); the control loop takes the slots once per cycle (`take_inputs`) and hands
+them to the pure CommandFilter.
 Telemetry goes the other way through a latest-wins slot per key, drained by one background
 publisher thread (``ppf-zenoh-pub``) that encodes the JSON and calls put(), so the loop never
 waits on serialisation or the network. An exception in that thread or in a callback is stored
