@@ -5,7 +5,10 @@ prints what was measured), each on a fresh rig (service + simulated base on a py
 virtual bus in this process, loopback Zenoh, one client per sender), once with the packaged
 ``[arbitration]`` and once with ``enabled = false`` (the latest command wins, as before).
 
-    .venv/bin/python benchmarks/bench_arbitration.py [--json FILE]
+    .venv/bin/python benchmarks/bench_arbitration.py [--json FILE] [--micro-only]
+
+It also times `Arbiter.offer` (what arbitration adds to each command's Zenoh callback) and
+`Arbiter.snapshot` (each ppf/status query) in this process.
 
 Flips: changes of the sender whose command the filter held, from one ppf/state (50 Hz) to
 the next, per second. Direction error: largest angle between the true (vx, vy) and the first
@@ -20,11 +23,14 @@ import json
 import math
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from ppf_driver.service.arbitration import Arbiter
+from ppf_driver.service.codecs import CommandEncoding
 from tests.integration.conftest import start_rig
 from tests.reliability import arbitration_probe as ap
 
@@ -54,11 +60,46 @@ def run(enabled: bool) -> dict[str, Any]:
     return out
 
 
+def micro(n: int = 20_000) -> dict[str, float]:
+    """Arbiter.offer and .snapshot per call (us, p50 / p99): two senders, one rejected."""
+    arb = Arbiter()
+    offers: list[float] = []
+    for k in range(n):
+        src = "alpha" if k % 2 == 0 else "bravo"
+        t0 = time.perf_counter()
+        arb.offer(CommandEncoding.JSON, src, k * 0.01)
+        offers.append(time.perf_counter() - t0)
+    snaps: list[float] = []
+    for k in range(n // 20):
+        t0 = time.perf_counter()
+        arb.snapshot(n * 0.01 + k * 1e-3)
+        snaps.append(time.perf_counter() - t0)
+
+    def pct(xs: list[float], q: float) -> float:
+        return sorted(xs)[int(q * (len(xs) - 1))] * 1e6
+
+    out = {
+        "offer_p50_us": pct(offers, 0.5),
+        "offer_p99_us": pct(offers, 0.99),
+        "snapshot_p50_us": pct(snaps, 0.5),
+        "snapshot_p99_us": pct(snaps, 0.99),
+    }
+    print(
+        f"Arbiter.offer {out['offer_p50_us']:.1f} / {out['offer_p99_us']:.1f} us (p50 / p99), "
+        f"Arbiter.snapshot {out['snapshot_p50_us']:.1f} / {out['snapshot_p99_us']:.1f} us",
+        flush=True,
+    )
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, help="write the raw figures here")
+    parser.add_argument("--micro-only", action="store_true", help="only time the arbiter")
     args = parser.parse_args()
-    figures: dict[str, Any] = {}
+    figures: dict[str, Any] = {"micro": micro()}
+    if args.micro_only:
+        return 0
     for enabled in (False, True):
         label = "arbitration on" if enabled else "arbitration off (latest wins)"
         print(f"{label}, load {os.getloadavg()[0]:.1f}", flush=True)
