@@ -17,6 +17,7 @@ COMMANDS: dict[str, str] = {
     "run": "the driver service on the configured bus (the systemd unit)",
     "sim": "the simulated undercarriage alone on a CAN bus",
     "simulate": "closed-loop kinematic simulation without CAN (studies, Fig. 5)",
+    "certs": "CA, robot and client certificates, Zenoh configs of mutual TLS + ACL",
     "bench": "controller step timing",
     "dashboard": "the viser dashboard alone, fed from Zenoh",
     "teleop": "publish cmd_vel from a joystick or the keyboard",
