@@ -152,13 +152,13 @@ def issue(
 def cert_pem(cert: object) -> bytes:
     from cryptography.hazmat.primitives import serialization
 
-    return cert.public_bytes(serialization.Encoding.PEM)  # type: ignore[attr-defined,no-any-return]
+    return cert.public_bytes(serialization.Encoding.PEM)  # type: ignore[attr-defined]
 
 
 def key_pem(key: object) -> bytes:
     from cryptography.hazmat.primitives import serialization
 
-    return key.private_bytes(  # type: ignore[attr-defined,no-any-return]
+    return key.private_bytes(  # type: ignore[attr-defined]
         serialization.Encoding.PEM,
         serialization.PrivateFormat.PKCS8,
         serialization.NoEncryption(),

@@ -16,6 +16,7 @@ import logging
 import os
 import socket
 import sys
+from typing import Any
 
 HELP = "simulated undercarriage + service + dashboard in one command, nothing to configure"
 
@@ -77,7 +78,7 @@ def _free_loopback_port(preferred: int) -> int:
 
 def _loopback_endpoints(config: object) -> list[int | str]:
     """Where a client on this machine reaches a session with `config`: its tcp listen
-    endpoints, with a wildcard host replaced by 127.0.0.1."""
+    endpoints, with a wildcard host replaced by 127.0.0.1 (empty: none)."""
     import json
 
     try:
@@ -91,11 +92,28 @@ def _loopback_endpoints(config: object) -> list[int | str]:
         port = endpoint.rsplit(":", 1)[-1]
         if port.isdigit():
             out.append(f"tcp/127.0.0.1:{port}")
-    if not out:
-        from ppf_driver.errors import ConfigError
-
-        raise ConfigError("--zenoh-config: the demo needs a tcp listen endpoint for its dashboard")
     return out
+
+
+def dashboard_zenoh(zenoh_file: str, config: object) -> dict[str, Any] | str:
+    """The dashboard's Zenoh settings for a service on `zenoh_file`: its tcp endpoints on
+    loopback, or else (a TLS-only service, as `ppf-driver certs` writes) the client file
+    ``zenoh-dashboard.json5`` beside it."""
+    from pathlib import Path
+
+    from ppf_driver.errors import ConfigError
+    from ppf_driver.service.zenoh_config import loopback_settings
+
+    connect = _loopback_endpoints(config)
+    if connect:
+        return loopback_settings(connect=connect)
+    beside = Path(zenoh_file).resolve().parent / "zenoh-dashboard.json5"
+    if beside.is_file():
+        return str(beside)
+    raise ConfigError(
+        f"--zenoh-config {zenoh_file!r}: no tcp listen endpoint and no {str(beside)!r} for "
+        "the dashboard (ppf-driver certs writes one; or run with --headless)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,12 +143,14 @@ def run(args: argparse.Namespace) -> int:
             )
         if args.zenoh_config:
             zenoh_config = load_zenoh_config(args.zenoh_config)
-            connect = _loopback_endpoints(zenoh_config)
+            dash_zenoh: dict[str, Any] | str = (
+                {} if args.headless else dashboard_zenoh(args.zenoh_config, zenoh_config)
+            )
             endpoint_note = f"as configured in {args.zenoh_config}"
         else:
             port = _free_loopback_port(DEMO_ZENOH_PORT)
             zenoh_config = loopback_config(listen_port=port)
-            connect = [f"tcp/127.0.0.1:{port}"]
+            dash_zenoh = loopback_settings(connect=[f"tcp/127.0.0.1:{port}"])
             endpoint_note = f"tcp/127.0.0.1:{port}"
     except (PpfError, OSError) as err:
         print(f"ppf-driver demo: {err}", file=sys.stderr)
@@ -154,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         dash_config = DashboardConfig.from_toml_table(table)
         # Its own process: the dashboard (viser's import, its server, its redraws) never
         # competes with the control loop and the simulated drives for this process's GIL.
-        dashboard = DashboardProcess(dash_config, loopback_settings(connect=connect)).start()
+        dashboard = DashboardProcess(dash_config, dash_zenoh).start()
         print(f"ppf-driver demo: dashboard at {dashboard.url}", flush=True)
 
     try:

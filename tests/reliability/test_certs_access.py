@@ -198,9 +198,7 @@ def _wait_standing(rig: TlsRig) -> None:
 
 
 @pytest.mark.parametrize("name", ["nocert", "forged", "stranger", "watcher"])
-def test_a_client_without_write_right_neither_drives_nor_releases(
-    rig: TlsRig, name: str
-) -> None:
+def test_a_client_without_write_right_neither_drives_nor_releases(rig: TlsRig, name: str) -> None:
     _wait_standing(rig)
     _engage_as_op(rig)
     before, accepted = rig.received(), rig.accepted()
