@@ -1,7 +1,8 @@
 """The viser dashboard app: Zenoh telemetry in, a web page out, e-stop and teleop back.
 
     from dashboard.app import DashboardApp
-    from dashboard.config import DashboardConfig
+    from dashboard.config import DashboardConfig, check_token
+from dashboard.gate import GateCounters, GatePolicy, gated_viser_server
 
     app = DashboardApp(DashboardConfig(port=8080), zenoh_config)   # zenoh.Config or None
     app.start()          # returns at once; serves http://127.0.0.1:8080
@@ -29,6 +30,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import secrets
 import threading
 import time
 from collections.abc import Mapping
@@ -37,13 +40,14 @@ from typing import Any
 import viser
 import zenoh
 
-from dashboard.config import DashboardConfig
+from dashboard.config import DashboardConfig, check_token
+from dashboard.gate import GateCounters, GatePolicy, gated_viser_server
 from dashboard.model import DashboardModel, Frame
 from dashboard.panels import Panels
 from dashboard.scene import DashboardScene
 from dashboard.shaping import BaseGeometry
 from dashboard.teleop_panel import TeleopPanel
-from ppf_driver.errors import CommandError, PpfError, ZenohError
+from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.codecs import decode_json, estop_to_json, twist_to_json
 from ppf_driver.service.loop import FixedRateLoop
 from ppf_driver.service.zenoh_io import LatestSlot
@@ -52,6 +56,26 @@ _log = logging.getLogger(__name__)
 
 ESTOP_SOURCE = "dashboard"
 TELEOP_SOURCE = "dashboard-teleop"
+TOKEN_ENV = "PPF_DASHBOARD_TOKEN"
+
+
+def resolve_token(config: DashboardConfig) -> tuple[str | None, bool]:
+    """(the page token, made here) from config.token, config.token_file or $PPF_DASHBOARD_TOKEN;
+    a fresh random one when none is set and `config.token_required`; else (None, False)."""
+    if config.token:
+        return config.token, False
+    if config.token_file:
+        try:
+            text = open(config.token_file, encoding="utf-8").readline().strip()  # noqa: SIM115
+        except OSError as err:
+            raise ConfigError(f"dashboard.token_file {config.token_file!r}: {err}") from err
+        return check_token(text, f"dashboard.token_file {config.token_file!r}"), False
+    env = os.environ.get(TOKEN_ENV)
+    if env:
+        return check_token(env.strip(), f"${TOKEN_ENV}"), False
+    if config.token_required:
+        return secrets.token_urlsafe(24), True
+    return None, False
 
 
 def _configuration(status: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -127,6 +151,8 @@ class DashboardApp:
         self.last_state: dict[str, Any] | None = None
         self.last_odom: dict[str, Any] | None = None
         self.last_frame: Frame | None = None
+        self.token: str | None = None
+        self.gate = GateCounters()
         self._state_at = -1.0
         self._ticks = 0
         self._last_bad_log = -1e9
@@ -170,8 +196,18 @@ class DashboardApp:
         return self
 
     def _start_server(self) -> None:
-        server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
+        token, made = resolve_token(self.config)
+        self.token = token
+        policy = GatePolicy.of(token, self.config.allowed_hosts)
+        server = gated_viser_server(
+            policy, self.gate, host=self.config.host, port=self.config.port, verbose=False
+        )
         self.server = server
+        if made:
+            why = "teleop is on" if self.config.teleop_enabled else "it binds beyond loopback"
+            _log.warning(
+                "dashboard: a token is required (%s) and none is set: open %s", why, self.url
+            )
         server.gui.configure_theme(
             show_share_button=False, show_logo=False, control_width="large", dark_mode=False
         )
@@ -253,7 +289,9 @@ class DashboardApp:
 
     @property
     def url(self) -> str:
-        return self.config.replace(port=self.port).url
+        """The page's address, with ``?token=`` when the page needs one."""
+        base = self.config.replace(port=self.port).url
+        return f"{base}/?token={self.token}" if self.token else base
 
     def check(self) -> None:
         """Re-raise an error that ended the update thread."""

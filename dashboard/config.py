@@ -11,6 +11,13 @@ plot_window = 300         # samples per plot series
 teleop_max_linear = 0.3   # m/s at full pad deflection
 teleop_max_angular = 0.6  # rad/s at full rotation
 teleop_rate_hz = 10.0     # cmd_vel rate while a teleop control is held
+token = ""                # page token (>= 16 of A-Z a-z 0-9 - _ . ~); "" : none, or generated
+token_file = ""           # read the token from this file instead (first line)
+allowed_hosts = []        # DNS names the page may be opened by, besides IPs and localhost
+
+A token is required when the dashboard binds beyond loopback or teleop is on; when none is
+configured (token, token_file, or the environment variable PPF_DASHBOARD_TOKEN) one is made
+at start and logged with the URL (dashboard/gate.py).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import ipaddress
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -25,6 +33,19 @@ from typing import Any
 from ppf_driver.config_tables import dataclass_from_table
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.zenoh_io import ZenohKeys
+
+_TOKEN = re.compile(r"^[A-Za-z0-9_.~-]{16,256}$")
+_HOSTNAME = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9-]{0,62})(\.[A-Za-z0-9]([A-Za-z0-9-]{0,62}))*$")
+
+
+def check_token(token: str, where: str) -> str:
+    """A token must be 16-256 of A-Z a-z 0-9 - _ . ~ (safe in a URL and a cookie)."""
+    if not isinstance(token, str) or not _TOKEN.match(token):
+        shown = f"{len(token)} characters" if isinstance(token, str) else repr(token)
+        raise ConfigError(
+            f"{where}: expected 16-256 characters of A-Z a-z 0-9 - _ . ~, got {shown}"
+        )
+    return token
 
 
 @dataclass(frozen=True)
@@ -41,6 +62,9 @@ class DashboardConfig:
     teleop_max_linear: float = 0.3
     teleop_max_angular: float = 0.6
     teleop_rate_hz: float = 10.0
+    token: str = ""
+    token_file: str = ""
+    allowed_hosts: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         where = "dashboard"
@@ -88,6 +112,31 @@ class DashboardConfig:
                 raise ConfigError(
                     f"{where}.{key}: expected an integer in [{low}, 100000], got {value!r}"
                 )
+
+        for key in ("token", "token_file"):
+            if not isinstance(getattr(self, key), str):
+                raise ConfigError(f"{where}.{key}: expected a string, got {getattr(self, key)!r}")
+        if self.token:
+            check_token(self.token, f"{where}.token")
+        hosts = self.allowed_hosts
+        if isinstance(hosts, str) or not isinstance(hosts, list | tuple):
+            raise ConfigError(f"{where}.allowed_hosts: expected a list of names, got {hosts!r}")
+        for h in hosts:
+            if not isinstance(h, str) or not _HOSTNAME.match(h):
+                raise ConfigError(f"{where}.allowed_hosts: expected host names, got {h!r}")
+        object.__setattr__(self, "allowed_hosts", tuple(h.lower() for h in hosts))
+
+    @property
+    def loopback(self) -> bool:
+        """Bound to loopback only (127.x, ::1 or localhost)."""
+        if self.host == "localhost":
+            return True
+        return ipaddress.ip_address(self.host).is_loopback
+
+    @property
+    def token_required(self) -> bool:
+        """Beyond loopback, or with teleop on, the page needs a token."""
+        return self.teleop_enabled or not self.loopback
 
     @property
     def keys(self) -> ZenohKeys:

@@ -65,7 +65,7 @@ def _child(
     except BaseException as err:  # reported to the parent, which raises it
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
-    conn.send(("ready", app.port))
+    conn.send(("ready", (app.port, app.url)))
     try:
         stop.wait()
     finally:
@@ -93,6 +93,7 @@ class DashboardProcess:
             daemon=True,
         )
         self.port = self.config.port
+        self._url = ""
 
     def start(self, timeout: float = 60.0) -> DashboardProcess:
         """Start the child and wait until it serves; raises PpfError if it fails or is late."""
@@ -108,12 +109,13 @@ class DashboardProcess:
         if kind != "ready":
             self._proc.join(5.0)
             raise PpfError(f"dashboard process failed to start: {value}")
-        self.port = int(value)
+        self.port, self._url = int(value[0]), str(value[1])
         return self
 
     @property
     def url(self) -> str:
-        return self.config.replace(port=self.port).url
+        """The page's address (with ``?token=`` when the child's page needs one)."""
+        return self._url or self.config.replace(port=self.port).url
 
     @property
     def alive(self) -> bool:

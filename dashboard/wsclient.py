@@ -16,7 +16,7 @@ import viser
 import websockets.sync.client
 import zstandard
 from websockets.exceptions import ConnectionClosed
-from websockets.typing import Subprotocol
+from websockets.typing import Origin, Subprotocol
 
 
 class ViserWsClient:
@@ -26,12 +26,23 @@ class ViserWsClient:
     bytes (the benchmark's light client). Call close() when done.
     """
 
-    def __init__(self, url: str, *, decode: bool = True) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        decode: bool = True,
+        origin: str | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        # origin: the Origin header a browser would send (None: none, as a program sends);
+        # a ``?token=`` in `url` passes the dashboard's gate (dashboard/gate.py).
         ws_url = url.replace("http://", "ws://", 1)
         self._ws = websockets.sync.client.connect(
             ws_url,
             subprotocols=[Subprotocol(f"viser-v{viser.__version__}")],
             max_size=None,
+            origin=None if origin is None else Origin(origin),
+            additional_headers=headers,
         )
         self._decode = decode
         self._zstd = zstandard.ZstdDecompressor()
