@@ -1,4 +1,5 @@
 """`ppf-driver certs --out DIR [--listen ENDPOINT] [--host NAME] [--client NAME[:ROLE]]...`
+[--robot-dir PATH] [--client-dir PATH] [--prefix P] [--ros-topic T] [--days N] [--force]
 
 Writes into DIR: ``ca.pem`` (the CA certificate; its key ``ca.key`` too, to sign more later),
 ``robot.pem``/``robot.key``, ``NAME.pem``/``NAME.key`` per client, ``zenoh-robot.json5`` (the
@@ -7,6 +8,8 @@ service: listens on ENDPOINT over mutual TLS only, ACL by certificate common nam
 written 0600. A client ``dashboard`` (role view) is added unless one is named: the dashboard
 of ``ppf-driver demo`` finds its file beside zenoh-robot.json5. Nothing is written when any
 input is bad, or when a file exists (unless --force). Roles: ppf_driver/service/acl.py.
+The JSON5 files name the certificates by absolute path: DIR, or --robot-dir / --client-dir
+when the files are copied elsewhere (e.g. /etc/ppf-driver/tls on the robot).
 """
 
 from __future__ import annotations
@@ -50,6 +53,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="NAME[:ROLE]",
         help="a client certificate; ROLE drive (default), estop or view",
+    )
+    parser.add_argument(
+        "--robot-dir",
+        default=None,
+        help="where the robot's files will be (the paths in zenoh-robot.json5; default: --out)",
+    )
+    parser.add_argument(
+        "--client-dir",
+        default=None,
+        help="where each client's files will be (the paths in zenoh-NAME.json5; default: --out)",
     )
     parser.add_argument("--prefix", default="ppf", help="the service's key prefix (default ppf)")
     parser.add_argument(
@@ -189,6 +202,8 @@ def generate(
     ros_topic: str = "cmd_vel",
     days: int = DEFAULT_DAYS,
     force: bool = False,
+    robot_dir: str | None = None,
+    client_dir: str | None = None,
 ) -> list[Path]:
     """Everything `ppf-driver certs` writes; returns the paths. Raises ConfigError (nothing
     written) for bad input or existing files without `force`."""
@@ -212,6 +227,11 @@ def generate(
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {str(out)!r}: exists and is not a directory")
     directory = out.resolve()
+    for flag, value in (("--robot-dir", robot_dir), ("--client-dir", client_dir)):
+        if value is not None and not Path(value).is_absolute():
+            raise ConfigError(f"{flag}: expected an absolute path, got {value!r}")
+    robot_at = str(Path(robot_dir)) if robot_dir else str(directory)
+    client_at = str(Path(client_dir)) if client_dir else str(directory)
     names = ["ca", "robot", *(c.name for c in clients)]
     files = [directory / f"{n}.{ext}" for n in names for ext in ("pem", "key")]
     files += [directory / f"zenoh-{n}.json5" for n in names[1:]]
@@ -234,13 +254,13 @@ def generate(
     put("ca", ca)
     put("robot", robot)
     role_lines = ", ".join(f"{c.name}: {c.role.value}" for c in clients)
-    robot_doc = acl.robot_config(str(directory), endpoint, clients, prefix, ros_topic)
+    robot_doc = acl.robot_config(robot_at, endpoint, clients, prefix, ros_topic)
     path = directory / "zenoh-robot.json5"
     path.write_text(
         _json5(
             "ppf-driver service, written by `ppf-driver certs`: mutual TLS on "
             f"{endpoint.text()} only,\naccess control by certificate common name "
-            f"({role_lines}).\nUse: ppf-driver run --zenoh-config {path}",
+            f"({role_lines}).\nUse: ppf-driver run --zenoh-config {robot_at}/{path.name}",
             robot_doc,
         )
     )
@@ -252,8 +272,8 @@ def generate(
             _json5(
                 f"Client {client.name!r} (role {client.role.value}) of the ppf-driver service "
                 f"at {connect},\nwritten by `ppf-driver certs`. Use e.g.: ppf-driver teleop "
-                f"--zenoh-config {path}",
-                acl.client_config(str(directory), connect, client),
+                f"--zenoh-config {client_at}/{path.name}",
+                acl.client_config(client_at, connect, client),
             )
         )
         written.append(path)
@@ -274,6 +294,8 @@ def run(args: argparse.Namespace) -> int:
             ros_topic=args.ros_topic,
             days=args.days,
             force=args.force,
+            robot_dir=args.robot_dir,
+            client_dir=args.client_dir,
         )
     except (ConfigError, OSError) as err:
         print(f"ppf-driver certs: {err}", file=sys.stderr)

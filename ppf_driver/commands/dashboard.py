@@ -1,6 +1,7 @@
 """`ppf-driver dashboard`: the viser dashboard alone, fed from the service's Zenoh telemetry.
 
     ppf-driver dashboard [--config FILE] [--zenoh-config FILE] [--host H] [--port N] [--teleop]
+                         [--token-file FILE] [--allowed-host NAME]...
 
 FILE's ``[dashboard]`` table sets the defaults; the options override it. Bound to 127.0.0.1
 unless configured otherwise. Runs until Ctrl-C (or --duration S).
@@ -29,6 +30,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--teleop", action="store_true", help="enable the browser teleop panel (off by default)"
     )
+    parser.add_argument(
+        "--token-file",
+        help="file whose first line is the page token (default: [dashboard] token_file, "
+        "$PPF_DASHBOARD_TOKEN, or one made at start when required)",
+    )
+    parser.add_argument(
+        "--allowed-host",
+        action="append",
+        default=None,
+        help="a DNS name the page may be opened by (besides IP addresses and localhost)",
+    )
     parser.add_argument("--duration", type=float, help="stop after S seconds")
 
 
@@ -48,6 +60,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["prefix"] = args.prefix
     if args.teleop:
         changes["teleop_enabled"] = True
+    if getattr(args, "token_file", None):
+        changes["token_file"] = args.token_file
+    if getattr(args, "allowed_host", None):
+        changes["allowed_hosts"] = tuple(args.allowed_host)
     return config.replace(**changes) if changes else config
 
 

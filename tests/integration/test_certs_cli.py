@@ -209,3 +209,25 @@ def test_run_on_the_robot_file_is_driven(tmp_path: Path) -> None:
                 proc.wait()
         reader.join(5)
     assert "Traceback" not in "".join(lines)
+
+
+def test_robot_and_client_dirs_set_the_paths_in_the_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["--listen", "tls/10.0.0.5:7447", "--client", "op"]
+    assert (
+        _certs(
+            tmp_path, *args, "--robot-dir", "/etc/ppf-driver/tls", "--client-dir", "/home/op/tls"
+        )
+        == 0
+    )
+    robot = load_config(tmp_path / "zenoh-robot.json5")
+    key = json.loads(robot.get_json("transport/link/tls/listen_private_key"))
+    assert key == "/etc/ppf-driver/tls/robot.key"
+    client = load_config(tmp_path / "zenoh-op.json5")
+    assert (
+        json.loads(client.get_json("transport/link/tls/connect_certificate"))
+        == "/home/op/tls/op.pem"
+    )
+    assert _certs(tmp_path / "x", *args, "--robot-dir", "relative/dir") == 2
+    assert "absolute path" in capsys.readouterr().err
