@@ -27,6 +27,10 @@ class MalformedCommandError(CommandError):
     """A command's bytes do not decode: bad JSON, wrong CDR length or header, missing fields."""
 
 
+class OversizeCommandError(MalformedCommandError):
+    """A command's payload is over its size cap (checked before it is parsed)."""
+
+
 class NonFiniteCommandError(CommandError):
     """A command decoded but holds NaN or Inf."""
 

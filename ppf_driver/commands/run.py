@@ -99,7 +99,11 @@ def serve(
     duration_s: float | None = None,
     on_started: Callable[[], None] | None = None,
 ) -> int:
-    """Start `service`, run until SIGTERM/SIGINT (or `duration_s`), stop it gracefully.
+    """Start `service`, run until SIGTERM, SIGINT or SIGHUP (or `duration_s`), stop it
+    gracefully: zero command, ramp, quick stop, disable, one log line naming the signal.
+    SIGHUP (the terminal closed, or `systemctl kill -s HUP`) is a graceful stop too, never
+    a silent death; there is nothing to reload (exit status 0, so `Restart=on-failure` does
+    not restart it).
 
     on_started: called once the service is up (the demo starts its dashboard there).
     Returns the process exit status: 0 clean stop, 1 failure.
@@ -112,7 +116,9 @@ def serve(
         log.info("signal %s: stopping", signal.Signals(signum).name)
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    previous = {
+        s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+    }
     try:
         try:
             service.start()

@@ -8,7 +8,12 @@ One control cycle (in the loop thread, on absolute deadlines):
 
 Safety: any drive fault puts the drive chain into FAULT, where hw stops every motor together;
 the controller then holds the ICM with zero speed until a reset command (``{prefix}/reset``,
-JSON ``{"reset": true}``) brings the drives back. An exception in the loop, the Zenoh threads or
+JSON ``{"reset": true}``) brings the drives back. A reset is refused while the base moves (or
+while the chain is operational: nothing to reset); its SDO exchanges run on a thread of their
+own (``ppf-reset``) while the loop keeps cycling (the drives keep hearing the host heartbeat
+from the recovery), and after it no sender moves the base before it sent a zero twist (the
+command filter's re-arm gate). The e-stop latch is kept in ``[service].state_dir`` and
+restored at start-up. An exception in the loop, the Zenoh threads or
 the CAN receive thread stops every motor and ends the service with an error (systemd restarts
 it). The systemd watchdog is fed by the loop itself, so a stalled loop gets the service killed
 (and the drives quick-stop on their own heartbeat consumer).
@@ -17,7 +22,6 @@ it). The systemd watchdog is fed by the loop itself, so a stalled loop gets the 
 from __future__ import annotations
 
 import enum
-import json
 import logging
 import threading
 import time
@@ -38,9 +42,16 @@ from ppf_driver.core import (
 )
 from ppf_driver.core.base_controller import BaseController
 from ppf_driver.errors import PpfError
+from ppf_driver.service.codecs import ResetCommand, log_safe
 from ppf_driver.service.command_filter import CommandFilter, CommandState, screen_twist
 from ppf_driver.service.config import DriverConfig
 from ppf_driver.service.loop import FixedRateLoop
+from ppf_driver.service.state_file import (
+    ESTOP_FILE,
+    StateWriter,
+    load_estop_state,
+    resolve_state_dir,
+)
 from ppf_driver.service.systemd import SystemdNotifier
 from ppf_driver.service.telemetry import OdometryIntegrator, odom_message, state_message
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
@@ -56,6 +67,37 @@ _STATUS_EVERY = 10
 #: instead of the slow exponential tail of the rho law (measured: 0.3 m/s still at 0.046 m/s
 #: 0.5 s after an e-stop without this).
 _STOPPING = (CommandState.ESTOP, CommandState.STALE)
+
+#: The base counts as moving for a reset above this measured speed (m/s, and rad/s * d_max)
+#: or motor rolling rate (rad/s), or while it is commanded to move.
+_MOVING_SPEED = 0.01
+_MOVING_ROLLING = 0.05
+
+
+class ResetState(enum.Enum):
+    """What became of the last fault reset request."""
+
+    NONE = "none"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+    REFUSED = "refused"
+
+
+def reset_refusal(chain: DriveChainState, moving: float | None, running: bool) -> str | None:
+    """Why a reset request must be refused now, or None (pure).
+
+    moving: the base's speed (m/s) if it moves, else None.
+    """
+    if running:
+        return "a reset is already running"
+    if moving is not None:
+        return f"the base moves ({moving:.3f} m/s): stop it first"
+    if chain is DriveChainState.OPERATIONAL:
+        return "nothing to reset: the drive chain is operational"
+    if chain not in (DriveChainState.FAULT, DriveChainState.HALTED):
+        return f"the drive chain is {chain.value}"
+    return None
 
 
 class ServiceMode(enum.Enum):
@@ -96,7 +138,12 @@ class DriverService:
         uc = config.hw.undercarriage
         self.undercarriage = uc
         self.controller = BaseController(uc, config.controller, config.service.controller)
-        self.filter = CommandFilter(config.command_filter)
+        self.state_path = resolve_state_dir(config.service.state_dir) / ESTOP_FILE
+        self.filter = CommandFilter(
+            config.command_filter, config.estop, load_estop_state(self.state_path)
+        )
+        self._state_writer = StateWriter(self.state_path)
+        self._estop_version = self.filter.latch.version
         self.driver = UndercarriageDriver(config.hw, bus, clock=clock)
         keys = ZenohKeys(
             prefix=config.zenoh.prefix,
@@ -128,13 +175,14 @@ class DriverService:
         self._status_snapshot: dict[str, Any] = {"mode": self.mode.value}
         self._cycle_count = 0
         self._held_for_fault = False
-        self._reset_requested = threading.Event()
+        self._reset_thread: threading.Thread | None = None
+        self._reset_result: tuple[ResetCommand, BaseException | None] | None = None
+        self._reset_report: dict[str, Any] = {"state": ResetState.NONE.value}
         self._stop_requested = threading.Event()
         self._zero_cycles_left: int | None = None
         self._shutdown_deadline = 0.0
         self._done = threading.Event()
         self._watchdog_every = 1
-        self._reset_sub: Any = None
         self._error: BaseException | None = None
         self._timing_cache: dict[str, Any] | None = None
         self._status_key: tuple[DriveChainState, bool] | None = None
@@ -144,11 +192,10 @@ class DriverService:
         """Zenoh up, drives to operation enabled, loop running, then READY=1 to systemd."""
         self.mode = ServiceMode.STARTING
         self.notifier.status("starting: zenoh")
-        self.zenoh.open()
         try:
-            self._reset_sub = self.zenoh.session.declare_subscriber(
-                f"{self.zenoh.keys.prefix}/reset", self._on_reset
-            )
+            self._state_writer.prepare(self.filter.latch.state())
+            self._state_writer.start()
+            self.zenoh.open()
             self.notifier.status("starting: drives")
             self.driver.start(timeout_s=self.config.service.start_timeout_s)
             # One zero cycle (set points + SYNC) so every drive reports where it stands.
@@ -213,12 +260,8 @@ class DriverService:
             self.driver.shutdown()
         except Exception:
             log.exception("drive shutdown failed")
-        if self._reset_sub is not None:
-            try:
-                self._reset_sub.undeclare()
-            except Exception:
-                log.debug("reset subscriber undeclare failed", exc_info=True)
-            self._reset_sub = None
+        self._persist_estop()
+        self._state_writer.stop()
         try:
             self.zenoh.close()
         except Exception:
@@ -232,22 +275,17 @@ class DriverService:
     def _cycle(self, now: float, dt: float) -> None:
         period = self.config.service.period_s
         self.zenoh.check()
+        meas = self.driver.measurements(now)
+        self._finish_reset(now, meas.steer_angle)
         self.zenoh.feed(self.filter, now)
         command = self.filter.step(now, period)
-        meas = self.driver.measurements(now)
-
-        if self._reset_requested.is_set():
-            self._reset_requested.clear()
-            self._reset_drives(meas.steer_angle)
-            # The reset took a while (SDO exchanges): the rest of this cycle, and the SYNC it
-            # sends, are timed from now. With the old `now` the driver took the drives'
-            # answers to that SYNC as overdue as soon as the loop's catch-up cycle ran, and
-            # with pdo_max_missed = 1 it faulted every drive again right after the reset.
-            now = self._clock()
-            meas = self.driver.measurements(now)
+        if self.filter.latch.version != self._estop_version:
+            self._persist_estop()
+        resetting = self._reset_thread is not None
 
         state = self.driver.state
-        operational = state is DriveChainState.OPERATIONAL
+        # While a reset runs, its thread holds the drive chain: no set points from here.
+        operational = state is DriveChainState.OPERATIONAL and not resetting
         target = command.twist
         if self._stop_requested.is_set():
             if self._zero_cycles_left is None:
@@ -271,7 +309,7 @@ class DriverService:
         cycle = self.controller.step(target, meas.steer_angle, period)
         if operational:
             self.driver.cycle(cycle.steer_rate_cmd, cycle.drive_rate_cmd, now)
-        else:
+        elif not resetting:
             m = self.undercarriage.num_wheels
             self.driver.cycle(np.zeros(m), np.zeros(m), now)
 
@@ -279,6 +317,21 @@ class DriverService:
         measured_twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
         pose = self.odometry.step(measured_twist, dt)
         self._cycle_count += 1
+        request = self.zenoh.take_reset()
+        if request is not None:
+            speed = max(
+                float(np.hypot(measured_twist[0], measured_twist[1])),
+                abs(float(measured_twist[2])) * self.undercarriage.d_max,
+            )
+            commanded = self._speed(command.twist) if operational else 0.0
+            moving = (
+                max(speed, commanded)
+                if speed > _MOVING_SPEED
+                or commanded > _MOVING_SPEED
+                or float(np.max(np.abs(rolling))) > _MOVING_ROLLING
+                else None
+            )
+            self._request_reset(request, now, moving)
 
         if self._cycle_count % self.config.service.telemetry_divisor == 0:
             self.zenoh.publish_odom(odom_message(now, pose, measured_twist))
@@ -323,15 +376,71 @@ class DriverService:
         if abs(rho) > bound:
             self.controller.rho_law.reset(bound if rho > 0 else -bound)
 
-    def _reset_drives(self, steer_angle: np.ndarray) -> None:
-        log.warning("fault reset requested")
+    def _speed(self, twist: np.ndarray) -> float:
+        return max(
+            float(np.hypot(twist[0], twist[1])), abs(float(twist[2])) * self.undercarriage.d_max
+        )
+
+    def _request_reset(
+        self, request: tuple[ResetCommand, float], now: float, moving: float | None
+    ) -> None:
+        command, _at = request
+        who = log_safe(command.source)
+        refusal = reset_refusal(self.driver.state, moving, self._reset_thread is not None)
+        if refusal is not None:
+            log.warning("fault reset by %s refused: %s", who, refusal)
+            self._set_reset_report(ResetState.REFUSED, command, now, refusal)
+            return
+        log.warning("fault reset requested by %s", who)
+        self._set_reset_report(ResetState.RUNNING, command, now, "recovering the drives")
+        thread = threading.Thread(
+            target=self._run_reset, args=(command,), name="ppf-reset", daemon=True
+        )
+        self._reset_thread = thread
+        thread.start()
+
+    def _run_reset(self, command: ResetCommand) -> None:
+        """The reset's SDO exchanges, off the loop thread (the loop holds the base meanwhile)."""
+        error: BaseException | None = None
         try:
-            self.driver.reset_faults(timeout_s=1.5)
-        except PpfError as err:
-            log.error("fault reset failed: %s", err)
+            self.driver.reset_faults(timeout_s=self.config.service.reset_timeout_s)
+        except BaseException as err:  # judged by the loop in _finish_reset
+            error = err
+        self._reset_result = (command, error)
+
+    def _finish_reset(self, now: float, steer_angle: np.ndarray) -> None:
+        thread = self._reset_thread
+        if thread is None or thread.is_alive() or self._reset_result is None:
+            return
+        command, error = self._reset_result
+        self._reset_thread = self._reset_result = None
+        if error is not None and not isinstance(error, PpfError):
+            raise PpfError(f"the fault reset failed: {error!r}") from error
+        if error is not None:
+            log.error("fault reset failed: %s", error)
+            self._set_reset_report(ResetState.FAILED, command, now, log_safe(str(error), 300))
             return
         self.controller.reset(steer_angle)
         self._held_for_fault = False
+        self.filter.disarm(now, "fault reset")
+        log.warning("fault reset done: drives operational")
+        self._set_reset_report(ResetState.DONE, command, now, "drives operational")
+
+    def _set_reset_report(
+        self, state: ResetState, command: ResetCommand, now: float, detail: str
+    ) -> None:
+        self._reset_report = {
+            "state": state.value,
+            "source": command.source,
+            "t": now,
+            "detail": detail,
+        }
+        self._refresh_status()
+
+    def _persist_estop(self) -> None:
+        """Hand the e-stop latch to the state writer (after every change)."""
+        self._estop_version = self.filter.latch.version
+        self._state_writer.submit(self.filter.latch.state())
 
     def _drive_faults(self) -> list[str | None]:
         by_node: dict[int | None, str] = {}
@@ -352,17 +461,6 @@ class DriverService:
             "overruns": timing.overruns,
             "missed_deadlines": timing.missed_deadlines,
         }
-
-    def _on_reset(self, sample: zenoh.Sample) -> None:
-        try:
-            message = json.loads(sample.payload.to_bytes())
-        except (ValueError, UnicodeDecodeError):
-            log.warning("reset: not JSON, ignored")
-            return
-        if isinstance(message, dict) and message.get("reset") is True:
-            self._reset_requested.set()
-        else:
-            log.warning('reset: expected {"reset": true}, got %r', message)
 
     def _on_loop_error(self, err: BaseException) -> None:
         self._error = err
@@ -402,6 +500,14 @@ class DriverService:
             ],
             "emcy": [str(e) for e in self.driver.emcy_log()[-20:]],
             "commands": self.filter.counters(),
+            "estop": self.filter.latch.summary()
+            | {
+                "state_file": str(self.state_path),
+                "state_writes": self._state_writer.written,
+                "state_write_failures": self._state_writer.failures,
+            },
+            "rearm_gate": self.filter.gated,
+            "reset": self._reset_report,
             "configuration": self.config.summary(),
         }
 

@@ -26,6 +26,7 @@ from ppf_driver.service.codecs import (
     decode_json,
     estop_to_json,
     odom_from_json,
+    reset_to_json,
     twist_to_cdr,
     twist_to_json,
 )
@@ -91,9 +92,17 @@ class PpfClient:
             )
         self.put(key, payload)
 
-    def estop(self, stop: bool = True) -> None:
-        """Engage (True) or release (False) the e-stop."""
-        self.put(self.keys.estop, estop_to_json(stop, source=self.source))
+    def estop(self, stop: bool = True, *, source: str | None = None) -> None:
+        """Engage (True) or release (False) the e-stop (as `source`, default self.source).
+
+        Only the source that engaged a stop (or a configured release station) releases it, and
+        only once no stop message came for ``[estop] release_quiet_s``.
+        """
+        self.put(self.keys.estop, estop_to_json(stop, source=source or self.source))
+
+    def reset(self) -> None:
+        """Ask for a fault reset (``{prefix}/reset``); refused while the base moves."""
+        self.put(self.keys.reset, reset_to_json(source=self.source))
 
     def put(self, key: str, payload: bytes) -> None:
         """Raw put (tests use it to send garbage)."""

@@ -8,28 +8,50 @@ In (decoders raise only `CommandError` subclasses, whatever the bytes):
   ``geometry_msgs/Twist`` as CDR: a 4-byte encapsulation header (``00 01 00 00`` little endian,
   ``00 00 00 00`` big endian), then six float64 (linear x y z, angular x y z): 52 bytes.
   linear.z, angular.x and angular.y must be finite and are otherwise ignored (planar base).
-- ``ppf/estop``: JSON ``{"stop": true|false}``, optional ``"source"``.
+- ``ppf/estop``: JSON ``{"stop": true|false}``, optional ``"source"``. Fail-safe: the service
+  reads it with `estop_from_payload`, which never raises: anything that is not a well-formed
+  release (``{"stop": false}`` with at most a valid ``"source"``) is an engage.
+- ``ppf/reset``: JSON ``{"reset": true}``, optional ``"source"``.
+
+Every payload has a size cap (`MAX_JSON_BYTES`; CDR exactly `CDR_TWIST_BYTES`), checked before
+anything is parsed. A ``"source"`` is 1..MAX_SOURCE_CHARS printable characters (no newline,
+no control character), so it can be logged; other text from outside is logged through
+`log_safe` (escaped, capped).
 
 Out: odometry, state and status as compact JSON (`encode_json`); non-finite floats become null.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any
+from typing import Any, TypeVar
 
-from ppf_driver.errors import MalformedCommandError, NonFiniteCommandError
+from ppf_driver.errors import (
+    CommandError,
+    MalformedCommandError,
+    NonFiniteCommandError,
+    OversizeCommandError,
+)
 
 MAX_JSON_BYTES = 1024
 """Longest accepted JSON command payload (bytes); longer ones are malformed."""
 
 MAX_SOURCE_CHARS = 64
 """Longest accepted ``"source"`` name."""
+
+MAX_LOG_CHARS = 80
+"""Longest piece of outside text written into a log line (see `log_safe`)."""
+
+ANONYMOUS_ESTOP = "estop"
+"""The source of an e-stop message that names none (or names one that is not valid)."""
+
+_T = TypeVar("_T")
 
 CDR_TWIST_BYTES = 52
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
@@ -69,10 +91,22 @@ class TwistCommand:
 
 @dataclass(frozen=True, slots=True)
 class EstopCommand:
-    """E-stop request: stop=True stops the base and holds it until a stop=False arrives."""
+    """E-stop request: stop=True stops the base and holds it until a stop=False arrives.
+
+    failsafe: why a message that was no well-formed release was taken as an engage (None for a
+    well-formed message).
+    """
 
     stop: bool
-    source: str = "estop"
+    source: str = ANONYMOUS_ESTOP
+    failsafe: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ResetCommand:
+    """Fault reset request (``{"reset": true}``) and its sender."""
+
+    source: str = "reset"
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,13 +136,48 @@ class OdomMessage:
 # ---------------------------------------------------------------------------------- decoding
 
 
+def log_safe(text: object, limit: int = MAX_LOG_CHARS) -> str:
+    """`text` for a log line: non-printable characters escaped (no newline can forge a line),
+    at most `limit` characters, a longer one cut and marked with its length."""
+    s = text if isinstance(text, str) else repr(text)
+    if not s.isprintable():
+        s = "".join(c if c.isprintable() else repr(c)[1:-1] for c in s[: 4 * limit])
+    if len(s) > limit:
+        return f"{s[:limit]}... ({len(s)} chars)"
+    return s
+
+
+def check_size(size: int, cap: int, what: str) -> None:
+    """Raise OversizeCommandError if a payload of `size` bytes is over `cap` (before parsing)."""
+    if size > cap:
+        raise OversizeCommandError(f"{what}: payload of {size} bytes, longer than {cap}")
+
+
+def _decoder(what: str) -> Callable[[Callable[[bytes], _T]], Callable[[bytes], _T]]:
+    """Whatever the bytes, the decoder raises only CommandError: any other exception (a
+    RecursionError from deep nesting, a MemoryError, a bug) becomes a MalformedCommandError."""
+
+    def wrap(fn: Callable[[bytes], _T]) -> Callable[[bytes], _T]:
+        @functools.wraps(fn)
+        def decode(payload: bytes) -> _T:
+            try:
+                return fn(payload)
+            except CommandError:
+                raise
+            except Exception as err:
+                raise MalformedCommandError(
+                    f"{what}: cannot decode ({type(err).__name__}): {bytes(payload[:40])!r}"
+                ) from err
+
+        return decode
+
+    return wrap
+
+
 def _load_json_object(payload: bytes, what: str) -> dict[str, Any]:
-    if len(payload) > MAX_JSON_BYTES:
-        raise MalformedCommandError(
-            f"{what}: JSON payload of {len(payload)} bytes, longer than {MAX_JSON_BYTES}"
-        )
+    check_size(len(payload), MAX_JSON_BYTES, what)
     try:
-        obj = json.loads(payload.decode("utf-8"))
+        obj = json.loads(bytes(payload).decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as err:
         raise MalformedCommandError(f"{what}: not JSON: {payload[:80]!r}") from err
     if not isinstance(obj, dict):
@@ -134,14 +203,20 @@ def _number(obj: Mapping[str, Any], key: str, what: str) -> float:
 
 def _source(obj: Mapping[str, Any], default: str, what: str) -> str:
     value = obj.get("source", default)
-    if not isinstance(value, str) or not 0 < len(value) <= MAX_SOURCE_CHARS:
+    if not valid_source(value):
         raise MalformedCommandError(
-            f"{what}: 'source' must be a string of 1..{MAX_SOURCE_CHARS} characters, "
-            f"got {value!r:.80}"
+            f"{what}: 'source' must be a string of 1..{MAX_SOURCE_CHARS} printable "
+            f"characters, got {value!r:.80}"
         )
-    return value
+    return str(value)
 
 
+def valid_source(value: object) -> bool:
+    """A sender name: a string of 1..MAX_SOURCE_CHARS printable characters."""
+    return isinstance(value, str) and 0 < len(value) <= MAX_SOURCE_CHARS and value.isprintable()
+
+
+@_decoder("cmd_vel JSON")
 def twist_from_json(payload: bytes) -> TwistCommand:
     """Decode a JSON cmd_vel ``{"vx", "vy", "wz"[, "stamp"][, "source"]}``.
 
@@ -187,14 +262,57 @@ def twist_from_cdr(
     return TwistCommand(values[0], values[1], values[5], encoding, encoding.value, None)
 
 
+_ESTOP_KEYS = frozenset({"stop", "source"})
+
+
+@_decoder("estop JSON")
 def estop_from_json(payload: bytes) -> EstopCommand:
-    """Decode ``{"stop": true|false[, "source": str]}``; raises MalformedCommandError."""
+    """Decode ``{"stop": true|false[, "source": str]}`` strictly; raises MalformedCommandError
+    (also for keys other than stop and source, and for an invalid source)."""
     what = "estop JSON"
     obj = _load_json_object(payload, what)
     stop = obj.get("stop")
     if not isinstance(stop, bool):
         raise MalformedCommandError(f"{what}: 'stop' must be true or false, got {stop!r:.40}")
-    return EstopCommand(stop, _source(obj, "estop", what))
+    extra = sorted(set(obj) - _ESTOP_KEYS)
+    if extra:
+        raise MalformedCommandError(f"{what}: unknown keys {log_safe(extra)}")
+    return EstopCommand(stop, _source(obj, ANONYMOUS_ESTOP, what))
+
+
+def estop_from_payload(payload: bytes) -> EstopCommand:
+    """The e-stop as the service reads it: never raises, fails safe.
+
+    A well-formed release (`estop_from_json` gives stop=False) releases; everything else
+    engages: a well-formed stop, and any malformed message (``"stop": 1``, a null, empty or
+    too long ``source``, unknown keys, over MAX_JSON_BYTES, not JSON). A malformed engage
+    keeps the sender's name if it gave a valid one, else it is ANONYMOUS_ESTOP, and says why in
+    `EstopCommand.failsafe`.
+    """
+    try:
+        return estop_from_json(payload)
+    except Exception as err:
+        source = ANONYMOUS_ESTOP
+        if len(payload) <= MAX_JSON_BYTES:
+            try:
+                obj = json.loads(bytes(payload).decode("utf-8"))
+                if isinstance(obj, dict) and valid_source(obj.get("source")):
+                    source = obj["source"]
+            except Exception:
+                pass
+        return EstopCommand(True, source, log_safe(str(err), 160))
+
+
+@_decoder("reset JSON")
+def reset_from_json(payload: bytes) -> ResetCommand:
+    """Decode ``{"reset": true[, "source": str]}``; raises MalformedCommandError."""
+    what = "reset JSON"
+    obj = _load_json_object(payload, what)
+    if obj.get("reset") is not True:
+        raise MalformedCommandError(
+            f'{what}: expected {{"reset": true}}, got reset = {obj.get("reset")!r:.40}'
+        )
+    return ResetCommand(_source(obj, "reset", what))
 
 
 def odom_from_json(payload: bytes) -> OdomMessage:
@@ -235,6 +353,13 @@ def twist_to_cdr(vx: float, vy: float, wz: float, *, big_endian: bool = False) -
 
 def estop_to_json(stop: bool, *, source: str | None = None) -> bytes:
     obj: dict[str, Any] = {"stop": bool(stop)}
+    if source is not None:
+        obj["source"] = source
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+def reset_to_json(*, source: str | None = None) -> bytes:
+    obj: dict[str, Any] = {"reset": True}
     if source is not None:
         obj["source"] = source
     return json.dumps(obj, separators=(",", ":")).encode()

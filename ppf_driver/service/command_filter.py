@@ -5,10 +5,14 @@ time ``now`` (s, any monotonic clock, the same one the arrival times were taken 
 
 Rules, in order:
 
-1. E-stop: ``{"stop": true}`` zeroes the target (ramped with the e-stop decelerations) and
-   holds it until ``{"stop": false}``; the command held before the stop is dropped, and every
-   velocity command that arrived before the release is rejected (DURING_ESTOP): after a release
-   the base moves only on a command sent after it.
+1. E-stop: while the latch (`estop.EstopLatch`: fail safe, per-source authority, quiet
+   window, deadman stations) is engaged the target is zero (ramped with the e-stop
+   decelerations); the command held before the stop is dropped, and every velocity command
+   that arrived before the release is rejected (DURING_ESTOP).
+1a. Re-arm gate: after a release, or a fault reset (`disarm`), the held command is dropped and
+   a source's velocity commands are rejected (NOT_REARMED) until that source has sent a zero
+   twist (which passes) or has gone stale (nothing from it for stale_timeout, after the
+   release or reset): a sender still streaming the old command does not restart the base.
 2. Validation of each velocity command: non-finite -> NON_FINITE; over the twist limits by a
    ratio r = max(|(vx, vy)|/max_linear_speed, |wz|/max_angular_speed):
    r <= 1 passes; 1 < r <= 1 + clamp_margin is scaled down by 1/r (all three components by one
@@ -37,8 +41,14 @@ from typing import Any
 import numpy as np
 
 from ppf_driver.config_tables import dataclass_from_table
-from ppf_driver.errors import ConfigError, MalformedCommandError, NonFiniteCommandError
-from ppf_driver.service.codecs import EstopCommand, TwistCommand
+from ppf_driver.errors import (
+    ConfigError,
+    MalformedCommandError,
+    NonFiniteCommandError,
+    OversizeCommandError,
+)
+from ppf_driver.service.codecs import EstopCommand, TwistCommand, log_safe
+from ppf_driver.service.estop import EstopLatch, EstopSettings, EstopState
 
 _log = logging.getLogger(__name__)
 
@@ -50,12 +60,20 @@ class RejectReason(Enum):
     NON_FINITE = "non_finite"
     OUT_OF_RANGE = "out_of_range"
     DURING_ESTOP = "during_estop"
+    OVERSIZE = "oversize"
+    NOT_REARMED = "not_rearmed"
+
+
+#: At most this many senders are remembered for the re-arm gate (the oldest are forgotten).
+_MAX_SOURCES = 64
 
 
 def reason_for(error: Exception) -> RejectReason:
-    """The RejectReason of a decoder error (NonFiniteCommandError -> NON_FINITE, else MALFORMED)."""
+    """The RejectReason of a decoder error (NON_FINITE, OVERSIZE, else MALFORMED)."""
     if isinstance(error, NonFiniteCommandError):
         return RejectReason.NON_FINITE
+    if isinstance(error, OversizeCommandError):
+        return RejectReason.OVERSIZE
     if isinstance(error, MalformedCommandError):
         return RejectReason.MALFORMED
     return RejectReason.MALFORMED
@@ -121,12 +139,12 @@ def screen_twist(config: FilterConfig, command: TwistCommand) -> tuple[RejectRea
     """
     values = command.as_tuple()
     if not all(math.isfinite(v) for v in values):
-        return RejectReason.NON_FINITE, f"{command.source}: {values} is not finite"
+        return RejectReason.NON_FINITE, f"{log_safe(command.source)}: {values} is not finite"
     ratio = limit_ratio(config, values)
     if ratio > 1.0 + config.clamp_margin:
         return (
             RejectReason.OUT_OF_RANGE,
-            f"{command.source}: {values} is {ratio:.3g} times the twist limits "
+            f"{log_safe(command.source)}: {values} is {ratio:.3g} times the twist limits "
             f"({config.max_linear_speed} m/s, {config.max_angular_speed} rad/s)",
         )
     return None
@@ -183,14 +201,20 @@ class CommandFilter:
     """Latest-command-wins filter with stale timeout, validation, e-stop hold and ramp.
 
     Single-threaded: the control loop owns it; the Zenoh callbacks never touch it.
+    estop: the e-stop rules; restored: the persisted e-stop state to start from.
     """
 
     config: FilterConfig = field(default_factory=FilterConfig)
+    estop_settings: EstopSettings = field(default_factory=EstopSettings)
+    restored: EstopState = field(default_factory=EstopState)
 
     def __post_init__(self) -> None:
         self._held: _Held | None = None
-        self._estop = False
+        self.latch = EstopLatch(self.estop_settings, self.restored)
         self._released_at = -math.inf
+        self._disarmed_at: float | None = None  # None: no gate; else since when (s)
+        self._armed: set[str] = set()
+        self._last_from: dict[str, float] = {}  # arrival of each source's last twist (s)
         self._out = np.zeros(3)
         self._counts: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
         self._accepted = 0
@@ -201,15 +225,19 @@ class CommandFilter:
     def offer_twist(self, command: TwistCommand, received_at: float) -> RejectReason | None:
         """Validate a velocity command that arrived at `received_at` (s); None if accepted."""
         values = command.as_tuple()
-        if self._estop or received_at < self._released_at:
+        previous = self._seen(command.source, received_at)
+        if self.latch.engaged or received_at < self._released_at:
             return self._reject(
                 RejectReason.DURING_ESTOP,
-                f"{command.source}: {values} arrived while the e-stop was held",
+                f"{log_safe(command.source)}: {values} arrived while the e-stop was held",
                 received_at,
             )
         rejection = screen_twist(self.config, command)
         if rejection is not None:
             return self._reject(*rejection, received_at)
+        gated = self._gate(command, previous, received_at)
+        if gated is not None:
+            return gated
         if self._held is not None and received_at < self._held.received_at:
             return None  # older than the command in force: latest wins, nothing to do
         ratio = limit_ratio(self.config, values)
@@ -221,16 +249,53 @@ class CommandFilter:
         return None
 
     def offer_estop(self, command: EstopCommand, received_at: float) -> None:
-        """Engage (stop=True) or release (stop=False) the e-stop, as of `received_at` (s)."""
-        if command.stop:
-            if not self._estop:
-                _log.warning("e-stop engaged by %s", command.source)
-            self._estop = True
-            self._held = None
-        elif self._estop:  # a release while not stopped (a periodic state message) is a no-op
-            _log.warning("e-stop released by %s", command.source)
-            self._estop = False
+        """An e-stop message received at `received_at` (s), through the latch's rules."""
+        if self.latch.offer(command, received_at):
             self._released_at = max(self._released_at, received_at)
+            self.disarm(received_at, "e-stop release")
+        if self.latch.engaged:
+            self._held = None
+
+    def disarm(self, at: float, why: str) -> None:
+        """Close the re-arm gate as of `at` (s): after a release or a fault reset, no sender
+        moves the base before it has sent a zero twist or gone stale (rule 1a)."""
+        self._held = None
+        self._disarmed_at = at
+        self._armed.clear()
+        _log.info("%s: velocity commands wait for a zero twist (or silence) per sender", why)
+
+    def _seen(self, source: str, at: float) -> float:
+        """Record a twist of `source` at `at`; returns the arrival of its previous one."""
+        previous = self._last_from.pop(source, -math.inf)
+        self._last_from[source] = max(previous, at)
+        if len(self._last_from) > _MAX_SOURCES:
+            del self._last_from[next(iter(self._last_from))]
+        return previous
+
+    def _gate(self, command: TwistCommand, previous: float, at: float) -> RejectReason | None:
+        since = self._disarmed_at
+        if since is None or command.source in self._armed:
+            return None
+        if at <= since:
+            return self._reject(
+                RejectReason.NOT_REARMED,
+                f"{log_safe(command.source)}: {command.as_tuple()} was sent before the "
+                "release or reset",
+                at,
+            )
+        zero = not any(command.as_tuple())
+        stale = at - max(previous, since) > self.config.stale_timeout
+        if zero or stale:
+            self._armed.add(command.source)
+            if len(self._armed) > _MAX_SOURCES:
+                self._armed.pop()
+            return None
+        return self._reject(
+            RejectReason.NOT_REARMED,
+            f"{log_safe(command.source)}: {command.as_tuple()} after a release or reset; "
+            "send a zero twist first (or stop sending for the stale timeout)",
+            at,
+        )
 
     def count_rejected(self, reason: RejectReason, count: int, detail: str, now: float) -> None:
         """Count `count` commands the edge could not decode (detail: the last error message)."""
@@ -254,9 +319,13 @@ class CommandFilter:
             raise ValueError(f"CommandFilter.step: dt must be a finite number > 0, got {dt!r}")
         if inputs is not None:
             self.ingest(inputs, now)
+        self.latch.watch(now)
+        if self.latch.engaged:
+            self._held = None
+        self._lift_gate(now)
         held = self._held
         age = math.inf if held is None else max(0.0, now - held.received_at)
-        if self._estop:
+        if self.latch.engaged:
             state = CommandState.ESTOP
         elif held is None:
             state = CommandState.NO_COMMAND
@@ -276,7 +345,7 @@ class CommandFilter:
             state=state,
             command_age=age,
             source=None if held is None else held.source,
-            estop=self._estop,
+            estop=self.latch.engaged,
             clamped=bool(held is not None and held.clamped and state is CommandState.ACTIVE),
         )
 
@@ -294,7 +363,26 @@ class CommandFilter:
 
     @property
     def estop(self) -> bool:
-        return self._estop
+        return self.latch.engaged
+
+    @property
+    def gated(self) -> bool:
+        """The re-arm gate is closed (after a release or reset, see rule 1a)."""
+        return self._disarmed_at is not None
+
+    def is_armed(self, source: str) -> bool:
+        """Velocity commands of `source` may move the base (no gate, or it re-armed)."""
+        return self._disarmed_at is None or source in self._armed
+
+    def _lift_gate(self, now: float) -> None:
+        """Open the gate for all once every sender is stale since the release or reset."""
+        since = self._disarmed_at
+        if since is None:
+            return
+        last = max(self._last_from.values(), default=-math.inf)
+        if now - max(since, last) > self.config.stale_timeout:
+            self._disarmed_at = None
+            self._armed.clear()
 
     def counters(self) -> dict[str, int]:
         """Accepted and per-reason rejected counts, for status and telemetry (JSON-ready)."""

@@ -5,7 +5,9 @@ Sections and who parses them:
     [undercarriage] [motors] [bus] [drives]   hw.config (geometry, scaling, CAN, drives)
     [controller]                              ppf_driver.core.controllers.ControllerParams
     [command_filter]                          ppf_driver.service.command_filter.FilterConfig
-    [service]                                 ServiceSettings (loop rate, telemetry, shutdown)
+    [service]                                 ServiceSettings (loop rate, telemetry, shutdown,
+                                              state_dir)
+    [estop]                                   ppf_driver.service.estop.EstopSettings
     [zenoh]                                   ZenohSettings (prefix, ROS 2 topic, config file)
     [dashboard] [teleop]                      kept as tables for the dashboard and teleop
 
@@ -26,6 +28,7 @@ from ppf_driver.core.controllers import ControllerKind, ControllerParams
 from ppf_driver.core.stability import unstable_laws
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.command_filter import FilterConfig
+from ppf_driver.service.estop import EstopSettings
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +43,7 @@ _KNOWN_SECTIONS = {
     "controller",
     "command_filter",
     "service",
+    "estop",
     "zenoh",
     "dashboard",
     "teleop",
@@ -56,6 +60,9 @@ class ServiceSettings:
     start_timeout_s: bring-up time allowed for the drives.
     shutdown_zero_cycles: cycles of zero command on SIGTERM before quick stop and disable
     (longer if the base is still moving, at most shutdown_max_s).
+    state_dir: where the latched e-stop is kept across restarts (None: $STATE_DIRECTORY, else
+    $XDG_STATE_HOME/ppf-driver, else ~/.local/state/ppf-driver; see state_file.py).
+    reset_timeout_s: how long one fault reset may take before it is given up.
     """
 
     rate_hz: float = 50.0
@@ -65,6 +72,8 @@ class ServiceSettings:
     shutdown_zero_cycles: int = 5
     shutdown_max_s: float = 1.5
     dashboard: bool = False
+    state_dir: str | None = None
+    reset_timeout_s: float = 1.5
 
     @property
     def period_s(self) -> float:
@@ -91,6 +100,7 @@ class DriverConfig:
     controller: ControllerParams
     command_filter: FilterConfig
     service: ServiceSettings
+    estop: EstopSettings
     zenoh: ZenohSettings
     dashboard: dict[str, Any]
     teleop: dict[str, Any]
@@ -112,7 +122,9 @@ class DriverConfig:
                 "rate_hz": self.service.rate_hz,
                 "controller": self.service.controller.value,
                 "telemetry_divisor": self.service.telemetry_divisor,
+                "state_dir": self.service.state_dir,
             },
+            "estop": self.estop.summary(),
             "bus": self.hw.bus.spec if hasattr(self.hw.bus, "spec") else str(self.hw.bus),
             "protocol": self.hw.drives.protocol.value,
             "zenoh": {
@@ -154,7 +166,7 @@ def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSet
         v = values.get(key, getattr(ServiceSettings, key))
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(f"{where}.{key}: expected an integer >= 1, got {v!r}")
-    for key in ("start_timeout_s", "shutdown_max_s"):
+    for key in ("start_timeout_s", "shutdown_max_s", "reset_timeout_s"):
         v = values.get(key, getattr(ServiceSettings, key))
         if (
             isinstance(v, bool)
@@ -166,6 +178,9 @@ def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSet
     dash = values.get("dashboard", False)
     if not isinstance(dash, bool):
         raise ConfigError(f"{where}.dashboard: expected true or false, got {dash!r}")
+    state_dir = values.get("state_dir")
+    if state_dir is not None and (not isinstance(state_dir, str) or not state_dir):
+        raise ConfigError(f"{where}.state_dir: expected a directory path, got {state_dir!r}")
     return ServiceSettings(**values)
 
 
@@ -241,6 +256,7 @@ def config_from_document(
             + "; ".join(str(law) for law in unstable)
             + " (raise rate_hz, or soften the gains)"
         )
+    estop = EstopSettings.from_table(_table(doc, "estop", source), f"{source}: estop")
     zenoh_settings = _zenoh_from(_table(doc, "zenoh", source), f"{source}: zenoh", base)
     return DriverConfig(
         source=source,
@@ -249,6 +265,7 @@ def config_from_document(
         controller=controller,
         command_filter=command_filter,
         service=service,
+        estop=estop,
         zenoh=zenoh_settings,
         dashboard=_table(doc, "dashboard", source),
         teleop=_table(doc, "teleop", source),

@@ -8,13 +8,19 @@ publisher thread (``ppf-zenoh-pub``) that encodes the JSON and calls put(), so t
 waits on serialisation or the network. An exception in that thread or in a callback is stored
 and re-raised by `check()`; the loop calls it every cycle.
 
+Every input has a size cap checked on the sample before its bytes are copied or parsed
+(`INPUT_CAPS`); an oversize payload is counted (OVERSIZE), never logged whole. Decoders raise
+only CommandError, whatever the bytes; on the e-stop key anything that is no well-formed
+release engages the stop, whatever went wrong.
+
 Keys (prefix ``ppf`` by default, see ZenohKeys):
 
     {prefix}/cmd_vel                                  in  JSON twist
     {topic}  (default cmd_vel)                        in  CDR twist, zenoh-bridge-ros2dds
     {domain}/{topic}/geometry_msgs::msg::dds_::Twist_/*   in  CDR twist, rmw_zenoh (domain
                                                       * = any ROS_DOMAIN_ID, * = any type hash)
-    {prefix}/estop                                    in  JSON {"stop": bool}
+    {prefix}/estop                                    in  JSON {"stop": bool}, fail safe
+    {prefix}/reset                                    in  JSON {"reset": true}
     {prefix}/odom, {prefix}/state                     out JSON telemetry
     {prefix}/status                                   queryable, JSON
     {prefix}/alive                                    liveliness token while the service runs
@@ -35,11 +41,18 @@ import zenoh
 
 from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.codecs import (
+    ANONYMOUS_ESTOP,
+    CDR_TWIST_BYTES,
+    MAX_JSON_BYTES,
     CommandEncoding,
     EstopCommand,
+    ResetCommand,
     TwistCommand,
+    check_size,
     encode_json,
-    estop_from_json,
+    estop_from_payload,
+    log_safe,
+    reset_from_json,
     twist_from_cdr,
     twist_from_json,
 )
@@ -53,6 +66,18 @@ T = TypeVar("T")
 ROS_TWIST_TYPE = "geometry_msgs::msg::dds_::Twist_"
 ROS_TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
 """rmw_zenoh's type hash of geometry_msgs/msg/Twist (Jazzy and later; used by the client)."""
+
+#: Size caps (bytes) per input, checked on the sample before its payload is copied.
+INPUT_CAPS = {
+    "cmd_vel": MAX_JSON_BYTES,
+    "cmd_vel bridge": CDR_TWIST_BYTES,
+    "cmd_vel rmw": CDR_TWIST_BYTES,
+    "estop": MAX_JSON_BYTES,
+    "reset": MAX_JSON_BYTES,
+    "status query": MAX_JSON_BYTES,
+}
+#: E-stop events kept per cycle (per source the newest engage and the newest release).
+_MAX_ESTOP_SOURCES = 32
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.~]+$")
 
@@ -113,6 +138,10 @@ class ZenohKeys:
         return f"{self.prefix}/estop"
 
     @property
+    def reset(self) -> str:
+        return f"{self.prefix}/reset"
+
+    @property
     def odom(self) -> str:
         return f"{self.prefix}/odom"
 
@@ -134,6 +163,7 @@ class ZenohKeys:
             "cmd_vel_bridge": self.cmd_vel_bridge,
             "cmd_vel_rmw": self.cmd_vel_rmw,
             "estop": self.estop,
+            "reset": self.reset,
             "odom": self.odom,
             "state": self.state,
             "status": self.status,
@@ -162,29 +192,31 @@ class LatestSlot(Generic[T]):
 
 
 class _EstopSlot:
-    """Latest e-stop state, but a stop that was released before the loop looked still counts."""
+    """E-stop events since the last take: per source its newest engage and newest release
+    (so a stop released before the loop looked still counts, and no source's stop hides
+    another's), at most _MAX_ESTOP_SOURCES sources; more engages count as anonymous ones."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._latest: tuple[EstopCommand, float] | None = None
-        self._stop: tuple[EstopCommand, float] | None = None
+        self._events: dict[tuple[str, bool], tuple[EstopCommand, float]] = {}
+        self.dropped_releases = 0
 
     def put(self, command: EstopCommand, at: float) -> None:
-        event = (command, at)
+        key = (command.source, command.stop)
         with self._lock:
-            self._latest = event
-            if command.stop:
-                self._stop = event
+            if key not in self._events and len(self._events) >= 2 * _MAX_ESTOP_SOURCES:
+                if not command.stop:
+                    self.dropped_releases += 1
+                    return
+                command = EstopCommand(True, ANONYMOUS_ESTOP, command.failsafe)
+                key = (ANONYMOUS_ESTOP, True)
+            self._events[key] = (command, at)
 
     def take(self) -> tuple[tuple[EstopCommand, float], ...]:
+        """The events, oldest first."""
         with self._lock:
-            latest, stop = self._latest, self._stop
-            self._latest = self._stop = None
-        if latest is None:
-            return ()
-        if stop is not None and stop is not latest:
-            return (stop, latest)
-        return (latest,)
+            events, self._events = self._events, {}
+        return tuple(sorted(events.values(), key=lambda e: e[1]))
 
 
 class _RejectTally:
@@ -292,13 +324,20 @@ class ZenohIO:
         self._token: zenoh.LivelinessToken | None = None
         self._twist = LatestSlot[tuple[TwistCommand, float]]()
         self._estop = _EstopSlot()
+        self._reset = LatestSlot[tuple[ResetCommand, float]]()
         self._rejects = _RejectTally()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
         self._lock = threading.Lock()
-        self._received: dict[str, int] = {e.value: 0 for e in CommandEncoding} | {"estop": 0}
+        self._received: dict[str, int] = {e.value: 0 for e in CommandEncoding} | {
+            "estop": 0,
+            "reset": 0,
+        }
         self._decode_failures = 0
+        self._oversize: dict[str, int] = dict.fromkeys(INPUT_CAPS, 0)
+        self._estop_failsafe = 0
+        self._reset_rejected = 0
         self._queries = 0
         self._direct_published = {"odom": 0, "state": 0}
 
@@ -321,6 +360,7 @@ class ZenohIO:
                 session.declare_subscriber(k.cmd_vel_bridge, self._on_bridge_twist),
                 session.declare_subscriber(k.cmd_vel_rmw, self._on_rmw_twist),
                 session.declare_subscriber(k.estop, self._on_estop),
+                session.declare_subscriber(k.reset, self._on_reset),
                 session.declare_queryable(k.status, self._on_status_query),
             ]
             # DROP: a slow subscriber never backs up into the service (telemetry is latest-wins).
@@ -385,16 +425,29 @@ class ZenohIO:
         """take_inputs() into `command_filter` (shorthand for the loop)."""
         command_filter.ingest(self.take_inputs(), now)
 
+    def take_reset(self) -> tuple[ResetCommand, float] | None:
+        """The newest valid reset request since the last call (and its arrival time), or None."""
+        return self._reset.take()
+
     def _guard(self, what: str, fn: Callable[[], None]) -> None:
         try:
             fn()
         except CommandError as err:
-            self._rejects.add(reason_for(err), str(err))
+            self._rejects.add(reason_for(err), log_safe(str(err), 200))
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
+
+    def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
+        """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
+        size = len(sample.payload)
+        if size > INPUT_CAPS[what]:
+            with self._lock:
+                self._oversize[what] += 1
+        check_size(size, INPUT_CAPS[what], what)
+        return sample.payload.to_bytes()
 
     def _put_twist(self, command: TwistCommand) -> None:
         with self._lock:
@@ -406,13 +459,15 @@ class ZenohIO:
         self._twist.put((command, self._clock()))
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
-        self._guard("cmd_vel", lambda: self._put_twist(twist_from_json(sample.payload.to_bytes())))
+        self._guard(
+            "cmd_vel", lambda: self._put_twist(twist_from_json(self._payload(sample, "cmd_vel")))
+        )
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         self._guard(
             "cmd_vel bridge",
             lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_BRIDGE)
+                twist_from_cdr(self._payload(sample, "cmd_vel bridge"), CommandEncoding.CDR_BRIDGE)
             ),
         )
 
@@ -420,18 +475,51 @@ class ZenohIO:
         self._guard(
             "cmd_vel rmw",
             lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_RMW)
+                twist_from_cdr(self._payload(sample, "cmd_vel rmw"), CommandEncoding.CDR_RMW)
             ),
         )
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
-        def handle() -> None:
-            command = estop_from_json(sample.payload.to_bytes())
-            self._estop.put(command, self._clock())
-            with self._lock:
-                self._received["estop"] += 1
+        """Fail safe: whatever arrives here and is no well-formed release engages the stop."""
+        at = self._clock()
+        try:
+            if sample.kind is not zenoh.SampleKind.PUT:
+                command = EstopCommand(True, ANONYMOUS_ESTOP, "a delete on the e-stop key")
+            elif len(sample.payload) > INPUT_CAPS["estop"]:
+                with self._lock:
+                    self._oversize["estop"] += 1
+                size, cap = len(sample.payload), INPUT_CAPS["estop"]
+                command = EstopCommand(
+                    True, ANONYMOUS_ESTOP, f"payload of {size} bytes, longer than {cap}"
+                )
+            else:
+                command = estop_from_payload(sample.payload.to_bytes())
+        except Exception as err:  # still a stop, whatever failed
+            command = EstopCommand(True, ANONYMOUS_ESTOP, f"undecodable ({type(err).__name__})")
+        self._estop.put(command, at)
+        with self._lock:
+            self._received["estop"] += 1
+            if command.failsafe is not None:
+                self._estop_failsafe += 1
 
-        self._guard("estop", handle)
+    def _on_reset(self, sample: zenoh.Sample) -> None:
+        at = self._clock()
+        with self._lock:
+            self._received["reset"] += 1
+        try:
+            command = reset_from_json(self._payload(sample, "reset"))
+        except CommandError as err:
+            with self._lock:
+                self._reset_rejected += 1
+                n = self._reset_rejected
+            if n <= 3 or n % 100 == 0:  # never a log line per message of a flood
+                _log.warning("reset ignored (%d so far): %s", n, log_safe(str(err), 200))
+            return
+        except Exception as err:
+            _log.exception("zenoh callback reset failed")
+            self._callback_error = err
+            return
+        self._reset.put((command, at))
 
     # ---------------------------------------------------------------------------- status
 
@@ -442,6 +530,9 @@ class ZenohIO:
                 "received": dict(self._received),
                 "decode_failures": self._decode_failures,
                 "status_queries": self._queries,
+                "oversize": dict(self._oversize),
+                "estop_failsafe": self._estop_failsafe,
+                "reset_rejected": self._reset_rejected,
             }
         out["twist_replaced"] = self._twist.replaced
         if self._pub_thread is not None:
@@ -457,6 +548,13 @@ class ZenohIO:
     def _on_status_query(self, query: zenoh.Query) -> None:
         with self._lock:
             self._queries += 1
+        payload_in = query.payload
+        if payload_in is not None and len(payload_in) > INPUT_CAPS["status query"]:
+            with self._lock:
+                self._oversize["status query"] += 1
+            cap = INPUT_CAPS["status query"]
+            query.reply_err(f"query payload of {len(payload_in)} bytes, longer than {cap}")
+            return
         try:
             status: dict[str, Any] = dict(self._status_provider() if self._status_provider else {})
             status["zenoh"] = self.stats()

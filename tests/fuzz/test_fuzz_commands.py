@@ -111,6 +111,7 @@ def test_json_twist_objects_decode_exactly_when_valid(obj: dict[str, Any]) -> No
         and ("stamp" not in obj or _finite_number(obj["stamp"]))
         and isinstance(source, str)
         and 0 < len(source) <= 64
+        and source.isprintable()  # no newline or control character: it gets logged
     )
     assert (cmd is not None) == valid, (obj, cmd)
     if cmd is not None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import math
+import tempfile
 import threading
 import time
 import tomllib
@@ -264,6 +265,8 @@ def service_config(
     doc = copy.deepcopy(doc)
     doc["bus"]["channel"] = f"virtual:{channel}"
     doc["drives"].update(RIG_DRIVES)
+    # Each rig keeps its latched e-stop in a directory of its own unless a test shares one.
+    doc.setdefault("service", {})["state_dir"] = tempfile.mkdtemp(prefix="ppf-state-")
     for section, values in overrides.items():
         doc.setdefault(section, {}).update(values)
     return config_from_document(doc, str(path), path.parent)

@@ -303,6 +303,17 @@ def is_emcy_of(node: int) -> Callable[[can.Message], bool]:
 
 
 # ------------------------------------------------------------------------------ recovery
+def rearm(rig: Rig) -> None:
+    """After a reset or release: a zero twist re-arms the client's commands (the gate)."""
+    source = rig.client.source
+    end = time.monotonic() + DEADLINE
+    while not rig.service.filter.is_armed(source):
+        if time.monotonic() > end:
+            raise AssertionError("the client's zero twist never re-armed its commands")
+        rig.client.send_twist(0.0, 0.0, 0.0)
+        time.sleep(0.02)
+
+
 def reset_and_drive(rig: Rig, clear: Callable[[], None] | None = None) -> float:
     """Clear the cause, put {prefix}/reset until the chain is back, drive again.
 
@@ -323,6 +334,7 @@ def reset_and_drive(rig: Rig, clear: Callable[[], None] | None = None) -> float:
         time.sleep(0.05)
         if time.monotonic() - t0 > 2.0 and chain(rig) is DriveChainState.FAULT:
             rig.client.put(key, RESET)  # the figure still counts from the first reset
+    rearm(rig)
     with commanding(rig):
         wait_for(lambda: all_motors_turning(rig), "every motor turning again after the reset")
     return time.monotonic() - t0

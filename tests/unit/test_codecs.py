@@ -11,21 +11,31 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ppf_driver.errors import CommandError, MalformedCommandError, NonFiniteCommandError
+from ppf_driver.errors import (
+    CommandError,
+    MalformedCommandError,
+    NonFiniteCommandError,
+    OversizeCommandError,
+)
 from ppf_driver.service.codecs import (
     CDR_TWIST_BYTES,
     CommandEncoding,
+    EstopCommand,
     OdomMessage,
     TwistCommand,
     decode_json,
     encode_json,
     estop_from_json,
+    estop_from_payload,
     estop_to_json,
+    log_safe,
     odom_from_json,
+    reset_from_json,
     twist_from_cdr,
     twist_from_json,
     twist_to_cdr,
     twist_to_json,
+    valid_source,
 )
 
 # Two shared cores: no deadline, no slowness health check (these tests are about outcomes).
@@ -273,3 +283,64 @@ def test_arbitrary_json_objects_decode_finite_or_raise_command_error(obj: dict) 
         pass
     else:
         assert stop.stop is obj["stop"]
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b'{"stop": true, "source": null}',
+        b'{"stop": false, "source": null}',
+        b'{"stop": false, "source": ""}',
+        b'{"stop": false, "source": "' + b"x" * 65 + b'"}',
+        b'{"stop": 1}',
+        b'{"stop": 0}',
+        b'{"stop": "false"}',
+        b'{"stop": false, "source": "a\\nb"}',
+        b'{"stop": false, "extra": 1}',
+        b'{"stop": false, "source": "pad' + b" " * 1100 + b'"}',
+        b"garbage",
+        b"\xff\xfe",
+        b"",
+        b"[" * 100_000 + b"]" * 100_000,
+    ],
+)
+def test_estop_payload_fails_safe(payload: bytes) -> None:
+    """Anything on the e-stop key that is not a well-formed release engages the stop."""
+    cmd = estop_from_payload(payload)
+    assert cmd.stop is True and cmd.failsafe is not None
+    assert valid_source(cmd.source)
+
+
+def test_estop_payload_keeps_a_valid_source_and_releases_only_when_well_formed() -> None:
+    assert estop_from_payload(b'{"stop": 1, "source": "pendant"}').source == "pendant"
+    release = estop_from_payload(b'{"stop": false, "source": "pendant"}')
+    assert release == EstopCommand(False, "pendant")
+    assert estop_from_payload(b'{"stop": true}') == EstopCommand(True, "estop")
+
+
+def test_reset_decoder_caps_and_deep_nesting() -> None:
+    assert reset_from_json(b'{"reset": true, "source": "op"}').source == "op"
+    with pytest.raises(OversizeCommandError):
+        reset_from_json(b'{"reset": true, "pad": "' + b"x" * 2000 + b'"}')
+    for bad in (b'{"reset": 1}', b"[" * 100_000, b"\xff", b'{"reset": true, "source": "a\\rb"}'):
+        with pytest.raises(MalformedCommandError):
+            reset_from_json(bad)
+
+
+def test_decoders_turn_any_error_into_a_command_error() -> None:
+    import sys
+
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(120)  # 300-deep nesting fits the size cap and overflows the stack
+    try:
+        with pytest.raises(MalformedCommandError):
+            twist_from_json(b"[" * 300 + b"]" * 300)
+        assert estop_from_payload(b"[" * 300 + b"]" * 300).stop is True
+    finally:
+        sys.setrecursionlimit(limit)
+
+
+def test_log_safe_escapes_and_caps() -> None:
+    assert log_safe("a\nb") == "a\\nb"
+    assert "\n" not in log_safe("x\n" * 100) and log_safe("x" * 200).endswith("(200 chars)")
+    assert log_safe("line\u2028sep") == "line\\u2028sep"

@@ -21,6 +21,7 @@ from ppf_driver.service.command_filter import (
     ramp_twist,
     reason_for,
 )
+from ppf_driver.service.estop import DeadmanStation, EstopSettings, ReleaseRefusal
 
 DT = 0.02
 # Large accelerations: the output equals the request after one step unless a test wants a ramp.
@@ -176,9 +177,15 @@ def test_estop_holds_until_released_and_needs_a_fresh_command() -> None:
     assert f.offer_twist(twist(0.3), 1.99) is RejectReason.DURING_ESTOP
     out = f.step(2.01, DT)
     assert out.state is CommandState.NO_COMMAND and not out.twist.any()
-    assert f.offer_twist(twist(0.1), 2.02) is None
-    assert f.step(2.03, DT).twist[0] == pytest.approx(0.1)
+    # the re-arm gate: the sender still streaming its command does not restart the base ...
+    assert f.offer_twist(twist(0.1), 2.02) is RejectReason.NOT_REARMED
+    assert not f.step(2.025, DT).twist.any()
+    # ... until it sent a zero twist, then a new command
+    assert f.offer_twist(twist(0.0), 2.03) is None
+    assert f.offer_twist(twist(0.1), 2.04) is None
+    assert f.step(2.05, DT).twist[0] == pytest.approx(0.1)
     assert f.rejected[RejectReason.DURING_ESTOP] == 2
+    assert f.rejected[RejectReason.NOT_REARMED] == 1
 
 
 def test_periodic_release_messages_do_not_reject_commands() -> None:
@@ -226,8 +233,10 @@ def test_ingest_stop_then_release_in_one_batch() -> None:
     f.offer_twist(twist(0.3), 0.0)
     batch = InputBatch(estop=((EstopCommand(True), 0.01), (EstopCommand(False), 0.015)))
     out = f.step(0.02, DT, batch)
-    # the stop dropped the held command, the release does not bring it back
-    assert out.state is CommandState.NO_COMMAND and not out.twist.any()
+    # the stop dropped the held command; a release 5 ms after the stop is refused (stopping
+    # wins within release_quiet_s), so the stop holds
+    assert out.state is CommandState.ESTOP and not out.twist.any()
+    assert f.latch.refused()[ReleaseRefusal.STOP_STILL_SENT] == 1
 
 
 def test_reason_for_decoder_errors() -> None:
@@ -313,3 +322,60 @@ def test_output_always_finite_within_limits_and_ramped(events: list) -> None:
         if out.estop:
             assert out.state is CommandState.ESTOP and not out.requested.any()
         prev = out.twist
+
+
+def test_release_needs_quiet_after_the_last_stop_message() -> None:
+    """Stopping wins: a release within release_quiet_s of any stop message is refused."""
+    f = CommandFilter(FAST, EstopSettings(release_quiet_s=0.5))
+    for i in range(10):  # a stop sender at 5 Hz, and release spam in between
+        f.offer_estop(EstopCommand(True, "pendant"), i * 0.2)
+        f.offer_estop(EstopCommand(False, "pendant"), i * 0.2 + 0.1)
+        assert f.step(i * 0.2 + 0.15, DT).estop
+    refused = f.latch.refused()
+    assert refused[ReleaseRefusal.STOP_STILL_SENT] == 10
+    f.offer_estop(EstopCommand(False, "pendant"), 2.35)  # after the sender went quiet
+    assert not f.step(2.36, DT).estop
+
+
+def test_release_only_by_the_engager_or_a_release_station() -> None:
+    f = CommandFilter(FAST, EstopSettings(release_stations=("supervisor",), release_quiet_s=0.1))
+    f.offer_estop(EstopCommand(True, "pendant"), 0.0)
+    f.offer_estop(EstopCommand(True, "dashboard"), 0.0)
+    f.offer_estop(EstopCommand(False, "intruder"), 1.0)
+    assert f.estop and f.latch.refused()[ReleaseRefusal.NOT_ENGAGER] == 1
+    f.offer_estop(EstopCommand(False, "pendant"), 1.1)
+    assert f.estop  # the dashboard still holds it
+    f.offer_estop(EstopCommand(False, "supervisor"), 1.2)
+    assert not f.estop and f.gated  # released; the re-arm gate is closed
+
+
+def test_deadman_station_silence_engages() -> None:
+    station = DeadmanStation("pendant", 0.3)
+    f = CommandFilter(FAST, EstopSettings(deadman=(station,), release_quiet_s=0.1))
+    f.step(0.0, DT)  # watched from the first cycle
+    for t in (0.1, 0.2, 0.3, 0.4):
+        f.offer_estop(EstopCommand(False, "pendant"), t)
+        assert not f.step(t, DT).estop
+    assert not f.step(0.7, DT).estop
+    assert f.step(0.71, DT).estop  # 0.31 s of silence
+    assert f.latch.summary()["holders"][0]["source"] == "pendant"
+    f.offer_estop(EstopCommand(False, "pendant"), 1.0)  # back: its release is its own
+    assert not f.step(1.0, DT).estop
+
+
+def test_reset_disarms_until_a_zero_or_silence_per_source() -> None:
+    f = CommandFilter(FAST)
+    for i in range(10):
+        f.offer_twist(twist(0.3, source="teleop"), i * DT)
+    f.disarm(0.2, "fault reset")
+    assert not f.step(0.2, DT).twist.any()  # the held command is gone
+    assert f.offer_twist(twist(0.3, source="teleop"), 0.21) is RejectReason.NOT_REARMED
+    # another sender that starts after the reset moves only after its own zero, or silence
+    assert f.offer_twist(twist(0.2, source="nav"), 0.22) is RejectReason.NOT_REARMED
+    assert f.offer_twist(twist(0.2, source="nav"), 0.8) is None  # stale since 0.22 + 0.5
+    for t in (0.4, 0.6):  # teleop streams on: never stale, never re-armed
+        assert f.offer_twist(twist(0.3, source="teleop"), t) is RejectReason.NOT_REARMED
+    assert f.is_armed("nav") and not f.is_armed("teleop")
+    assert f.offer_twist(twist(0.3, source="teleop"), 0.81) is RejectReason.NOT_REARMED
+    assert f.offer_twist(twist(0.0, source="teleop"), 0.83) is None  # its zero re-arms it
+    assert f.offer_twist(twist(0.3, source="teleop"), 0.85) is None
