@@ -260,6 +260,7 @@ class CommandFilter:
         """Close the re-arm gate as of `at` (s): after a release or a fault reset, no sender
         moves the base before it has sent a zero twist or gone stale (rule 1a)."""
         self._held = None
+        self._out = np.zeros(3)  # the base stands (a fault or stop): the ramp starts at rest
         self._disarmed_at = at
         self._armed.clear()
         _log.info("%s: velocity commands wait for a zero twist (or silence) per sender", why)

@@ -483,7 +483,7 @@ class ZenohIO:
         """Fail safe: whatever arrives here and is no well-formed release engages the stop."""
         at = self._clock()
         try:
-            if sample.kind is not zenoh.SampleKind.PUT:
+            if sample.kind != zenoh.SampleKind.PUT:
                 command = EstopCommand(True, ANONYMOUS_ESTOP, "a delete on the e-stop key")
             elif len(sample.payload) > INPUT_CAPS["estop"]:
                 with self._lock:

@@ -272,6 +272,19 @@ def test_estop_stops_and_holds_until_released(service: ZenohIO, client: PpfClien
     out = f.step(time.monotonic(), 0.02)
     assert out.state is CommandState.NO_COMMAND  # the release alone moves nothing
     assert not out.twist.any()
+    # the re-arm gate: the old command, still streamed, does not move the base ...
+    wait_for(
+        fed(lambda: f.rejected[RejectReason.NOT_REARMED] > 0),
+        "the streamed command rejected after the release",
+        lambda: client.send_twist(0.4, 0.0, 0.0),
+    )
+    assert not f.step(time.monotonic(), 0.02).twist.any()
+    # ... a zero twist re-arms the sender, then a new command moves it
+    wait_for(
+        fed(lambda: f.is_armed(client.source)),
+        "the zero twist re-arming the sender",
+        lambda: client.send_twist(0.0, 0.0, 0.0),
+    )
     wait_for(
         fed(lambda: f.step(time.monotonic(), 0.02).twist[0] > 0),
         "motion after the release",
@@ -293,7 +306,7 @@ def test_garbage_is_counted_and_never_passed_on(service: ZenohIO, client: PpfCli
             b"\x00\x01\x00\x00" + bytes.fromhex("000000000000f87f") + bytes(40),
         ),
         (client.keys.cmd_vel_rmw_publish(), b"\x00\x07\x00\x00" + bytes(48)),
-        (client.keys.estop, b'{"stop": "yes"}'),
+        (client.keys.cmd_vel, b'{"vx": 0.1, "vy": 0, "wz": 0, "pad": "' + b"x" * 2000 + b'"}'),
     ]
     for key, payload in garbage:
         client.put(key, payload)
@@ -303,19 +316,27 @@ def test_garbage_is_counted_and_never_passed_on(service: ZenohIO, client: PpfCli
         service.feed(f, time.monotonic())
         r = f.rejected
         return (
-            r[RejectReason.MALFORMED] >= 5
+            r[RejectReason.MALFORMED] >= 4
             and r[RejectReason.NON_FINITE] >= 2
             and r[RejectReason.OUT_OF_RANGE] >= 1
+            and r[RejectReason.OVERSIZE] >= 1
         )
 
     wait_for(counted, "all rejections counted")
-    assert f.rejected[RejectReason.MALFORMED] == 5
+    assert f.rejected[RejectReason.MALFORMED] == 4
     assert f.rejected[RejectReason.NON_FINITE] == 2
+    assert f.rejected[RejectReason.OVERSIZE] == 1
+    assert service.stats()["oversize"]["cmd_vel"] == 1
     assert f.accepted == 0
     out = f.step(time.monotonic(), 0.02)
     assert out.state is CommandState.NO_COMMAND
     assert not out.twist.any()
     assert service.stats()["decode_failures"] == 7
+    # garbage on the e-stop key is no rejection: it engages the stop (fail safe)
+    client.put(client.keys.estop, b'{"stop": "yes"}')
+    wait_for(lambda: (service.feed(f, time.monotonic()), f.estop)[1], "the fail-safe stop")
+    assert service.stats()["estop_failsafe"] == 1
+    assert f.latch.summary()["failsafe_engages"] == 1
     service.check()  # decode failures are not service errors
     # and the service keeps serving
     command, _ = receive_twist(service, lambda: client.send_twist(0.1, 0.0, 0.0))
@@ -543,7 +564,12 @@ def test_estop_slot_keeps_a_stop_released_before_the_loop_looked() -> None:
     assert [(c.stop, t) for c, t in slot.take()] == [(False, 2.0)]
     slot.put(EstopCommand(False), 3.0)
     slot.put(EstopCommand(True), 3.1)
-    assert [(c.stop, t) for c, t in slot.take()] == [(True, 3.1)]
+    assert [(c.stop, t) for c, t in slot.take()] == [(False, 3.0), (True, 3.1)]
+    # one source's stop never hides another's; per source the newest of each kind
+    slot.put(EstopCommand(True, "a"), 4.0)
+    slot.put(EstopCommand(True, "b"), 4.1)
+    slot.put(EstopCommand(True, "a"), 4.2)
+    assert [(c.source, t) for c, t in slot.take()] == [("b", 4.1), ("a", 4.2)]
 
 
 def test_keys_validation() -> None:
