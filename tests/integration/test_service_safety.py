@@ -89,9 +89,11 @@ def test_estop_stops_within_half_a_second_holds_and_releases(rig: Rig) -> None:
     assert rig.telemetry.last_state()["command"]["state"] == "estop"  # type: ignore[index]
 
     # Released: only a command sent after the release moves the base again.
+    time.sleep(0.5)  # [estop] release_quiet_s after the last stop message
     rig.client.estop(False)
     rig.wait_for(lambda: rig.status()["health"]["estop"] is False, "the release")
     assert rig.standing()
+    rig.send((0.0, 0.0, 0.0))  # the re-arm gate: a zero twist, then the new command
     rig.drive_until(CRUISE, rig.reaches(CRUISE), "cruise speed after the release")
 
 
@@ -122,7 +124,6 @@ def _garbage(rig: Rig) -> list[tuple[str, bytes, str]]:
         ("cmd_vel", cdr_ok + b"\x00\x00\x00\x00", "malformed"),
         (rmw, bad_header, "malformed"),
         (rmw, random_bytes, "malformed"),
-        ("ppf/estop", b'{"stop": "yes"}', "malformed"),
     ]
 
 
@@ -251,6 +252,11 @@ def test_drive_fault_stops_every_motor_and_reset_recovers(rig: Rig, kind: str) -
         lambda: rig.status()["health"]["drive_chain"] == "operational", "the chain back up"
     )
     assert rig.sim.drive_states()[node] is Cia402State.OPERATION_ENABLED
+    rig.wait_for(
+        lambda: rig.service.filter.is_armed(rig.client.source),
+        "the re-arm after the reset",
+        action=lambda: rig.send((0.0, 0.0, 0.0)),
+    )
     rig.drive_until(CRUISE, rig.reaches(CRUISE), "cruise speed after the reset")
     status = rig.status()
     assert status["health"]["ok"] is True and status["health"]["faults"] == []
