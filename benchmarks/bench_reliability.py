@@ -10,7 +10,9 @@ Time to safe stop: from the injection to every one of the eight motor shafts bel
 last minus first motor stop. Detected: injection to the drive chain leaving OPERATIONAL.
 Recovery: first ``ppf/reset`` (or restart) to every motor turning again under the command.
 
-    .venv/bin/python benchmarks/bench_reliability.py [--rows all|faults|load] [--json FILE]
+    .venv/bin/python benchmarks/bench_reliability.py [--rows all|faults|load|stop] [--json FILE]
+
+``--rows stop``: the probes of issue 12 (tests/reliability/stop_probes.py).
 
 2 shared cores: os.getloadavg() is printed with every figure.
 """
@@ -232,9 +234,27 @@ def print_tables(rows: list[h.FaultRow], load: dict[str, Any]) -> None:
                 )
 
 
+def stop_rows(drives: dict[str, Any]) -> dict[str, Any]:
+    from tests.reliability.stop_probes import PROBES
+
+    out: dict[str, Any] = {}
+    rig = _rig(drives)
+    try:
+        for name, probe in PROBES.items():
+            try:
+                _ready(rig)
+                out[name] = probe(rig) | {"load": h.loadavg()}
+            except AssertionError as err:
+                out[name] = {"failed": str(err)}
+            print(f"  {name}: {out[name]}", flush=True)
+    finally:
+        rig.close()
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rows", choices=["all", "faults", "load"], default="all")
+    parser.add_argument("--rows", choices=["all", "faults", "load", "stop"], default="all")
     parser.add_argument("--rig-supervision", action="store_true", help="the test rig's tolerances")
     parser.add_argument("--json", type=Path, help="write the raw figures here")
     parser.add_argument(
@@ -242,6 +262,8 @@ def main() -> int:
     )
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    # The service's state directory (the latched e-stop): a fresh one, never the user's.
+    os.environ["STATE_DIRECTORY"] = tempfile.mkdtemp(prefix="ppf-bench-state-")
     # The simulator shares this process's GIL with the loop: with the default 5 ms switch
     # interval a thread waits longer for the GIL than the packaged 4 ms TPDO answer timeout.
     sys.setswitchinterval(args.switch_interval)
@@ -253,6 +275,7 @@ def main() -> int:
     )
     rows = fault_rows(drives) if args.rows in ("all", "faults") else []
     load = load_rows(drives) if args.rows in ("all", "load") else {}
+    stop = stop_rows(drives) if args.rows in ("all", "stop") else {}
     print_tables(rows, load)
     if args.json:
         data = {
@@ -262,6 +285,7 @@ def main() -> int:
                 for r in rows
             ],
             "load": load,
+            "stop": stop,
         }
         args.json.write_text(json.dumps(data, indent=1, default=str))
     return 0

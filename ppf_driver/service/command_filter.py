@@ -157,11 +157,13 @@ class InputBatch:
     twist: the newest decoded velocity command and its arrival time (s), or None.
     estop: e-stop events (command, arrival time), oldest first (at most a few).
     rejections: decoder failures: (reason, count, last message) per reason.
+    zero: the newest zero twist, if a newer twist replaced it (it re-arms its sender).
     """
 
     twist: tuple[TwistCommand, float] | None = None
     estop: tuple[tuple[EstopCommand, float], ...] = ()
     rejections: tuple[tuple[RejectReason, int, str], ...] = ()
+    zero: tuple[TwistCommand, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -309,6 +311,8 @@ class CommandFilter:
             self.count_rejected(reason, count, detail, now)
         for command, at in inputs.estop:
             self.offer_estop(command, at)
+        if inputs.zero is not None:
+            self.offer_twist(*inputs.zero)
         if inputs.twist is not None:
             self.offer_twist(*inputs.twist)
 

@@ -323,6 +323,7 @@ class ZenohIO:
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
         self._twist = LatestSlot[tuple[TwistCommand, float]]()
+        self._zero = LatestSlot[tuple[TwistCommand, float]]()
         self._estop = _EstopSlot()
         self._reset = LatestSlot[tuple[ResetCommand, float]]()
         self._rejects = _RejectTally()
@@ -419,7 +420,11 @@ class ZenohIO:
 
     def take_inputs(self) -> InputBatch:
         """Everything received since the last call (newest twist, e-stop events, rejections)."""
-        return InputBatch(self._twist.take(), self._estop.take(), self._rejects.take())
+        zero = self._zero.take()
+        twist = self._twist.take()
+        return InputBatch(
+            twist, self._estop.take(), self._rejects.take(), None if zero is twist else zero
+        )
 
     def feed(self, command_filter: CommandFilter, now: float) -> None:
         """take_inputs() into `command_filter` (shorthand for the loop)."""
@@ -456,7 +461,10 @@ class ZenohIO:
         if rejection is not None:
             self._rejects.add(*rejection)
             return
-        self._twist.put((command, self._clock()))
+        event = (command, self._clock())
+        if not any(command.as_tuple()):
+            self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
+        self._twist.put(event)
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
         self._guard(

@@ -121,7 +121,7 @@ def _garbage(rig: Rig) -> list[tuple[str, bytes, str]]:
         ("ppf/cmd_vel", b"\xff\xfe\x00garbage", "malformed"),
         ("ppf/cmd_vel", b"", "malformed"),
         ("cmd_vel", cdr_ok[:40], "malformed"),
-        ("cmd_vel", cdr_ok + b"\x00\x00\x00\x00", "malformed"),
+        ("cmd_vel", cdr_ok + b"\x00\x00\x00\x00", "oversize"),  # over the 52-byte cap
         (rmw, bad_header, "malformed"),
         (rmw, random_bytes, "malformed"),
     ]

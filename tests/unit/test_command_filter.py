@@ -379,3 +379,13 @@ def test_reset_disarms_until_a_zero_or_silence_per_source() -> None:
     assert f.offer_twist(twist(0.3, source="teleop"), 0.81) is RejectReason.NOT_REARMED
     assert f.offer_twist(twist(0.0, source="teleop"), 0.83) is None  # its zero re-arms it
     assert f.offer_twist(twist(0.3, source="teleop"), 0.85) is None
+
+
+def test_a_zero_replaced_within_one_cycle_still_rearms() -> None:
+    """The edge keeps the newest zero aside: zero then cruise in one cycle re-arms and moves."""
+    f = CommandFilter(FAST)
+    f.disarm(1.0, "fault reset")
+    batch = InputBatch(twist=(twist(0.2), 1.02), zero=(twist(0.0), 1.01))
+    assert f.step(1.03, DT, batch).twist[0] == pytest.approx(0.2)
+    f.disarm(2.0, "fault reset")
+    assert not f.step(2.03, DT, InputBatch(twist=(twist(0.2), 2.02))).twist.any()
