@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from hw.driver import UndercarriageDriver
-from hw.types import DriveChainState
+from hw.types import DriveChainState, WheelMeasurements
 from ppf_driver.core import (
     rolling_from_drive_rates,
     singular_points,
@@ -72,6 +72,8 @@ _STOPPING = (CommandState.ESTOP, CommandState.STALE)
 #: or motor rolling rate (rad/s), or while it is commanded to move.
 _MOVING_SPEED = 0.01
 _MOVING_ROLLING = 0.05
+#: Feedback older than this (s) says nothing about whether a motor still turns.
+_FEEDBACK_STALE_S = 0.25
 
 
 class ResetState(enum.Enum):
@@ -319,18 +321,7 @@ class DriverService:
         self._cycle_count += 1
         request = self.zenoh.take_reset()
         if request is not None:
-            speed = max(
-                float(np.hypot(measured_twist[0], measured_twist[1])),
-                abs(float(measured_twist[2])) * self.undercarriage.d_max,
-            )
-            commanded = self._speed(command.twist) if operational else 0.0
-            moving = (
-                max(speed, commanded)
-                if speed > _MOVING_SPEED
-                or commanded > _MOVING_SPEED
-                or float(np.max(np.abs(rolling))) > _MOVING_ROLLING
-                else None
-            )
+            moving = self._moving(meas, command.twist if operational else np.zeros(3))
             self._request_reset(request, now, moving)
 
         if self._cycle_count % self.config.service.telemetry_divisor == 0:
@@ -375,6 +366,21 @@ class DriverService:
         rho = self.controller.rho_law.rho
         if abs(rho) > bound:
             self.controller.rho_law.reset(bound if rho > 0 else -bound)
+
+    def _moving(self, meas: WheelMeasurements, commanded: np.ndarray) -> float | None:
+        """The base's speed (m/s) if it moves or is commanded to, else None. Motors whose
+        feedback is older than _FEEDBACK_STALE_S (a silent drive) do not count: their last
+        rate is not news."""
+        live_s = meas.steer_age < _FEEDBACK_STALE_S
+        live_d = meas.drive_age < _FEEDBACK_STALE_S
+        steer_rate = np.where(live_s, meas.steer_rate, 0.0)
+        drive_rate = np.where(live_d, meas.drive_rate, 0.0)
+        rolling = rolling_from_drive_rates(self.undercarriage, drive_rate, steer_rate)
+        twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
+        speed = max(self._speed(twist), self._speed(commanded))
+        if speed > _MOVING_SPEED or float(np.max(np.abs(rolling))) > _MOVING_ROLLING:
+            return speed
+        return None
 
     def _speed(self, twist: np.ndarray) -> float:
         return max(

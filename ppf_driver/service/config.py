@@ -122,7 +122,6 @@ class DriverConfig:
                 "rate_hz": self.service.rate_hz,
                 "controller": self.service.controller.value,
                 "telemetry_divisor": self.service.telemetry_divisor,
-                "state_dir": self.service.state_dir,
             },
             "estop": self.estop.summary(),
             "bus": self.hw.bus.spec if hasattr(self.hw.bus, "spec") else str(self.hw.bus),
