@@ -398,6 +398,9 @@ class DriverService:
             self._set_reset_report(ResetState.REFUSED, command, now, refusal)
             return
         log.warning("fault reset requested by %s", who)
+        # The re-arm gate closes now: a zero twist sent from here on (during the reset too)
+        # re-arms its sender; one streaming the old command stays held.
+        self.filter.disarm(now, "fault reset")
         self._set_reset_report(ResetState.RUNNING, command, now, "recovering the drives")
         thread = threading.Thread(
             target=self._run_reset, args=(command,), name="ppf-reset", daemon=True
@@ -428,7 +431,7 @@ class DriverService:
             return
         self.controller.reset(steer_angle)
         self._held_for_fault = False
-        self.filter.disarm(now, "fault reset")
+        self.filter.restart_ramp()
         log.warning("fault reset done: drives operational")
         self._set_reset_report(ResetState.DONE, command, now, "drives operational")
 

@@ -9,10 +9,11 @@ Rules, in order:
    window, deadman stations) is engaged the target is zero (ramped with the e-stop
    decelerations); the command held before the stop is dropped, and every velocity command
    that arrived before the release is rejected (DURING_ESTOP).
-1a. Re-arm gate: after a release, or a fault reset (`disarm`), the held command is dropped and
-   a source's velocity commands are rejected (NOT_REARMED) until that source has sent a zero
-   twist (which passes) or has gone stale (nothing from it for stale_timeout, after the
-   release or reset): a sender still streaming the old command does not restart the base.
+1a. Re-arm gate: after a release, or once a fault reset is accepted (`disarm`), the held
+   command is dropped and a source's velocity commands are rejected (NOT_REARMED) until that
+   source has sent a zero twist (which passes) or has gone stale (nothing from it for
+   stale_timeout, after the release or reset): a sender still streaming the old command does
+   not restart the base.
 2. Validation of each velocity command: non-finite -> NON_FINITE; over the twist limits by a
    ratio r = max(|(vx, vy)|/max_linear_speed, |wz|/max_angular_speed):
    r <= 1 passes; 1 < r <= 1 + clamp_margin is scaled down by 1/r (all three components by one
@@ -266,6 +267,10 @@ class CommandFilter:
         self._disarmed_at = at
         self._armed.clear()
         _log.info("%s: velocity commands wait for a zero twist (or silence) per sender", why)
+
+    def restart_ramp(self) -> None:
+        """The base stands (a fault reset is done): the output ramps up from rest."""
+        self._out = np.zeros(3)
 
     def _seen(self, source: str, at: float) -> float:
         """Record a twist of `source` at `at`; returns the arrival of its previous one."""
