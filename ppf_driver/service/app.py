@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from hw.driver import UndercarriageDriver
-from hw.types import DriveChainState, WheelMeasurements
+from hw.types import DriveChainState
 from ppf_driver.core import (
     rolling_from_drive_rates,
     singular_points,
@@ -46,6 +46,13 @@ from ppf_driver.service.codecs import ResetCommand, log_safe
 from ppf_driver.service.command_filter import CommandFilter, CommandState, screen_twist
 from ppf_driver.service.config import DriverConfig
 from ppf_driver.service.loop import FixedRateLoop
+from ppf_driver.service.reset import (
+    ResetReport,
+    ResetState,
+    ResetWorker,
+    moving_speed,
+    reset_refusal,
+)
 from ppf_driver.service.state_file import (
     ESTOP_FILE,
     StateWriter,
@@ -67,39 +74,6 @@ _STATUS_EVERY = 10
 #: instead of the slow exponential tail of the rho law (measured: 0.3 m/s still at 0.046 m/s
 #: 0.5 s after an e-stop without this).
 _STOPPING = (CommandState.ESTOP, CommandState.STALE)
-
-#: The base counts as moving for a reset above this measured speed (m/s, and rad/s * d_max)
-#: or motor rolling rate (rad/s), or while it is commanded to move.
-_MOVING_SPEED = 0.01
-_MOVING_ROLLING = 0.05
-#: Feedback older than this (s) says nothing about whether a motor still turns.
-_FEEDBACK_STALE_S = 0.25
-
-
-class ResetState(enum.Enum):
-    """What became of the last fault reset request."""
-
-    NONE = "none"
-    RUNNING = "running"
-    DONE = "done"
-    FAILED = "failed"
-    REFUSED = "refused"
-
-
-def reset_refusal(chain: DriveChainState, moving: float | None, running: bool) -> str | None:
-    """Why a reset request must be refused now, or None (pure).
-
-    moving: the base's speed (m/s) if it moves, else None.
-    """
-    if running:
-        return "a reset is already running"
-    if moving is not None:
-        return f"the base moves ({moving:.3f} m/s): stop it first"
-    if chain is DriveChainState.OPERATIONAL:
-        return "nothing to reset: the drive chain is operational"
-    if chain not in (DriveChainState.FAULT, DriveChainState.HALTED):
-        return f"the drive chain is {chain.value}"
-    return None
 
 
 class ServiceMode(enum.Enum):
@@ -177,9 +151,10 @@ class DriverService:
         self._status_snapshot: dict[str, Any] = {"mode": self.mode.value}
         self._cycle_count = 0
         self._held_for_fault = False
-        self._reset_thread: threading.Thread | None = None
-        self._reset_result: tuple[ResetCommand, BaseException | None] | None = None
-        self._reset_report: dict[str, Any] = {"state": ResetState.NONE.value}
+        self._reset = ResetWorker(
+            partial(self.driver.reset_faults, timeout_s=config.service.reset_timeout_s)
+        )
+        self._reset_report = ResetReport()
         self._stop_requested = threading.Event()
         self._zero_cycles_left: int | None = None
         self._shutdown_deadline = 0.0
@@ -283,7 +258,7 @@ class DriverService:
         command = self.filter.step(now, period)
         if self.filter.latch.version != self._estop_version:
             self._persist_estop()
-        resetting = self._reset_thread is not None
+        resetting = self._reset.running
 
         state = self.driver.state
         # While a reset runs, its thread holds the drive chain: no set points from here.
@@ -321,8 +296,8 @@ class DriverService:
         self._cycle_count += 1
         request = self.zenoh.take_reset()
         if request is not None:
-            moving = self._moving(meas, command.twist if operational else np.zeros(3))
-            self._request_reset(request, now, moving)
+            commanded = command.twist if operational else np.zeros(3)
+            self._request_reset(request, now, moving_speed(self.undercarriage, meas, commanded))
 
         if self._cycle_count % self.config.service.telemetry_divisor == 0:
             self.zenoh.publish_odom(odom_message(now, pose, measured_twist))
@@ -367,32 +342,12 @@ class DriverService:
         if abs(rho) > bound:
             self.controller.rho_law.reset(bound if rho > 0 else -bound)
 
-    def _moving(self, meas: WheelMeasurements, commanded: np.ndarray) -> float | None:
-        """The base's speed (m/s) if it moves or is commanded to, else None. Motors whose
-        feedback is older than _FEEDBACK_STALE_S (a silent drive) do not count: their last
-        rate is not news."""
-        live_s = meas.steer_age < _FEEDBACK_STALE_S
-        live_d = meas.drive_age < _FEEDBACK_STALE_S
-        steer_rate = np.where(live_s, meas.steer_rate, 0.0)
-        drive_rate = np.where(live_d, meas.drive_rate, 0.0)
-        rolling = rolling_from_drive_rates(self.undercarriage, drive_rate, steer_rate)
-        twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
-        speed = max(self._speed(twist), self._speed(commanded))
-        if speed > _MOVING_SPEED or float(np.max(np.abs(rolling))) > _MOVING_ROLLING:
-            return speed
-        return None
-
-    def _speed(self, twist: np.ndarray) -> float:
-        return max(
-            float(np.hypot(twist[0], twist[1])), abs(float(twist[2])) * self.undercarriage.d_max
-        )
-
     def _request_reset(
         self, request: tuple[ResetCommand, float], now: float, moving: float | None
     ) -> None:
         command, _at = request
         who = log_safe(command.source)
-        refusal = reset_refusal(self.driver.state, moving, self._reset_thread is not None)
+        refusal = reset_refusal(self.driver.state, moving, self._reset.running)
         if refusal is not None:
             log.warning("fault reset by %s refused: %s", who, refusal)
             self._set_reset_report(ResetState.REFUSED, command, now, refusal)
@@ -402,27 +357,18 @@ class DriverService:
         # re-arms its sender; one streaming the old command stays held.
         self.filter.disarm(now, "fault reset")
         self._set_reset_report(ResetState.RUNNING, command, now, "recovering the drives")
-        thread = threading.Thread(
-            target=self._run_reset, args=(command,), name="ppf-reset", daemon=True
-        )
-        self._reset_thread = thread
-        thread.start()
+        self._reset.start(command)
 
-    def _run_reset(self, command: ResetCommand) -> None:
-        """The reset's SDO exchanges, off the loop thread (the loop holds the base meanwhile)."""
-        error: BaseException | None = None
-        try:
-            self.driver.reset_faults(timeout_s=self.config.service.reset_timeout_s)
-        except BaseException as err:  # judged by the loop in _finish_reset
-            error = err
-        self._reset_result = (command, error)
+    @property
+    def resetting(self) -> bool:
+        """A fault reset runs (its thread holds the drive chain)."""
+        return self._reset.running
 
     def _finish_reset(self, now: float, steer_angle: np.ndarray) -> None:
-        thread = self._reset_thread
-        if thread is None or thread.is_alive() or self._reset_result is None:
+        finished = self._reset.finished()
+        if finished is None:
             return
-        command, error = self._reset_result
-        self._reset_thread = self._reset_result = None
+        command, error = finished
         if error is not None and not isinstance(error, PpfError):
             raise PpfError(f"the fault reset failed: {error!r}") from error
         if error is not None:
@@ -438,12 +384,7 @@ class DriverService:
     def _set_reset_report(
         self, state: ResetState, command: ResetCommand, now: float, detail: str
     ) -> None:
-        self._reset_report = {
-            "state": state.value,
-            "source": command.source,
-            "t": now,
-            "detail": detail,
-        }
+        self._reset_report = ResetReport(state, command.source, now, detail)
         self._refresh_status()
 
     def _persist_estop(self) -> None:
@@ -516,7 +457,7 @@ class DriverService:
                 "state_write_failures": self._state_writer.failures,
             },
             "rearm_gate": self.filter.gated,
-            "reset": self._reset_report,
+            "reset": self._reset_report.to_dict(),
             "configuration": self.config.summary(),
         }
 

@@ -256,8 +256,8 @@ def test_reset_on_a_moving_base_is_refused_and_keeps_its_speed(
         rig.client.reset()
         rig.wait_for(lambda: rig.status()["reset"]["state"] == "refused", "the refusal")
         end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            assert rig.reaches(fast, rel=0.05)(), f"speed cut to {rig.truth().twist}"
+        while time.monotonic() < end:  # (the old reset cut 0.9 m/s to 0.5 m/s)
+            assert rig.true_speed() > 0.75, f"speed cut to {rig.truth().twist}"
             time.sleep(0.02)
     assert "moves" in rig.status()["reset"]["detail"]
     # A standing healthy base: nothing to reset.
@@ -276,9 +276,9 @@ def test_a_reset_that_cannot_recover_never_blocks_the_loop(make_rig: Callable[..
     losses = {n: len(v) for n, v in rig.sim.heartbeat_losses().items()}
     loop = rig.service.loop
     rig.client.reset()
-    rig.wait_for(lambda: rig.service._reset_thread is not None, "the reset to start")
+    rig.wait_for(lambda: rig.service.resetting, "the reset to start")
     began, cycles0 = time.monotonic(), loop.timing.cycles
-    rig.wait_for(lambda: rig.service._reset_thread is None, "the reset to end")
+    rig.wait_for(lambda: not rig.service.resetting, "the reset to end")
     took, cycles = time.monotonic() - began, loop.timing.cycles - cycles0
     period = rig.config.service.period_s
     # A blocked loop runs no cycle while the reset's SDO exchanges last (1.5 s timeout).

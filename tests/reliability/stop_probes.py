@@ -156,8 +156,8 @@ def probe_reset_persisting_fault(rig: Rig) -> dict[str, Any]:
     c0, m0 = timing.cycles, timing.missed_deadlines
     t0 = time.monotonic()
     rig.client.reset()
-    rig.wait_for(lambda: rig.service._reset_thread is not None, "reset running")
-    rig.wait_for(lambda: rig.service._reset_thread is None, "reset over")
+    rig.wait_for(lambda: rig.service.resetting, "reset running")
+    rig.wait_for(lambda: not rig.service.resetting, "reset over")
     took = time.monotonic() - t0
     frames = rig.frames()
     beats = [m.timestamp for m in frames if m.arbitration_id == host]

@@ -8,8 +8,8 @@ import pytest
 
 from hw.types import DriveChainState
 from ppf_driver.errors import ConfigError
-from ppf_driver.service.app import reset_refusal
 from ppf_driver.service.estop import EstopSettings, EstopState
+from ppf_driver.service.reset import reset_refusal
 from ppf_driver.service.state_file import StateWriter, load_estop_state, resolve_state_dir
 
 
