@@ -297,9 +297,7 @@ class DriverService:
         request = self.zenoh.take_reset()
         if request is not None:
             commanded = command.twist if operational else np.zeros(3)
-            moving = moving_speed(self.undercarriage, meas, commanded)
-            self._request_reset(request.command, now, moving)
-            request.answer(self._reset_report.to_dict())
+            self._request_reset(request, now, moving_speed(self.undercarriage, meas, commanded))
 
         if self._cycle_count % self.config.service.telemetry_divisor == 0:
             self.zenoh.publish_odom(odom_message(now, pose, measured_twist))
@@ -344,7 +342,10 @@ class DriverService:
         if abs(rho) > bound:
             self.controller.rho_law.reset(bound if rho > 0 else -bound)
 
-    def _request_reset(self, command: ResetCommand, now: float, moving: float | None) -> None:
+    def _request_reset(
+        self, request: tuple[ResetCommand, float], now: float, moving: float | None
+    ) -> None:
+        command, _at = request
         who = log_safe(command.source)
         refusal = reset_refusal(self.driver.state, moving, self._reset.running)
         if refusal is not None:

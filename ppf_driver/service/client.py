@@ -104,21 +104,6 @@ class PpfClient:
         """Ask for a fault reset (``{prefix}/reset``); refused while the base moves."""
         self.put(self.keys.reset, reset_to_json(source=self.source))
 
-    def request_reset(self, timeout: float = 2.0) -> dict[str, Any]:
-        """Ask for a fault reset as a query; returns the service's answer, e.g.
-        ``{"state": "running", ...}`` or ``{"state": "refused", "detail": "the base moves
-        ..."}`` (then follow ``ppf/status`` ``reset`` for done / failed). ZenohError if none."""
-        errors: list[str] = []
-        payload = reset_to_json(source=self.source)
-        for reply in self._session.get(self.keys.reset, payload=payload, timeout=timeout):
-            if reply.ok is not None:
-                return decode_json(reply.ok.payload.to_bytes())
-            if reply.err is not None:
-                errors.append(reply.err.payload.to_string())
-        if errors:
-            raise ZenohError(f"{self.keys.reset}: error reply: {errors[0]}")
-        raise ZenohError(f"{self.keys.reset}: no answer within {timeout} s")
-
     def put(self, key: str, payload: bytes) -> None:
         """Raw put (tests use it to send garbage)."""
         self._session.put(key, payload)

@@ -20,8 +20,7 @@ Keys (prefix ``ppf`` by default, see ZenohKeys):
     {domain}/{topic}/geometry_msgs::msg::dds_::Twist_/*   in  CDR twist, rmw_zenoh (domain
                                                       * = any ROS_DOMAIN_ID, * = any type hash)
     {prefix}/estop                                    in  JSON {"stop": bool}, fail safe
-    {prefix}/reset                                    in  JSON {"reset": true}; as a query
-                                                      the reply says accepted or refused
+    {prefix}/reset                                    in  JSON {"reset": true}
     {prefix}/odom, {prefix}/state                     out JSON telemetry
     {prefix}/status                                   queryable, JSON
     {prefix}/alive                                    liveliness token while the service runs
@@ -40,13 +39,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from ppf_driver.errors import (
-    CommandError,
-    ConfigError,
-    MalformedCommandError,
-    PpfError,
-    ZenohError,
-)
+from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.codecs import (
     ANONYMOUS_ESTOP,
     CDR_TWIST_BYTES,
@@ -83,8 +76,6 @@ INPUT_CAPS = {
     "reset": MAX_JSON_BYTES,
     "status query": MAX_JSON_BYTES,
 }
-#: How long a reset query waits for the loop's decision (s).
-RESET_ANSWER_S = 1.0
 #: E-stop events kept per cycle (per source the newest engage and the newest release).
 _MAX_ESTOP_SOURCES = 32
 
@@ -228,25 +219,6 @@ class _EstopSlot:
         return tuple(sorted(events.values(), key=lambda e: e[1]))
 
 
-class ResetRequest:
-    """A decoded reset request and, for a query on ``{prefix}/reset``, its answer.
-
-    The loop decides (`answer`), the queryable callback waits for that (`wait`) and replies.
-    """
-
-    def __init__(self, command: ResetCommand, at: float) -> None:
-        self.command, self.at = command, at
-        self._decided = threading.Event()
-        self._answer: dict[str, Any] | None = None
-
-    def answer(self, report: Mapping[str, Any]) -> None:
-        self._answer = dict(report)
-        self._decided.set()
-
-    def wait(self, timeout: float) -> dict[str, Any] | None:
-        return self._answer if self._decided.wait(timeout) else None
-
-
 class _RejectTally:
     """Decoder failures per reason since the last take (count and last message)."""
 
@@ -353,8 +325,7 @@ class ZenohIO:
         self._twist = LatestSlot[tuple[TwistCommand, float]]()
         self._zero = LatestSlot[tuple[TwistCommand, float]]()
         self._estop = _EstopSlot()
-        self._reset_lock = threading.Lock()
-        self._reset_pending: ResetRequest | None = None
+        self._reset = LatestSlot[tuple[ResetCommand, float]]()
         self._rejects = _RejectTally()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
@@ -391,7 +362,6 @@ class ZenohIO:
                 session.declare_subscriber(k.cmd_vel_rmw, self._on_rmw_twist),
                 session.declare_subscriber(k.estop, self._on_estop),
                 session.declare_subscriber(k.reset, self._on_reset),
-                session.declare_queryable(k.reset, self._on_reset_query),
                 session.declare_queryable(k.status, self._on_status_query),
             ]
             # DROP: a slow subscriber never backs up into the service (telemetry is latest-wins).
@@ -460,17 +430,9 @@ class ZenohIO:
         """take_inputs() into `command_filter` (shorthand for the loop)."""
         command_filter.ingest(self.take_inputs(), now)
 
-    def take_reset(self) -> ResetRequest | None:
-        """The newest valid reset request since the last call, or None; the caller answers it."""
-        with self._reset_lock:
-            request, self._reset_pending = self._reset_pending, None
-        return request
-
-    def _put_reset(self, request: ResetRequest) -> None:
-        with self._reset_lock:
-            older, self._reset_pending = self._reset_pending, request
-        if older is not None:
-            older.answer({"state": "refused", "detail": "replaced by a newer reset request"})
+    def take_reset(self) -> tuple[ResetCommand, float] | None:
+        """The newest valid reset request since the last call (and its arrival time), or None."""
+        return self._reset.take()
 
     def _guard(self, what: str, fn: Callable[[], None]) -> None:
         try:
@@ -483,10 +445,8 @@ class ZenohIO:
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
 
-    def _payload(self, sample: zenoh.Sample | zenoh.Query, what: str) -> bytes:
-        """The sample's (or query's) bytes, after the size cap (OversizeCommandError, counted)."""
-        if sample.payload is None:
-            raise MalformedCommandError(f"{what}: no payload")
+    def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
+        """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
         size = len(sample.payload)
         if size > INPUT_CAPS[what]:
             with self._lock:
@@ -551,40 +511,23 @@ class ZenohIO:
                 self._estop_failsafe += 1
 
     def _on_reset(self, sample: zenoh.Sample) -> None:
-        self._decode_reset(sample)
-
-    def _on_reset_query(self, query: zenoh.Query) -> None:
-        """A reset as a query: the reply says whether it was accepted (running) or refused."""
-        request = self._decode_reset(query)
-        if request is None:
-            query.reply_err('reset: expected {"reset": true} (at most 1024 bytes)')
-            return
-        answer = request.wait(RESET_ANSWER_S)
-        if answer is None:
-            query.reply_err(f"reset: no decision within {RESET_ANSWER_S} s (is the loop running?)")
-            return
-        query.reply(self.keys.reset, encode_json(answer), encoding="application/json")
-
-    def _decode_reset(self, carrier: zenoh.Sample | zenoh.Query) -> ResetRequest | None:
         at = self._clock()
         with self._lock:
             self._received["reset"] += 1
         try:
-            command = reset_from_json(self._payload(carrier, "reset"))
+            command = reset_from_json(self._payload(sample, "reset"))
         except CommandError as err:
             with self._lock:
                 self._reset_rejected += 1
                 n = self._reset_rejected
             if n <= 3 or n % 100 == 0:  # never a log line per message of a flood
                 _log.warning("reset ignored (%d so far): %s", n, log_safe(str(err), 200))
-            return None
+            return
         except Exception as err:
             _log.exception("zenoh callback reset failed")
             self._callback_error = err
-            return None
-        request = ResetRequest(command, at)
-        self._put_reset(request)
-        return request
+            return
+        self._reset.put((command, at))
 
     # ---------------------------------------------------------------------------- status
 

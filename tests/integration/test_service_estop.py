@@ -253,8 +253,7 @@ def test_reset_on_a_moving_base_is_refused_and_keeps_its_speed(
     fast = (0.9, 0.0, 0.0)
     rig.drive_until(fast, rig.reaches(fast), "0.9 m/s")
     with streaming(lambda: rig.send(fast)):
-        answer = rig.client.request_reset()  # as a query: the reply says why not
-        assert answer["state"] == "refused" and "moves" in answer["detail"], answer
+        rig.client.reset()
         rig.wait_for(lambda: rig.status()["reset"]["state"] == "refused", "the refusal")
         end = time.monotonic() + 1.0
         while time.monotonic() < end:  # (the old reset cut 0.9 m/s to 0.5 m/s)
@@ -263,12 +262,9 @@ def test_reset_on_a_moving_base_is_refused_and_keeps_its_speed(
     assert "moves" in rig.status()["reset"]["detail"]
     # A standing healthy base: nothing to reset.
     rig.wait_standing()
-    answers: list[dict[str, object]] = []
-    rig.wait_for(  # (the measured speed may lag the ground truth for a cycle or two)
-        lambda: "nothing to reset" in str(answers[-1]["detail"]),
-        "the second refusal",
-        action=lambda: answers.append(rig.client.request_reset()),
-        poll=0.2,
+    rig.client.reset()
+    rig.wait_for(
+        lambda: "nothing to reset" in rig.status()["reset"]["detail"], "the second refusal"
     )
 
 
@@ -279,7 +275,7 @@ def test_a_reset_that_cannot_recover_never_blocks_the_loop(make_rig: Callable[..
     rig.wait_standing()
     losses = {n: len(v) for n, v in rig.sim.heartbeat_losses().items()}
     loop = rig.service.loop
-    assert rig.client.request_reset()["state"] == "running"
+    rig.client.reset()
     rig.wait_for(lambda: rig.service.resetting, "the reset to start")
     began, cycles0 = time.monotonic(), loop.timing.cycles
     rig.wait_for(lambda: not rig.service.resetting, "the reset to end")
