@@ -262,9 +262,11 @@ def test_reset_on_a_moving_base_is_refused_and_keeps_its_speed(
     assert "moves" in rig.status()["reset"]["detail"]
     # A standing healthy base: nothing to reset.
     rig.wait_standing()
-    rig.client.reset()
-    rig.wait_for(
-        lambda: "nothing to reset" in rig.status()["reset"]["detail"], "the second refusal"
+    rig.wait_for(  # repeated: the measured speed may lag the ground truth for a cycle or two
+        lambda: "nothing to reset" in rig.status()["reset"]["detail"],
+        "the second refusal",
+        action=rig.client.reset,
+        poll=0.3,
     )
 
 
