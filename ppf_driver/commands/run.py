@@ -102,8 +102,8 @@ def serve(
     """Start `service`, run until SIGTERM, SIGINT or SIGHUP (or `duration_s`), stop it
     gracefully: zero command, ramp, quick stop, disable, one log line naming the signal.
     SIGHUP (the terminal closed, or `systemctl kill -s HUP`) is a graceful stop too, never
-    a silent death; there is nothing to reload (exit status 0, so `Restart=on-failure` does
-    not restart it).
+    a silent death; there is nothing to reload. Exit status 0 (the unit's Restart= decides
+    whether systemd starts it again; docs/service.md).
 
     on_started: called once the service is up (the demo starts its dashboard there).
     Returns the process exit status: 0 clean stop, 1 failure.
