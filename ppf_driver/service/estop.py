@@ -34,6 +34,9 @@ from ppf_driver.service.codecs import ANONYMOUS_ESTOP, EstopCommand, log_safe, v
 
 _log = logging.getLogger(__name__)
 
+#: Upper bound of every time in [estop] (s): a value in ms by mistake is an error, not a window
+#: that never lets a release through.
+_MAX_SECONDS = 60.0
 #: At most this many sources hold the stop at once; more engage as ANONYMOUS_ESTOP (bounded).
 MAX_LATCHES = 32
 
@@ -86,8 +89,10 @@ class EstopSettings:
             v = table.get(key, getattr(cls, key))
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ConfigError(f"{where}.{key}: expected a number > 0 (s), got {v!r}")
-            if v <= 0:
-                raise ConfigError(f"{where}.{key}: expected a number > 0 (s), got {v!r}")
+            if not 0 < v <= _MAX_SECONDS:
+                raise ConfigError(
+                    f"{where}.{key}: expected a number in (0, {_MAX_SECONDS}] s, got {v!r}"
+                )
             values[key] = float(v)
         deadman_table = table.get("deadman", [])
         if not isinstance(deadman_table, list):
@@ -103,9 +108,11 @@ class EstopSettings:
             if (
                 isinstance(timeout, bool)
                 or not isinstance(timeout, int | float)
-                or not (math.isfinite(timeout) and timeout > 0)
+                or not (math.isfinite(timeout) and 0 < timeout <= _MAX_SECONDS)
             ):
-                raise ConfigError(f"{at}.timeout_s: expected a number > 0 (s), got {timeout!r}")
+                raise ConfigError(
+                    f"{at}.timeout_s: expected a number in (0, {_MAX_SECONDS}] s, got {timeout!r}"
+                )
             deadman.append(DeadmanStation(source, float(timeout)))
         return cls(
             tuple(stations), values["release_quiet_s"], tuple(deadman), values["log_interval"]

@@ -64,6 +64,7 @@ def test_writer_thread_writes_the_newest(tmp_path: Path) -> None:
         ({"release_stations": ["a\nb"]}, "release_stations"),
         ({"release_quiet_s": 0}, "release_quiet_s"),
         ({"release_quiet_s": True}, "release_quiet_s"),
+        ({"release_quiet_s": 500}, "release_quiet_s"),
         ({"deadman": [{"source": "p"}]}, "deadman[0]"),
         ({"deadman": [{"source": "p", "timeout_s": -1}]}, "deadman[0].timeout_s"),
         ({"deadman": {"source": "p"}}, "deadman"),
