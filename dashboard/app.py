@@ -2,6 +2,7 @@
 
     from dashboard.app import DashboardApp
     from dashboard.config import DashboardConfig, check_token
+from dashboard.estop_authority import ReleaseDecision, release_decision, release_quiet_s
 from dashboard.gate import GateCounters, GatePolicy, gated_viser_server
 
     app = DashboardApp(DashboardConfig(port=8080), zenoh_config)   # zenoh.Config or None
@@ -41,6 +42,7 @@ import viser
 import zenoh
 
 from dashboard.config import DashboardConfig, check_token
+from dashboard.estop_authority import ReleaseDecision, release_decision, release_quiet_s
 from dashboard.gate import GateCounters, GatePolicy, gated_viser_server
 from dashboard.model import DashboardModel, Frame
 from dashboard.panels import Panels
@@ -54,7 +56,10 @@ from ppf_driver.service.zenoh_io import LatestSlot
 
 _log = logging.getLogger(__name__)
 
-ESTOP_SOURCE = "dashboard"
+ESTOP_SOURCE = "dashboard"  # the default [dashboard] estop_source
+#: How long a permitted release is repeated, beyond the service's release_quiet_s (s).
+RELEASE_EXTRA_S = 1.5
+RELEASE_PERIOD = 0.1
 TELEOP_SOURCE = "dashboard-teleop"
 TOKEN_ENV = "PPF_DASHBOARD_TOKEN"
 
@@ -146,6 +151,8 @@ class DashboardApp:
         self.frames_drawn = 0
         self.bad_messages = 0
         self.estops_sent = 0
+        self.releases_refused = 0
+        self.last_release = ""
         self.twists_sent = 0
         self.service_alive: bool | None = None
         self.last_state: dict[str, Any] | None = None
@@ -306,10 +313,72 @@ class DashboardApp:
     # ------------------------------------------------------------------ commands out
 
     def estop(self, stop: bool = True) -> None:
-        """Engage (True) or release (False) the e-stop on ``{prefix}/estop``."""
-        self._estop_pub.put(estop_to_json(stop, source=ESTOP_SOURCE))
+        """Engage (True) the e-stop on ``{prefix}/estop``, or release it (False: `release`)."""
+        if not stop:
+            self.release()
+            return
+        self._estop_pub.put(estop_to_json(True, source=self.config.estop_source))
         self.estops_sent += 1
-        _log.warning("dashboard: e-stop %s", "ENGAGED" if stop else "released")
+        _log.warning("dashboard: e-stop ENGAGED (source %r)", self.config.estop_source)
+
+    def _query_status(self, timeout: float) -> dict[str, Any] | None:
+        session = self._session
+        if session is None:
+            return None
+        try:
+            for reply in session.get(self.keys.status, timeout=timeout):
+                if reply.ok is not None:
+                    return decode_json(reply.ok.payload.to_bytes())
+        except (zenoh.ZError, CommandError) as err:
+            _log.debug("dashboard: status query: %s", err)
+        return None
+
+    def release(self) -> ReleaseDecision:
+        """Release the e-stop as `estop_source`, under the service's authority rules
+        (dashboard/estop_authority.py): nothing is sent when the service's status says the
+        stop is held by others only; a permitted release is repeated (every RELEASE_PERIOD)
+        until the status shows it counted, at most release_quiet_s + RELEASE_EXTRA_S. Blocks
+        up to that long (the button runs it on a thread of its own)."""
+        source = self.config.estop_source
+        status = self._query_status(1.0)
+        decision = release_decision(status, source)
+        self.last_release = decision.reason
+        if not decision.allowed:
+            self.releases_refused += 1
+            _log.warning("dashboard: release not sent: %s", decision.reason)
+            self._release_note(f"release not sent: {decision.reason}")
+            return decision
+        payload = estop_to_json(False, source=source)
+        if not decision.known:
+            self._estop_pub.put(payload)
+            self.estops_sent += 1
+            self._release_note(decision.reason)
+            return decision
+        end = time.monotonic() + release_quiet_s(status) + RELEASE_EXTRA_S
+        while True:
+            self._estop_pub.put(payload)
+            self.estops_sent += 1
+            time.sleep(RELEASE_PERIOD)
+            now_status = self._query_status(0.5)
+            after = release_decision(now_status, source)
+            done = after.known and not (
+                after.holders and (source in after.holders or decision.frees_all)
+            )
+            if done:
+                note = "released" if not after.holders else f"{decision.reason}"
+                _log.warning("dashboard: e-stop release by %r: %s", source, note)
+                self._release_note(note)
+                return decision
+            if time.monotonic() > end:
+                self.releases_refused += 1
+                note = f"the service refused the release (still held by {after.holders})"
+                _log.warning("dashboard: %s", note)
+                self._release_note(note)
+                return ReleaseDecision(False, note, decision.frees_all, after.holders)
+
+    def _release_note(self, text: str) -> None:
+        if self.panels is not None:
+            self.panels.release_note.content = text
 
     def publish_twist(self, vx: float, vy: float, wz: float) -> None:
         """cmd_vel from the browser teleop (m/s, m/s, rad/s)."""

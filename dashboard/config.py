@@ -14,6 +14,7 @@ teleop_rate_hz = 10.0     # cmd_vel rate while a teleop control is held
 token = ""                # page token (>= 16 of A-Z a-z 0-9 - _ . ~); "" : none, or generated
 token_file = ""           # read the token from this file instead (first line)
 allowed_hosts = []        # DNS names the page may be opened by, besides IPs and localhost
+estop_source = "dashboard"  # the source of its e-stop and release (the e-stop authority)
 
 A token is required when the dashboard binds beyond loopback or teleop is on; when none is
 configured (token, token_file, or the environment variable PPF_DASHBOARD_TOKEN) one is made
@@ -65,6 +66,7 @@ class DashboardConfig:
     token: str = ""
     token_file: str = ""
     allowed_hosts: tuple[str, ...] = ()
+    estop_source: str = "dashboard"
 
     def __post_init__(self) -> None:
         where = "dashboard"
@@ -118,6 +120,11 @@ class DashboardConfig:
                 raise ConfigError(f"{where}.{key}: expected a string, got {getattr(self, key)!r}")
         if self.token:
             check_token(self.token, f"{where}.token")
+        src = self.estop_source
+        if not isinstance(src, str) or not 1 <= len(src) <= 64 or not src.isprintable():
+            raise ConfigError(
+                f"{where}.estop_source: expected 1..64 printable characters, got {src!r}"
+            )
         hosts = self.allowed_hosts
         if isinstance(hosts, str) or not isinstance(hosts, list | tuple):
             raise ConfigError(f"{where}.allowed_hosts: expected a list of names, got {hosts!r}")

@@ -7,6 +7,7 @@ tested); `Panels.draw` only assigns content that changed, so an idle dashboard s
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -121,8 +122,14 @@ class Panels:
         self.estop_button = gui.add_button("E-STOP", color="red", hint="stop the base and hold")
         self.release_button = gui.add_button("Release e-stop", color="gray")
         self.estop_button.on_click(lambda _e: self._on_estop(True))
-        self.release_button.on_click(lambda _e: self._on_estop(False))
+        # A release may wait for the service's quiet window: off viser's callback thread.
+        self.release_button.on_click(
+            lambda _e: threading.Thread(
+                target=self._on_estop, args=(False,), name="ppf-dashboard-release", daemon=True
+            ).start()
+        )
         self.estop_state = gui.add_markdown("e-stop: n/a")
+        self.release_note = gui.add_markdown("")
         with gui.add_folder(ICM_PANEL_TITLE):
             self.icm = gui.add_markdown(f"**{ICM_PANEL_TITLE}**\n\nwaiting for ppf/state")
         with gui.add_folder("Status"):

@@ -5,8 +5,9 @@ Writes into DIR: ``ca.pem`` (the CA certificate; its key ``ca.key`` too, to sign
 ``robot.pem``/``robot.key``, ``NAME.pem``/``NAME.key`` per client, ``zenoh-robot.json5`` (the
 service: listens on ENDPOINT over mutual TLS only, ACL by certificate common name) and
 ``zenoh-NAME.json5`` per client (connects to the robot with its certificate). Private keys are
-written 0600. A client ``dashboard`` (role view) is added unless one is named: the dashboard
-of ``ppf-driver demo`` finds its file beside zenoh-robot.json5. Nothing is written when any
+written 0600. A client ``dashboard`` (role estop: its E-STOP button works, it cannot drive) is
+added unless one is named: the dashboard of ``ppf-driver demo`` finds its file beside
+zenoh-robot.json5. Nothing is written when any
 input is bad, or when a file exists (unless --force). Roles: ppf_driver/service/acl.py.
 The JSON5 files name the certificates by absolute path: DIR, or --robot-dir / --client-dir
 when the files are copied elsewhere (e.g. /etc/ppf-driver/tls on the robot).
@@ -214,7 +215,7 @@ def generate(
     endpoint = acl.parse_endpoint(listen)
     clients = acl.parse_clients(client_specs)
     if not any(c.name.lower() == "dashboard" for c in clients):
-        clients.append(acl.ClientSpec("dashboard", acl.Role.VIEW))
+        clients.append(acl.ClientSpec("dashboard", acl.Role.ESTOP))
     try:
         ZenohKeys(prefix=prefix, ros_topic=ros_topic)
     except ConfigError as err:

@@ -60,7 +60,7 @@ def test_writes_certificates_configs_and_private_keys_0600(tmp_path: Path) -> No
         s["id"]: s["cert_common_names"]
         for s in json.loads(config.get_json("access_control/subjects"))
     }
-    assert subjects == {"role-drive": ["op"], "role-view": ["dashboard", "v"]}
+    assert subjects == {"role-drive": ["op"], "role-estop": ["dashboard"], "role-view": ["v"]}
     client = load_config(out / "zenoh-op.json5")
     assert json.loads(client.get_json("connect/endpoints")) == ["tls/127.0.0.1:7999"]
     assert json.loads(client.get_json("transport/link/tls/connect_certificate")).endswith("op.pem")

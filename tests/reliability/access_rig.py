@@ -3,7 +3,7 @@
 `start_tls_rig(directory)`: the simulated undercarriage on a python-can virtual channel and
 the driver service on DIR/zenoh-robot.json5 (tls/127.0.0.1:PORT, mutual TLS, ACL by
 certificate common name) with clients op (drive), guard (estop), watcher (view), dashboard
-(view); besides them, client files for a certificate of the CA the ACL does not name
+(estop); besides them, client files for a certificate of the CA the ACL does not name
 (stranger), a certificate named ``op`` from another CA (forged) and no certificate (nocert).
 """
 
@@ -39,7 +39,7 @@ class TlsRig:
     port: int
     service: DriverService
     sim: SimUndercarriage
-    viewer: PpfClient  # the `dashboard` (view) client: reads ppf/status
+    viewer: PpfClient  # the `dashboard` (estop) client: reads ppf/status
 
     def status(self) -> dict[str, Any]:
         return self.viewer.get_status(timeout=5.0)
