@@ -158,6 +158,18 @@ def test_the_estop_role_cannot_drive(rig: TlsRig) -> None:
         assert rig.received() == before
         assert rig.accepted() == accepted
         assert rig.standing()
+        # A stop the drive client engaged is not the estop role's to release.
+        _engage_as_op(rig)
+        try:
+            for _ in range(20):
+                guard.estop(False)
+                time.sleep(PERIOD)
+            time.sleep(0.6)  # past release_quiet_s: the releases were refused, not early
+            guard.estop(False)
+            time.sleep(0.3)
+            assert rig.estop(), "the estop role released the drive client's stop"
+        finally:
+            _release_as_op(rig)
         # Its e-stop does get in (the control: the session is up and allowed on ppf/estop).
         assert eventually(lambda: (guard.estop(True), rig.estop())[1], WAIT)
         assert rig.received()["estop"] > before["estop"]
