@@ -14,6 +14,7 @@ import numpy as np
 from ppf_driver.core import Undercarriage, icm_from_twist
 from ppf_driver.core.base_controller import BaseController
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
+from ppf_driver.core.slip import slip_fit
 from ppf_driver.core.validation import FloatArray
 from ppf_driver.sim.plant import PlantParams, WheelModulePlant
 from ppf_driver.sim.scenarios import Scenario, TargetKind
@@ -28,8 +29,9 @@ class Trace:
     target (T, 3): rho, phi, theta of the section's target as given (ICM scenarios) or as
     icm_from_twist of it (twist scenarios, before the antipode choice); target_used (T, 3):
     after the antipode choice; icm, icm_rate, twist (T, 3): commanded; steer_target,
-    steer_rate_demand, steer_rate_servo, drive_rate_cmd, steer_meas, drive_rate_meas (T, M);
-    section (T,) index into `sections`.
+    steer_rate_demand, steer_rate_servo, drive_rate_cmd, steer_meas, steer_rate_meas,
+    drive_rate_meas (T, M); section (T,) index into `sections`. `slip_residual` (T,) m/s:
+    the RMS residual of the measured wheels' no-slip equations (`ppf_driver.core.slip`).
     """
 
     t: FloatArray
@@ -43,11 +45,21 @@ class Trace:
     steer_rate_servo: FloatArray
     drive_rate_cmd: FloatArray
     steer_meas: FloatArray
+    steer_rate_meas: FloatArray
     drive_rate_meas: FloatArray
     desaturation: FloatArray
     section: np.ndarray
     sections: tuple[str, ...]
     predicted: list[FloatArray]
+    undercarriage: Undercarriage
+
+    @property
+    def slip_residual(self) -> FloatArray:
+        """(T,) m/s: RMS residual of the 2M no-slip equations of the measured wheels."""
+        _, rms = slip_fit(
+            self.undercarriage, self.steer_meas, self.steer_rate_meas, self.drive_rate_meas
+        )
+        return rms
 
 
 def simulate(
@@ -92,6 +104,7 @@ def simulate(
                 ("steer_rate_servo", cmd.steer_rate_cmd),
                 ("drive_rate_cmd", cmd.drive_rate_cmd),
                 ("steer_meas", meas.steer),
+                ("steer_rate_meas", meas.steer_rate),
                 ("drive_rate_meas", meas.drive_rate),
                 ("desaturation", np.array(cmd.desaturation)),
                 ("section", np.array(index)),
@@ -108,11 +121,14 @@ def simulate(
         **arrays,
         sections=tuple(s.name for s in scenario.sections),
         predicted=predicted,
+        undercarriage=uc,
     )
 
 
 def trace_header(num_wheels: int) -> list[str]:
-    """The CSV header of architecture.md, exactly."""
+    """The CSV header of architecture.md, exactly, then the added columns:
+    steer_rate_servo_i (what the servo commanded), steer_rate_meas_i (measured steering rate),
+    slip_residual (m/s)."""
     head = ["t", "target_phi", "target_theta", "target_rho", "phi", "theta", "rho"]
     head += ["vx", "vy", "wz"]
     for i in range(1, num_wheels + 1):
@@ -123,11 +139,14 @@ def trace_header(num_wheels: int) -> list[str]:
             f"steer_meas_{i}",
             f"drive_rate_meas_{i}",
         ]
+    head += [f"steer_rate_servo_{i}" for i in range(1, num_wheels + 1)]
+    head += [f"steer_rate_meas_{i}" for i in range(1, num_wheels + 1)]
+    head += ["slip_residual"]
     return head
 
 
 def trace_rows(trace: Trace) -> FloatArray:
-    """(T, 10 + 5M) table in `trace_header` order (target: after the antipode choice)."""
+    """(T, 11 + 7M) table in `trace_header` order (target: after the antipode choice)."""
     m = trace.steer_target.shape[1]
     tgt = trace.target_used
     cols = [trace.t[:, None], tgt[:, 1:2], tgt[:, 2:3], tgt[:, 0:1]]
@@ -140,6 +159,7 @@ def trace_rows(trace: Trace) -> FloatArray:
             trace.steer_meas[:, i : i + 1],
             trace.drive_rate_meas[:, i : i + 1],
         ]
+    cols += [trace.steer_rate_servo, trace.steer_rate_meas, trace.slip_residual[:, None]]
     table = np.concatenate(cols, axis=1)
     if not math.isfinite(float(np.sum(np.abs(table)))):
         raise ValueError("trace: non-finite values in the simulated trace")

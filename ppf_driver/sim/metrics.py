@@ -18,6 +18,7 @@ import numpy as np
 
 from ppf_driver.core import icm_distance
 from ppf_driver.core.controllers import ZoneField
+from ppf_driver.core.slip import great_circle, icm_disagreement, steer_inconsistency
 from ppf_driver.sim.closed_loop import Trace
 
 SETTLE_TOLERANCE = 0.05
@@ -97,4 +98,74 @@ def total_metrics(sections: list[SectionMetrics], skip: tuple[str, ...] = ()) ->
         over_limit_share=float(sum(s.over_limit_share for s in use) / n),
         min_zone_distance=min(s.min_zone_distance for s in use),
         reversals=sum(s.reversals for s in use),
+    )
+
+
+@dataclass(frozen=True)
+class AgreementMetrics:
+    """Do the measured wheels agree on one rigid motion (a whole run, or one section)?
+
+    slip_p99 (m/s): 99th percentile of the trace's `slip_residual`; slip_over_share: share of
+    steps with slip above `SLIP_REPORT_LEVEL`; inconsistency_p99 (rad): 99th percentile of the
+    measured angles' `steer_inconsistency`; max_steer_rate_meas (rad/s): largest measured
+    |steering rate| of any wheel; settle_time (s, summed) and lower_bound (s): the sum over the
+    sections of great-circle distance between consecutive targets / v_max.
+    """
+
+    run: str
+    slip_p99: float
+    slip_over_share: float
+    inconsistency_p99: float
+    max_steer_rate_meas: float
+    settle_time: float
+    lower_bound: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+#: Slip level (m/s) whose share of steps is reported (the issue's "steps > 20 mm/s").
+SLIP_REPORT_LEVEL = 0.020
+
+
+def section_lower_bounds(trace: Trace, v_max: float, projective: bool) -> list[float]:
+    """Per section: great-circle angle from the previous target (the start ICM for the
+    first) to this one, over v_max (s); modulo the antipode when `projective`."""
+    out = []
+    prev = trace.icm[0, 1:]
+    for index in range(len(trace.sections)):
+        rows = np.flatnonzero(trace.section == index)
+        if rows.size == 0:
+            out.append(0.0)
+            continue
+        target = trace.target_used[rows[-1], 1:]
+        dist = icm_disagreement(prev, target) if projective else great_circle(prev, target)
+        out.append(float(dist) / v_max)
+        prev = target
+    return out
+
+
+def agreement_metrics(
+    trace: Trace,
+    run: str,
+    sections: list[SectionMetrics],
+    v_max: float,
+    *,
+    projective: bool,
+    skip: tuple[str, ...] = (),
+) -> AgreementMetrics:
+    """The whole run's figures from the measured columns of `trace`."""
+    uc = trace.undercarriage
+    slip = trace.slip_residual
+    incons = steer_inconsistency(uc, trace.steer_meas)
+    bounds = section_lower_bounds(trace, v_max, projective)
+    use = [i for i, s in enumerate(sections) if s.section not in skip]
+    return AgreementMetrics(
+        run=run,
+        slip_p99=float(np.percentile(slip, 99)),
+        slip_over_share=float(np.mean(slip > SLIP_REPORT_LEVEL)),
+        inconsistency_p99=float(np.percentile(incons, 99)),
+        max_steer_rate_meas=float(np.max(np.abs(trace.steer_rate_meas))),
+        settle_time=float(sum(sections[i].settle_time for i in use)),
+        lower_bound=float(sum(bounds[i] for i in use)),
     )

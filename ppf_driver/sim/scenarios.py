@@ -12,9 +12,13 @@ zones there, a reversal of that, and a stop (the ICM is kept).
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
-from ppf_driver.core import twist_from_icm
+import numpy as np
+
+from ppf_driver.core import Undercarriage, twist_from_icm
+from ppf_driver.core.controllers import ControllerParams, ZoneField
 
 
 class TargetKind(enum.Enum):
@@ -92,6 +96,49 @@ def reversal_seam(hold: float = 2.5, rho: float = 0.4, d_max: float = 0.299) -> 
         choose_antipode=True,
         description="forward, reverse, left, (2.75, 0.45) -> (-2.75, 0.45) across the seam, "
         "reverse, stop; rho 0.4 m/s",
+    )
+
+
+def random_twists(
+    seed: int,
+    sections: int = 6,
+    hold: float = 2.5,
+    undercarriage: Undercarriage | None = None,
+    params: ControllerParams | None = None,
+) -> Scenario:
+    """A seeded random twist sequence (antipode choice on): per section a new direction
+    (phi uniform, theta in [-1.3, 1.3], outside the repulsive zones, where a target can be
+    reached) at rho 0.15-0.6 m/s, or a reversal of the previous one (15 %), or a stop (10 %);
+    |wz| <= 1.5 rad/s."""
+    uc = undercarriage or Undercarriage.care_o_bot_3()
+    zones = ZoneField.for_undercarriage(uc, params or ControllerParams())
+    d_max = uc.d_max
+    rng = np.random.default_rng(seed)
+    out: list[Section] = []
+    prev: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    for k in range(sections):
+        draw = rng.random()
+        if k > 0 and draw < 0.10:
+            name, target = "stop", (0.0, 0.0, 0.0)
+        elif k > 0 and draw < 0.25 and any(prev):
+            name, target = "reverse", (-prev[0], -prev[1], -prev[2])
+        else:
+            while True:
+                phi = float(rng.uniform(-math.pi, math.pi))
+                theta = float(rng.uniform(-1.3, 1.3))
+                if np.min(zones.distances(np.array([[phi, theta]]))) >= zones.r_0:
+                    break
+            rho = float(rng.uniform(0.15, 0.6))
+            rho = min(rho, 1.5 * d_max / max(abs(math.sin(theta)), 1e-9))
+            name, target = f"({phi:.2f},{theta:.2f})", _twist(rho, phi, theta, d_max)
+        out.append(Section(f"{k}:{name}", hold, target))
+        prev = target
+    return Scenario(
+        name=f"random-{seed}",
+        kind=TargetKind.TWIST,
+        sections=tuple(out),
+        choose_antipode=True,
+        description=f"seeded random twist sequence {seed}: {sections} sections of {hold} s",
     )
 
 

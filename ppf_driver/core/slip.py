@@ -1,0 +1,126 @@
+"""Do the wheel modules agree on one rigid motion? Slip residual and steering inconsistency.
+
+Pure numpy, broadcasting over leading axes (a whole trace at once, or one cycle).
+
+slip: each wheel i gives two no-slip equations for the body twist t = (vx, vy, wz) at its
+contact point (axis + offset*(sin s, -cos s)): along its heading the point moves at
+rolling*radius, across it not at all, where rolling = drive rate - drive_coupling_factor *
+steering rate (the measured rolling rate). `slip_fit` returns the least-squares twist of the
+2M equations and the RMS of their residuals (m/s): the slip the wheels must take up because
+no rigid motion explains what they do.
+
+steering inconsistency: the angles alone. Each heading must be parallel to its axis velocity
+(vx - wz*y_i, vy + wz*x_i); the twist direction that fits all of them best (the SVD null
+vector, as `icm_from_steer_angles` does it) leaves each wheel an angle error modulo pi;
+`steer_inconsistency` is the largest of them (rad), over the wheels whose axis moves.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ppf_driver.core.undercarriage import Undercarriage
+from ppf_driver.core.validation import FloatArray
+
+
+def _wheel_array(value: ArrayLike, name: str, m: int) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0 or arr.shape[-1] != m:
+        raise ValueError(f"{name}: expected shape (..., {m}), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: must be finite, got {arr.tolist()!r:.200}")
+    return arr
+
+
+def slip_fit(
+    undercarriage: Undercarriage,
+    steer: ArrayLike,
+    steer_rate: ArrayLike,
+    drive_rate: ArrayLike,
+) -> tuple[FloatArray, FloatArray]:
+    """(twist (..., 3), slip residual (...,) m/s) of measured wheel states (..., M) each.
+
+    steer (rad), steer_rate and drive_rate (rad/s at the wheel, as the drive motor turns).
+    """
+    uc = undercarriage
+    m = uc.num_wheels
+    s = _wheel_array(steer, "steer", m)
+    sr = _wheel_array(steer_rate, "steer_rate", m)
+    dr = _wheel_array(drive_rate, "drive_rate", m)
+    s, sr, dr = np.broadcast_arrays(s, sr, dr)
+    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
+    c, sn = np.cos(s), np.sin(s)
+    along = np.stack([c, sn, -c * y + sn * x + uc.wheel_offset], axis=-1)
+    across = np.stack([-sn, c, sn * y + c * x], axis=-1)
+    a = np.concatenate([along, across], axis=-2)  # (..., 2M, 3)
+    rolling = dr - uc.drive_coupling_factor * sr
+    b = np.concatenate([rolling * uc.wheel_radius, np.zeros_like(rolling)], axis=-1)
+    twist = np.einsum("...ij,...j->...i", np.linalg.pinv(a), b)
+    resid = np.einsum("...ij,...j->...i", a, twist) - b
+    rms = np.sqrt(np.mean(resid * resid, axis=-1))
+    return twist, rms
+
+
+def steer_inconsistency(undercarriage: Undercarriage, steer: ArrayLike) -> FloatArray:
+    """Largest angle error (rad, modulo pi, in [0, pi/2]) of any moving wheel against the
+    ICM that fits all measured steering angles `steer` (..., M) best."""
+    uc = undercarriage
+    m = uc.num_wheels
+    s = _wheel_array(steer, "steer", m)
+    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
+    c, sn = np.cos(s), np.sin(s)
+    rows = np.stack([sn, -c, (-y * sn - x * c) / uc.d_max], axis=-1)  # (..., M, 3)
+    _, _, vt = np.linalg.svd(rows)
+    t = vt[..., -1, :] * np.array([1.0, 1.0, 1.0 / uc.d_max])
+    axis_vx = t[..., None, 0] - t[..., None, 2] * y
+    axis_vy = t[..., None, 1] + t[..., None, 2] * x
+    speed = np.hypot(axis_vx, axis_vy)
+    top = np.max(speed, axis=-1, keepdims=True)
+    moving = speed > 1e-6 * np.maximum(top, 1e-300)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.abs(axis_vx * sn - axis_vy * c) / speed
+    err = np.where(moving, np.arcsin(np.clip(ratio, 0.0, 1.0)), 0.0)
+    return np.asarray(np.max(err, axis=-1), dtype=np.float64)
+
+
+def icm_disagreement(phi_theta_a: ArrayLike, phi_theta_b: ArrayLike) -> FloatArray:
+    """Angle (rad, in [0, pi/2]) between two ICM directions on the unit sphere, modulo the
+    antipode: (rho, phi, theta) and (-rho, phi + pi, -theta) are the same ICM."""
+    a = np.asarray(phi_theta_a, dtype=np.float64)
+    b = np.asarray(phi_theta_b, dtype=np.float64)
+    ua = _unit(a)
+    ub = _unit(b)
+    dot = np.abs(np.sum(ua * ub, axis=-1))
+    return np.asarray(np.arccos(np.clip(dot, 0.0, 1.0)), dtype=np.float64)
+
+
+def great_circle(phi_theta_a: ArrayLike, phi_theta_b: ArrayLike) -> FloatArray:
+    """Great-circle angle (rad, in [0, pi]) between two ICM directions (phi, theta)."""
+    ua = _unit(np.asarray(phi_theta_a, dtype=np.float64))
+    ub = _unit(np.asarray(phi_theta_b, dtype=np.float64))
+    dot = np.sum(ua * ub, axis=-1)
+    return np.asarray(np.arccos(np.clip(dot, -1.0, 1.0)), dtype=np.float64)
+
+
+def _unit(pt: FloatArray) -> FloatArray:
+    if pt.ndim == 0 or pt.shape[-1] != 2:
+        raise ValueError(f"phi_theta: expected shape (..., 2), got shape {pt.shape}")
+    phi, theta = pt[..., 0], pt[..., 1]
+    ct = np.cos(theta)
+    return np.stack([ct * np.cos(phi), ct * np.sin(phi), np.sin(theta)], axis=-1)
+
+
+#: The tolerance of the issue's criterion, for reference (m/s).
+SLIP_CRITERION = 0.010
+#: The steering-inconsistency criterion (rad).
+INCONSISTENCY_CRITERION = 0.05
+
+__all__ = [
+    "INCONSISTENCY_CRITERION",
+    "SLIP_CRITERION",
+    "great_circle",
+    "icm_disagreement",
+    "slip_fit",
+    "steer_inconsistency",
+]
