@@ -31,13 +31,22 @@ from ppf_driver.core.controllers import (
     ZoneField,
     make_controller,
 )
+from ppf_driver.core.controllers.limits import (
+    MotionLimits,
+    icm_velocity_bounds,
+    project_velocity,
+    rho_rate_limit,
+)
 from ppf_driver.core.icm import icm_from_twist, nearer_antipode, twist_from_icm
-from ppf_driver.core.kinematics import steer_rates_from_icm_rates, wheel_states_from_twist
+from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
+from ppf_driver.core.slip import icm_disagreement, icm_fit
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray, as_finite_array, as_positive_float
 from ppf_driver.core.wheel_modules import (
     desaturation_scale,
     drive_rates_from_rolling,
+    lateral_slip,
+    rolling_for_headings,
     steer_servo_step,
 )
 
@@ -45,6 +54,8 @@ logger = logging.getLogger(__name__)
 
 #: Largest steering-angle mismatch (rad) for which measured angles count as one ICM.
 ICM_CONSISTENCY_TOLERANCE = 0.05
+#: Side slip (m/s) of a lagging wheel above which the base is slowed down (rho scaled).
+LATERAL_SLIP_ALLOWED = 0.004
 
 
 @dataclass(frozen=True)
@@ -60,6 +71,12 @@ class CycleCommand:
     steer_rate_cmd (M,): output of the steering servos (rad/s at the wheel).
     rolling_cmd (M,): wheel rolling rates; drive_rate_cmd (M,): incl. the coupling.
     desaturation: the ratio-preserving scale applied (1.0 = none).
+    steer_error (M,): wrap(steer_target - measured angle) (rad).
+    agreement_scale: the factor on rho this cycle because the wheels lag (1.0 = none).
+    icm_measured (2,): (phi, theta) that fits the measured angles best; steer_inconsistency:
+    the largest angle error of a wheel against it (rad); icm_disagreement: the angle between
+    the commanded and that ICM direction, modulo the antipode (rad).
+    limited: whether the servo/drive limits changed the ICM velocity the controller chose.
     """
 
     target_icm: FloatArray
@@ -73,6 +90,12 @@ class CycleCommand:
     rolling_cmd: FloatArray
     drive_rate_cmd: FloatArray
     desaturation: float
+    steer_error: FloatArray
+    agreement_scale: float
+    icm_measured: FloatArray
+    steer_inconsistency: float
+    icm_disagreement: float
+    limited: bool
 
 
 def icm_from_steer_angles(
@@ -110,6 +133,8 @@ class BaseController:
     undercarriage: geometry and limits.
     params: every gain (`ControllerParams`).
     kind: which ICM controller (PPF by default).
+    limits: what the ICM motion may demand of the wheel modules (default: from the
+    undercarriage, `MotionLimits.from_undercarriage`); None in `unlimited` studies only.
     """
 
     def __init__(
@@ -117,6 +142,9 @@ class BaseController:
         undercarriage: Undercarriage,
         params: ControllerParams,
         kind: ControllerKind = ControllerKind.PPF,
+        limits: MotionLimits | None = None,
+        *,
+        unlimited: bool = False,
     ) -> None:
         if not isinstance(kind, ControllerKind):
             raise ValueError(f"kind: expected a ControllerKind, got {kind!r}")
@@ -126,6 +154,9 @@ class BaseController:
         self.zones = ZoneField.for_undercarriage(undercarriage, params)
         self.controller: IcmController = make_controller(kind, self.zones, params)
         self.rho_law = RhoLaw(params)
+        self.limits: MotionLimits | None = (
+            None if unlimited else (limits or MotionLimits.from_undercarriage(undercarriage))
+        )
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
         # After a reset from angles that agree on no ICM the wheels stay where they are until
@@ -136,6 +167,7 @@ class BaseController:
         self._v = np.zeros(2)
         self._steer_target = undercarriage.neutral_steer.copy()
         self._steer_rate_cmd = np.zeros(m)
+        self._demand = np.zeros(m)
 
     # ------------------------------------------------------------------ state
     @property
@@ -168,6 +200,7 @@ class BaseController:
         self.controller.reset()
         self._steer_target = meas.copy()
         self._steer_rate_cmd = np.zeros_like(meas)
+        self._demand = np.zeros_like(meas)
 
     def stop(self) -> None:
         """Stop at once: rho and all ICM rates to zero, the ICM (and so the wheels) kept.
@@ -178,6 +211,7 @@ class BaseController:
         self.rho_law.reset()
         self.controller.reset()
         self._steer_rate_cmd = np.zeros_like(self._steer_rate_cmd)
+        self._demand = np.zeros_like(self._demand)
 
     # ------------------------------------------------------------------ one cycle
     def step(self, target_twist: ArrayLike, steer_measured: ArrayLike, dt: float) -> CycleCommand:
@@ -225,8 +259,31 @@ class BaseController:
         p_new = self._p + step_dt * self._v
         v_new = self._v + (step_dt / self.params.m) * force
         p_new[0] = wrap_angle(p_new[0])
+        # Keep theta on its chart: |theta| <= pi/2, no motion further out.
+        if abs(p_new[1]) >= math.pi / 2:
+            p_new[1] = math.copysign(math.pi / 2, p_new[1])
+            if v_new[1] * p_new[1] > 0:
+                v_new[1] = 0.0
+        lim = self.limits
+        if lim is None:
+            rho, rho_rate = self.rho_law.step(float(target[0]), step_dt)
+        else:
+            rho, rho_rate = self.rho_law.step(
+                float(target[0]),
+                step_dt,
+                max_rate=rho_rate_limit(uc, lim, p_new),
+                max_jerk=lim.rho_jerk,
+            )
+        jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+        limited = False
+        if lim is not None:
+            bounds = icm_velocity_bounds(
+                uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt
+            )
+            v_lim, _ = project_velocity(bounds, v_new)
+            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            v_new = v_lim
         self._p, self._v = p_new, v_new
-        rho, rho_rate = self.rho_law.step(float(target[0]), step_dt)
 
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
         direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
@@ -237,7 +294,34 @@ class BaseController:
             steer_target, unit_rolling = wheel_states_from_twist(
                 uc, direction, self._steer_target, meas
             )
-        rolling = rho * unit_rolling
+        with np.errstate(invalid="ignore"):
+            demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
+        feedforward = None if lim is None else demand
+        servo = steer_servo_step(
+            uc,
+            steer_target,
+            meas,
+            self._steer_rate_cmd,
+            step_dt,
+            feedforward=feedforward,
+            feedforward_prev=None if lim is None else self._demand,
+        )
+        # Roll for the headings the wheels have over this step, not for the targets; slow
+        # down while a lagging wheel would slide sideways.
+        heading = meas + 0.5 * step_dt * servo
+        agreement = 1.0
+        if lim is not None and rho != 0.0:
+            side = float(np.max(lateral_slip(uc, rho * direction, heading)))
+            if side > LATERAL_SLIP_ALLOWED:
+                agreement = LATERAL_SLIP_ALLOWED / side
+                self.rho_law.scale(agreement)
+                rho, rho_rate = self.rho_law.rho, self.rho_law.rate
+        if self._hold_wheels:
+            rolling = np.zeros_like(meas)
+        elif lim is None:
+            rolling = rho * unit_rolling
+        else:
+            rolling = rolling_for_headings(uc, rho * direction, heading)
         scale = desaturation_scale(uc, rolling)
         if scale < 1.0:
             self.rho_law.scale(scale)
@@ -245,9 +329,9 @@ class BaseController:
             rolling = rolling * scale
         icm = np.array([rho, p_new[0], p_new[1]])
         self._steer_target = steer_target
-        demand = steer_rates_from_icm_rates(uc, p_new, v_new)
-        servo = steer_servo_step(uc, steer_target, meas, self._steer_rate_cmd, step_dt)
         self._steer_rate_cmd = servo
+        self._demand = demand
+        icm_meas, inconsistency = icm_fit(uc, meas)
         predicted = result.predicted.copy()
         predicted[:, 0] = wrap_angle(predicted[:, 0])
         return CycleCommand(
@@ -262,6 +346,12 @@ class BaseController:
             rolling_cmd=rolling,
             drive_rate_cmd=drive_rates_from_rolling(uc, rolling, servo),
             desaturation=float(scale),
+            steer_error=wrap_angle(steer_target - meas),
+            agreement_scale=float(agreement),
+            icm_measured=icm_meas,
+            steer_inconsistency=float(inconsistency),
+            icm_disagreement=float(icm_disagreement(p_new, icm_meas)),
+            limited=limited,
         )
 
 

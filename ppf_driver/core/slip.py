@@ -62,9 +62,9 @@ def slip_fit(
     return twist, rms
 
 
-def steer_inconsistency(undercarriage: Undercarriage, steer: ArrayLike) -> FloatArray:
-    """Largest angle error (rad, modulo pi, in [0, pi/2]) of any moving wheel against the
-    ICM that fits all measured steering angles `steer` (..., M) best."""
+def icm_fit(undercarriage: Undercarriage, steer: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """((phi, theta) (..., 2) of the ICM that fits the steering angles (..., M) best, and the
+    largest angle error (rad, modulo pi, in [0, pi/2]) any moving wheel has against it)."""
     uc = undercarriage
     m = uc.num_wheels
     s = _wheel_array(steer, "steer", m)
@@ -81,7 +81,15 @@ def steer_inconsistency(undercarriage: Undercarriage, steer: ArrayLike) -> Float
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.abs(axis_vx * sn - axis_vy * c) / speed
     err = np.where(moving, np.arcsin(np.clip(ratio, 0.0, 1.0)), 0.0)
-    return np.asarray(np.max(err, axis=-1), dtype=np.float64)
+    lin = np.hypot(t[..., 0], t[..., 1])
+    icm = np.stack([np.arctan2(t[..., 1], t[..., 0]), np.arctan2(t[..., 2] * uc.d_max, lin)], -1)
+    return np.asarray(icm, dtype=np.float64), np.asarray(np.max(err, axis=-1), dtype=np.float64)
+
+
+def steer_inconsistency(undercarriage: Undercarriage, steer: ArrayLike) -> FloatArray:
+    """Largest angle error (rad, modulo pi, in [0, pi/2]) of any moving wheel against the
+    ICM that fits all measured steering angles `steer` (..., M) best."""
+    return icm_fit(undercarriage, steer)[1]
 
 
 def icm_disagreement(phi_theta_a: ArrayLike, phi_theta_b: ArrayLike) -> FloatArray:
@@ -121,6 +129,7 @@ __all__ = [
     "SLIP_CRITERION",
     "great_circle",
     "icm_disagreement",
+    "icm_fit",
     "slip_fit",
     "steer_inconsistency",
 ]

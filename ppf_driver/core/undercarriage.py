@@ -68,6 +68,8 @@ class Undercarriage:
     from the gear train. neutral_steer: (M,) steering angles at rest (rad).
     max_steer_rate, max_drive_rate: wheel-module limits (rad/s). d_max: norming length of the
     spherical twist (m). max_linear_speed (m/s), max_angular_speed (rad/s): twist limits.
+    max_drive_accel: what the drive ramps do at the wheel (rad/s^2; Care-O-bot 3: 5e5
+    counts/s^2 over 19 557 counts/rad = 25.57); the planned rolling stays within it.
     """
 
     steer_axes: FloatArray
@@ -80,6 +82,7 @@ class Undercarriage:
     d_max: float
     max_linear_speed: float = 1.1
     max_angular_speed: float = 1.8
+    max_drive_accel: float = 25.57
     steer_servo: SteerServoGains = field(default_factory=SteerServoGains)
     name: str = "undercarriage"
 
@@ -97,6 +100,7 @@ class Undercarriage:
             "d_max",
             "max_linear_speed",
             "max_angular_speed",
+            "max_drive_accel",
         ):
             value = getattr(self, key)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -159,6 +163,7 @@ class Undercarriage:
             "d_max": self.d_max,
             "max_linear_speed": self.max_linear_speed,
             "max_angular_speed": self.max_angular_speed,
+            "max_drive_accel": self.max_drive_accel,
             "steer_servo": {
                 f.name: float(getattr(self.steer_servo, f.name)) for f in fields(self.steer_servo)
             },

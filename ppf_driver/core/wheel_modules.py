@@ -20,25 +20,38 @@ def steer_servo_step(
     steer_angle: ArrayLike,
     steer_rate_prev: ArrayLike,
     dt: float,
+    feedforward: ArrayLike | None = None,
+    feedforward_prev: ArrayLike | None = None,
 ) -> FloatArray:
     """One step of the spring-damper steering servo with virtual mass, per wheel.
 
-    e = wrap(target - angle); a = (spring*e - damping*u_prev)/virtual_mass, clipped to
-    +-max_accel; u = u_prev + dt*a, clipped to +-min(max_rate, undercarriage.max_steer_rate).
-    Returns the steering-rate command u (rad/s, shape (M,)).
+    Without feedforward: e = wrap(target - angle); a = (spring*e - damping*u_prev)/virtual_mass,
+    clipped to +-max_accel; u = u_prev + dt*a, clipped to +-min(max_rate,
+    undercarriage.max_steer_rate).
+    With feedforward f (the steering rates the ICM motion demands, paper eq. 4; f_prev: last
+    step's): the spring-damper acts on the feedback part u_fb = u_prev - f_prev only, and
+    u = f + u_fb + dt*a_fb, with the change of u clipped to +-max_accel*dt and u to the rate
+    limit. Returns the steering-rate command u (rad/s, shape (M,)).
     """
     m = undercarriage.num_wheels
     target = as_finite_array(steer_target, "steer_target", (m,))
     angle = as_finite_array(steer_angle, "steer_angle", (m,))
     u_prev = as_finite_array(steer_rate_prev, "steer_rate_prev", (m,))
+    ff = np.zeros(m) if feedforward is None else as_finite_array(feedforward, "feedforward", (m,))
+    ff_prev = (
+        np.zeros(m)
+        if feedforward_prev is None
+        else as_finite_array(feedforward_prev, "feedforward_prev", (m,))
+    )
     step = as_positive_float(dt, "dt")
     g = undercarriage.steer_servo
     error = wrap_angle(target - angle)
-    accel = np.clip(
-        (g.spring * error - g.damping * u_prev) / g.virtual_mass, -g.max_accel, g.max_accel
-    )
+    fb_prev = u_prev - ff_prev
+    accel = (g.spring * error - g.damping * fb_prev) / g.virtual_mass
+    raw = ff + fb_prev + step * accel
+    change = np.clip(raw - u_prev, -g.max_accel * step, g.max_accel * step)
     limit = min(g.max_rate, undercarriage.max_steer_rate)
-    return np.clip(u_prev + step * accel, -limit, limit)
+    return np.clip(u_prev + change, -limit, limit)
 
 
 def drive_rates_from_rolling(
@@ -74,3 +87,30 @@ def desaturation_scale(undercarriage: Undercarriage, rolling: ArrayLike) -> floa
     if peak <= undercarriage.max_drive_rate:
         return 1.0
     return undercarriage.max_drive_rate / peak
+
+
+def rolling_for_headings(
+    undercarriage: Undercarriage, twist: ArrayLike, heading: ArrayLike
+) -> FloatArray:
+    """Rolling rates (rad/s, (M,)) that give `twist` along the headings the wheels really
+    have: the axis velocity projected on each heading (cosine scaling; a wheel turned the
+    other way rolls backwards) plus wz*offset, over the radius."""
+    uc = undercarriage
+    m = uc.num_wheels
+    t = as_finite_array(twist, "twist", (3,))
+    h = as_finite_array(heading, "heading", (m,))
+    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
+    vx, vy = t[0] - t[2] * y, t[1] + t[2] * x
+    return (vx * np.cos(h) + vy * np.sin(h) + t[2] * uc.wheel_offset) / uc.wheel_radius
+
+
+def lateral_slip(undercarriage: Undercarriage, twist: ArrayLike, heading: ArrayLike) -> FloatArray:
+    """Speed (m/s, (M,), >= 0) of each steering axis across its heading under `twist`: what
+    no rolling rate can take up."""
+    uc = undercarriage
+    m = uc.num_wheels
+    t = as_finite_array(twist, "twist", (3,))
+    h = as_finite_array(heading, "heading", (m,))
+    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
+    vx, vy = t[0] - t[2] * y, t[1] + t[2] * x
+    return np.asarray(np.abs(-vx * np.sin(h) + vy * np.cos(h)), dtype=np.float64)

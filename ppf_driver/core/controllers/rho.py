@@ -4,9 +4,16 @@
 
 Semi-implicit Euler with the dt passed in. rho is signed (the antipode representation), so a
 reversal of direction passes through zero instead of turning the wheels.
+
+Optional limits per step (what the drives can follow): |rho''| <= max_jerk (m/s^3) and
+|rho'| <= max_rate (m/s^2, from the drive ramps; `limits.rho_rate_limit`). When rho' is at
+its bound the law brakes in time: rho' is also kept below sqrt(2*max_jerk*|rho_cmd - rho|)
+towards the target, so it arrives without overshoot beyond what the jerk bound allows.
 """
 
 from __future__ import annotations
+
+import math
 
 from ppf_driver.core.controllers.params import ControllerParams
 
@@ -23,13 +30,37 @@ class RhoLaw:
         self.rho = float(rho)
         self.rate = 0.0
 
-    def step(self, rho_cmd: float, dt: float) -> tuple[float, float]:
-        """Advance by dt (s) towards rho_cmd (m/s); returns (rho, rho')."""
+    def step(
+        self,
+        rho_cmd: float,
+        dt: float,
+        *,
+        max_rate: float = math.inf,
+        max_jerk: float = math.inf,
+    ) -> tuple[float, float]:
+        """Advance by dt (s) towards rho_cmd (m/s); returns (rho, rho').
+
+        max_rate (m/s^2) and max_jerk (m/s^3) bound rho' and rho'' (must be > 0; inf: none).
+        """
+        if not (max_rate > 0 and max_jerk > 0):
+            raise ValueError(f"max_rate, max_jerk: must be > 0, got {max_rate!r}, {max_jerk!r}")
         prm = self.params
         accel = (prm.rho_stiffness * (rho_cmd - self.rho) - prm.rho_damping * self.rate) / (
             prm.rho_mass
         )
-        self.rate += dt * accel
+        accel = min(max(accel, -max_jerk), max_jerk)
+        rate = self.rate + dt * accel
+        if math.isfinite(max_rate):
+            gap = rho_cmd - self.rho
+            if math.isfinite(max_jerk):
+                # brake in time: no more speed towards the target than can be taken out
+                reach = math.sqrt(2.0 * max_jerk * abs(gap))
+                bound = min(max_rate, reach + max_jerk * dt)
+            else:
+                bound = max_rate
+            rate = min(max(rate, -bound), bound) if gap * rate > 0 else rate
+            rate = min(max(rate, -max_rate), max_rate)
+        self.rate = rate
         self.rho += dt * self.rate
         return self.rho, self.rate
 

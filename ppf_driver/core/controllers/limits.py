@@ -1,0 +1,239 @@
+"""Plan within what the wheel modules execute: limits on the ICM motion (pure numpy).
+
+The controllers (PF, MPC, PPF) choose a velocity v = (phi', theta') of the ICM. Each wheel's
+steering rate is then J_i(p) v (paper eq. 4) and its rolling rate changes at
+rho*G_i(p) v + rho'*w_i(p) (w: the unit rolling rates, G their gradient in (phi, theta)).
+`MotionLimits` holds what the servos and drives do (from the undercarriage, with a margin
+left for the feedback that corrects lag), `icm_velocity_bounds` turns it into linear bounds
+lo <= A v <= hi, and `project_velocity` picks the admissible v nearest the controller's
+choice. The bounds are split into hard ones (the steering rates: always satisfiable, v = 0
+is admissible) and soft ones (steering and drive accelerations): if both cannot hold at once,
+the soft ones are dropped for that step.
+
+`rho_rate_limit` gives the bound on rho' (m/s^2) from the drive acceleration for the current
+ICM direction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ppf_driver.core.undercarriage import Undercarriage
+from ppf_driver.core.validation import FloatArray, as_finite_array
+
+#: Share of the servo's max_rate / max_accel the planned ICM motion may demand: the rest is
+#: for the feedback that corrects the lag of the measured angles.
+RATE_MARGIN = 0.85
+ACCEL_MARGIN = 0.8
+#: Share of the drive acceleration the planned rolling may demand (the steer-drive coupling
+#: term takes part of the ramp too).
+DRIVE_MARGIN = 0.6
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """What the ICM motion may demand of the wheel modules (wheel level).
+
+    steer_rate (rad/s), steer_accel (rad/s^2): of every steering axis; drive_accel (rad/s^2):
+    change of every rolling rate; rho_jerk (m/s^3): the rho law's rho'' bound.
+    """
+
+    steer_rate: float
+    steer_accel: float
+    drive_accel: float
+    rho_jerk: float
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, int | float) and value > 0 and not math.isnan(value)):
+                raise ValueError(f"limits.{f.name}: must be a number > 0, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+
+    @classmethod
+    def from_undercarriage(
+        cls,
+        undercarriage: Undercarriage,
+        *,
+        rate_margin: float = RATE_MARGIN,
+        accel_margin: float = ACCEL_MARGIN,
+        drive_margin: float = DRIVE_MARGIN,
+    ) -> MotionLimits:
+        """The servo's max_rate and max_accel (and the undercarriage's max_steer_rate) and the
+        drives' max_drive_accel, each times its margin in (0, 1]."""
+        for name, value in (
+            ("rate_margin", rate_margin),
+            ("accel_margin", accel_margin),
+            ("drive_margin", drive_margin),
+        ):
+            if not (0.0 < value <= 1.0):
+                raise ValueError(f"{name}: must be in (0, 1], got {value!r}")
+        uc = undercarriage
+        servo = uc.steer_servo
+        drive = drive_margin * uc.max_drive_accel
+        return cls(
+            steer_rate=rate_margin * min(servo.max_rate, uc.max_steer_rate),
+            steer_accel=accel_margin * servo.max_accel,
+            drive_accel=drive,
+            # rho' reaches its bound within about 0.1 s
+            rho_jerk=10.0 * drive * uc.wheel_radius,
+        )
+
+
+def unit_rolling_speeds(undercarriage: Undercarriage, phi_theta: ArrayLike) -> FloatArray:
+    """Rim speeds (m/s, (..., M), >= 0 forward along the axis velocity) of every wheel for
+    the unit ICM twist rho = 1 at (phi, theta): |axis velocity| + wz*offset."""
+    p = np.asarray(phi_theta, dtype=np.float64)
+    phi, theta = p[..., 0], p[..., 1]
+    ct = np.cos(theta)
+    vx, vy, wz = ct * np.cos(phi), ct * np.sin(phi), np.sin(theta) / undercarriage.d_max
+    x, y = undercarriage.steer_axes[:, 0], undercarriage.steer_axes[:, 1]
+    ax = vx[..., None] - wz[..., None] * y
+    ay = vy[..., None] + wz[..., None] * x
+    return np.asarray(
+        np.hypot(ax, ay) + wz[..., None] * undercarriage.wheel_offset, dtype=np.float64
+    )
+
+
+def rolling_gradient(undercarriage: Undercarriage, phi_theta: ArrayLike) -> FloatArray:
+    """d(rim speed of the unit twist)/d(phi, theta), shape (M, 2) (m/s per rad), by central
+    differences (the rim speed is smooth away from the singular points)."""
+    p = as_finite_array(phi_theta, "phi_theta", (2,))
+    eps = 1e-5
+    offsets = np.array([[eps, 0.0], [-eps, 0.0], [0.0, eps], [0.0, -eps]])
+    w = unit_rolling_speeds(undercarriage, p[None, :] + offsets)  # (4, M)
+    return np.stack([(w[0] - w[1]) / (2 * eps), (w[2] - w[3]) / (2 * eps)], axis=-1)
+
+
+def rho_rate_limit(
+    undercarriage: Undercarriage, limits: MotionLimits, phi_theta: ArrayLike
+) -> float:
+    """Largest |rho'| (m/s^2) with which no wheel's rolling changes faster than
+    limits.drive_accel at the ICM direction (phi, theta)."""
+    w = unit_rolling_speeds(undercarriage, as_finite_array(phi_theta, "phi_theta", (2,)))
+    peak = float(np.max(np.abs(w))) / undercarriage.wheel_radius  # rad/s per m/s of rho
+    return limits.drive_accel / max(peak, 1e-9)
+
+
+@dataclass(frozen=True)
+class VelocityBounds:
+    """lo <= a @ v <= hi, hard rows first (`hard` of them), then the soft ones."""
+
+    a: FloatArray
+    lo: FloatArray
+    hi: FloatArray
+    hard: int
+
+
+def icm_velocity_bounds(
+    undercarriage: Undercarriage,
+    limits: MotionLimits,
+    phi_theta: ArrayLike,
+    jacobian: ArrayLike,
+    demand_prev: ArrayLike,
+    rho: float,
+    rho_rate: float,
+    dt: float,
+) -> VelocityBounds:
+    """The bounds on the next ICM velocity v (2,) at p = phi_theta for one step of dt (s).
+
+    hard: |J v| <= steer_rate per wheel (J: (M, 2), paper eq. 4);
+    soft: |J v - demand_prev| <= steer_accel*dt (the steering acceleration) and
+    |rho*G v + rho'*w| <= drive_accel*radius (the rolling acceleration, m/s^2), G and w from
+    `rolling_gradient` and `unit_rolling_speeds`. Rows with a non-finite Jacobian (the ICM on
+    a steering axis) are left out.
+    """
+    uc = undercarriage
+    m = uc.num_wheels
+    p = as_finite_array(phi_theta, "phi_theta", (2,))
+    jac = np.asarray(jacobian, dtype=np.float64)
+    if jac.shape != (m, 2):
+        raise ValueError(f"jacobian: expected shape ({m}, 2), got {jac.shape}")
+    prev = as_finite_array(demand_prev, "demand_prev", (m,))
+    finite = np.all(np.isfinite(jac), axis=1)
+    j = jac[finite]
+    r = limits.steer_rate
+    da = limits.steer_accel * dt
+    a_roll = rho * rolling_gradient(uc, p)
+    w = unit_rolling_speeds(uc, p)
+    roll_limit = limits.drive_accel * uc.wheel_radius
+    rows = np.concatenate([j, j, a_roll], axis=0)
+    lo = np.concatenate([np.full(j.shape[0], -r), prev[finite] - da, -roll_limit - rho_rate * w])
+    hi = np.concatenate([np.full(j.shape[0], r), prev[finite] + da, roll_limit - rho_rate * w])
+    return VelocityBounds(rows, lo, hi, int(j.shape[0]))
+
+
+def _feasible(a: FloatArray, lo: FloatArray, hi: FloatArray, v: FloatArray) -> np.ndarray:
+    """(K,) bool: which candidates v (K, 2) satisfy every row (with a small tolerance)."""
+    av = v @ a.T  # (K, R)
+    scale = 1e-9 * (1.0 + np.abs(lo) + np.abs(hi))
+    return np.all((av >= lo - scale) & (av <= hi + scale), axis=1)
+
+
+def project_onto_bounds(a: ArrayLike, lo: ArrayLike, hi: ArrayLike, target: ArrayLike) -> FloatArray | None:
+    """The point v (2,) nearest `target` with lo <= a @ v <= hi (a: (R, 2)), or None if no
+    point satisfies them. Exact: the nearest point is the target, its projection on one
+    bounding line, or a corner (two lines meeting); every candidate is checked."""
+    rows = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+    low = np.asarray(lo, dtype=np.float64).reshape(-1)
+    high = np.asarray(hi, dtype=np.float64).reshape(-1)
+    t = as_finite_array(target, "target", (2,))
+    if rows.shape[0] == 0:
+        return t.copy()
+    if _feasible(rows, low, high, t[None, :])[0]:
+        return t.copy()
+    norm2 = np.einsum("rc,rc->r", rows, rows)
+    keep = norm2 > 1e-24
+    lines = np.concatenate([rows[keep], rows[keep]], axis=0)  # (L, 2): lines . v = c
+    c = np.concatenate([low[keep], high[keep]])
+    n2 = np.concatenate([norm2[keep], norm2[keep]])
+    proj = t[None, :] - lines * ((lines @ t - c) / n2)[:, None]
+    i, k = np.triu_indices(lines.shape[0], 1)
+    det = lines[i, 0] * lines[k, 1] - lines[i, 1] * lines[k, 0]
+    ok = np.abs(det) > 1e-12 * np.sqrt(n2[i] * n2[k])
+    i, k, det = i[ok], k[ok], det[ok]
+    corners = np.stack(
+        [
+            (c[i] * lines[k, 1] - c[k] * lines[i, 1]) / det,
+            (lines[i, 0] * c[k] - lines[k, 0] * c[i]) / det,
+        ],
+        axis=-1,
+    )
+    cand = np.concatenate([proj, corners], axis=0)
+    good = cand[_feasible(rows, low, high, cand)]
+    if good.shape[0] == 0:
+        return None
+    best = good[np.argmin(np.sum((good - t) ** 2, axis=1))]
+    return np.asarray(best, dtype=np.float64)
+
+
+def project_velocity(bounds: VelocityBounds, v_target: ArrayLike) -> tuple[FloatArray, bool]:
+    """(v, soft_kept): the admissible velocity nearest v_target; the soft rows are dropped
+    when they cannot hold together with the hard ones (soft_kept False then)."""
+    t = as_finite_array(v_target, "v_target", (2,))
+    v = project_onto_bounds(bounds.a, bounds.lo, bounds.hi, t)
+    if v is not None:
+        return v, True
+    h = bounds.hard
+    hard = project_onto_bounds(bounds.a[:h], bounds.lo[:h], bounds.hi[:h], t)
+    # The hard rows are |J v| <= r: v = 0 satisfies them, so a point always exists.
+    return (np.zeros(2) if hard is None else hard), False
+
+
+__all__ = [
+    "ACCEL_MARGIN",
+    "DRIVE_MARGIN",
+    "RATE_MARGIN",
+    "MotionLimits",
+    "VelocityBounds",
+    "icm_velocity_bounds",
+    "project_onto_bounds",
+    "project_velocity",
+    "rho_rate_limit",
+    "rolling_gradient",
+    "unit_rolling_speeds",
+]
