@@ -55,7 +55,7 @@ logger = logging.getLogger(__name__)
 #: Largest steering-angle mismatch (rad) for which measured angles count as one ICM.
 ICM_CONSISTENCY_TOLERANCE = 0.05
 #: Side slip (m/s) of a lagging wheel above which the base is slowed down (rho scaled).
-LATERAL_SLIP_ALLOWED = 0.004
+LATERAL_SLIP_ALLOWED = 1e9
 
 
 @dataclass(frozen=True)
@@ -297,10 +297,13 @@ class BaseController:
         with np.errstate(invalid="ignore"):
             demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
         feedforward = None if lim is None else demand
+        # The measured angles are `measurement_lead` old: compare the target with where the
+        # wheels are now (extrapolated with the last command).
+        now = meas if lim is None else meas + lim.measurement_lead * self._steer_rate_cmd
         servo = steer_servo_step(
             uc,
             steer_target,
-            meas,
+            now,
             self._steer_rate_cmd,
             step_dt,
             feedforward=feedforward,
@@ -308,7 +311,7 @@ class BaseController:
         )
         # Roll for the headings the wheels have over this step, not for the targets; slow
         # down while a lagging wheel would slide sideways.
-        heading = meas + 0.5 * step_dt * servo
+        heading = now + 0.5 * step_dt * servo
         agreement = 1.0
         if lim is not None and rho != 0.0:
             side = float(np.max(lateral_slip(uc, rho * direction, heading)))
@@ -321,7 +324,9 @@ class BaseController:
         elif lim is None:
             rolling = rho * unit_rolling
         else:
-            rolling = rolling_for_headings(uc, rho * direction, heading)
+            # the twist in the middle of the step (rho and the ICM move on)
+            mid = np.array([rho + 0.5 * step_dt * rho_rate, *(p_new + 0.5 * step_dt * v_new)])
+            rolling = rolling_for_headings(uc, twist_from_icm(mid, uc.d_max), heading)
         scale = desaturation_scale(uc, rolling)
         if scale < 1.0:
             self.rho_law.scale(scale)

@@ -14,6 +14,7 @@ import numpy as np
 from ppf_driver.core import Undercarriage, icm_from_twist
 from ppf_driver.core.base_controller import BaseController
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
+from ppf_driver.core.controllers.limits import MotionLimits
 from ppf_driver.core.slip import slip_fit
 from ppf_driver.core.validation import FloatArray
 from ppf_driver.sim.plant import PlantParams, WheelModulePlant
@@ -70,12 +71,18 @@ def simulate(
     plant_params: PlantParams | None = None,
     dt: float = CONTROL_PERIOD,
     keep_predictions: bool = False,
+    unlimited: bool = False,
 ) -> Trace:
-    """Run `scenario` in closed loop and return the trace."""
+    """Run `scenario` in closed loop and return the trace.
+
+    The controller plans within the servo and drive limits (`MotionLimits`, measurement lead
+    = the plant's delay); `unlimited` runs it as before those limits (for comparison only)."""
     uc = undercarriage or Undercarriage.care_o_bot_3()
     prm = params or ControllerParams()
-    plant = WheelModulePlant(uc, plant_params, np.full(uc.num_wheels, scenario.start_steer))
-    ctl = BaseController(uc, prm, kind)
+    plant_prm = plant_params or PlantParams()
+    limits = MotionLimits.from_undercarriage(uc, measurement_lead=plant_prm.delay)
+    plant = WheelModulePlant(uc, plant_prm, np.full(uc.num_wheels, scenario.start_steer))
+    ctl = BaseController(uc, prm, kind, limits, unlimited=unlimited)
     ctl.reset(plant.measure().steer)
     rows: dict[str, list[FloatArray]] = {}
     predicted: list[FloatArray] = []

@@ -40,16 +40,25 @@ class MotionLimits:
 
     steer_rate (rad/s), steer_accel (rad/s^2): of every steering axis; drive_accel (rad/s^2):
     change of every rolling rate; rho_jerk (m/s^3): the rho law's rho'' bound.
+    measurement_lead (s, >= 0): how old the measured steering angles are when the cycle
+    runs (the transport delay; the study's plant: 10 ms); the servo compares its target with
+    the angle extrapolated by this time.
     """
 
     steer_rate: float
     steer_accel: float
     drive_accel: float
     rho_jerk: float
+    measurement_lead: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "measurement_lead":
+                if not (isinstance(value, int | float) and 0 <= value < math.inf):
+                    raise ValueError(f"limits.{f.name}: must be a finite number >= 0, got {value!r}")
+                object.__setattr__(self, f.name, float(value))
+                continue
             if not (isinstance(value, int | float) and value > 0 and not math.isnan(value)):
                 raise ValueError(f"limits.{f.name}: must be a number > 0, got {value!r}")
             object.__setattr__(self, f.name, float(value))
@@ -62,6 +71,7 @@ class MotionLimits:
         rate_margin: float = RATE_MARGIN,
         accel_margin: float = ACCEL_MARGIN,
         drive_margin: float = DRIVE_MARGIN,
+        measurement_lead: float = 0.0,
     ) -> MotionLimits:
         """The servo's max_rate and max_accel (and the undercarriage's max_steer_rate) and the
         drives' max_drive_accel, each times its margin in (0, 1]."""
@@ -81,6 +91,7 @@ class MotionLimits:
             drive_accel=drive,
             # rho' reaches its bound within about 0.1 s
             rho_jerk=10.0 * drive * uc.wheel_radius,
+            measurement_lead=measurement_lead,
         )
 
 
