@@ -222,23 +222,34 @@ def project_onto_bounds(a: ArrayLike, lo: ArrayLike, hi: ArrayLike, target: Arra
     return np.asarray(best, dtype=np.float64)
 
 
-def project_velocity(bounds: VelocityBounds, v_target: ArrayLike) -> tuple[FloatArray, bool]:
-    """(v, soft_kept): the admissible velocity nearest v_target; the soft rows are dropped
-    when they cannot hold together with the hard ones (soft_kept False then)."""
+#: How far the soft bands are widened, in turn, when they cannot hold with the hard ones.
+SOFT_RELAXATION = (1.0, 1.5, 2.5, 4.0)
+
+
+def project_velocity(bounds: VelocityBounds, v_target: ArrayLike) -> tuple[FloatArray, float]:
+    """(v, relaxation): the admissible velocity nearest v_target, and by how much the soft
+    bands had to be widened about their centres for a point to exist (`SOFT_RELAXATION`;
+    inf: the soft rows were dropped, only the hard ones hold)."""
     t = as_finite_array(v_target, "v_target", (2,))
-    v = project_onto_bounds(bounds.a, bounds.lo, bounds.hi, t)
-    if v is not None:
-        return v, True
     h = bounds.hard
+    centre = 0.5 * (bounds.lo[h:] + bounds.hi[h:])
+    half = 0.5 * (bounds.hi[h:] - bounds.lo[h:])
+    for factor in SOFT_RELAXATION:
+        lo = np.concatenate([bounds.lo[:h], centre - factor * half])
+        hi = np.concatenate([bounds.hi[:h], centre + factor * half])
+        v = project_onto_bounds(bounds.a, lo, hi, t)
+        if v is not None:
+            return v, factor
     hard = project_onto_bounds(bounds.a[:h], bounds.lo[:h], bounds.hi[:h], t)
     # The hard rows are |J v| <= r: v = 0 satisfies them, so a point always exists.
-    return (np.zeros(2) if hard is None else hard), False
+    return (np.zeros(2) if hard is None else hard), math.inf
 
 
 __all__ = [
     "ACCEL_MARGIN",
     "DRIVE_MARGIN",
     "RATE_MARGIN",
+    "SOFT_RELAXATION",
     "MotionLimits",
     "VelocityBounds",
     "icm_velocity_bounds",
