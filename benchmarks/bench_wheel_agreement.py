@@ -65,7 +65,14 @@ def table(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> list
     """Markdown: one row per run, PF | MPC | PPF side by side for each figure."""
     names = [k.value for k in KINDS]
     head = ["run"]
-    for fig in ("slip p99 mm/s", ">20 mm/s", "incons. p99 rad", "max meas rate", "settle s"):
+    for fig in (
+        "slip p99 mm/s",
+        ">20 mm/s",
+        "incons. p99 rad",
+        "max meas rate",
+        "settle s",
+        "settle meas. s",
+    ):
         head += [f"{fig} {n.upper()}" for n in names]
     head += ["bound s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -81,6 +88,7 @@ def table(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> list
             for m in ms
         ]
         cells += [_s(m.settle_time) for m in ms]
+        cells += [_s(m.settle_measured) for m in ms]
         cells += [f"{ms[0].lower_bound:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
@@ -90,8 +98,9 @@ def summary(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> li
     """Markdown: per controller, worst case over all runs and the criteria met."""
     lines = [
         "| controller | worst slip p99 mm/s | worst incons. p99 rad | max meas rate rad/s "
-        "| fig5 settle s | time cost (settle - bound, all runs) s | criteria met |",
-        "|---|---|---|---|---|---|---|",
+        "| fig5 settle s (commanded / measured) | time cost, all runs: settle - bound s "
+        "(commanded / measured) | settled runs (meas.) | criteria met |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, per_run in results.items():
         ms = list(per_run.values())
@@ -99,10 +108,14 @@ def summary(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> li
         inc = max(m.inconsistency_p99 for m in ms)
         rate = max(m.max_steer_rate_meas for m in ms)
         cost = sum(m.settle_time - m.lower_bound for m in ms)
+        cost_meas = sum(m.settle_measured - m.lower_bound for m in ms)
+        settled = sum(math.isfinite(m.settle_measured) for m in ms)
         ok = slip <= SLIP_CRITERION and inc <= INCONSISTENCY_CRITERION and rate <= limit + 1e-9
+        fig = per_run["fig5"]
         lines.append(
             f"| {name.upper()} | {_ms(slip)} | {inc:.3f} | {rate:.2f} | "
-            f"{_s(per_run['fig5'].settle_time)} | {_s(cost)} | {'yes' if ok else 'no'} |"
+            f"{_s(fig.settle_time)} / {_s(fig.settle_measured)} | {_s(cost)} / {_s(cost_meas)} "
+            f"| {settled} / {len(ms)} | {'yes' if ok else 'no'} |"
         )
     return lines
 

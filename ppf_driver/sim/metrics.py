@@ -18,7 +18,8 @@ import numpy as np
 
 from ppf_driver.core import icm_distance
 from ppf_driver.core.controllers import ZoneField
-from ppf_driver.core.slip import great_circle, icm_disagreement, steer_inconsistency
+from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.slip import great_circle, icm_disagreement, icm_fit, steer_inconsistency
 from ppf_driver.sim.closed_loop import Trace
 
 SETTLE_TOLERANCE = 0.05
@@ -108,8 +109,10 @@ class AgreementMetrics:
     slip_p99 (m/s): 99th percentile of the trace's `slip_residual`; slip_over_share: share of
     steps with slip above `SLIP_REPORT_LEVEL`; inconsistency_p99 (rad): 99th percentile of the
     measured angles' `steer_inconsistency`; max_steer_rate_meas (rad/s): largest measured
-    |steering rate| of any wheel; settle_time (s, summed) and lower_bound (s): the sum over the
-    sections of great-circle distance between consecutive targets / v_max.
+    |steering rate| of any wheel; settle_time (s, summed): of the commanded ICM;
+    settle_measured (s, summed): of the ICM the measured angles fit (`measured_settle_time`);
+    lower_bound (s): the sum over the sections of great-circle distance between consecutive
+    targets / v_max.
     """
 
     run: str
@@ -118,6 +121,7 @@ class AgreementMetrics:
     inconsistency_p99: float
     max_steer_rate_meas: float
     settle_time: float
+    settle_measured: float
     lower_bound: float
 
     def as_dict(self) -> dict[str, Any]:
@@ -126,6 +130,33 @@ class AgreementMetrics:
 
 #: Slip level (m/s) whose share of steps is reported (the issue's "steps > 20 mm/s").
 SLIP_REPORT_LEVEL = 0.020
+
+
+def measured_icm(trace: Trace) -> np.ndarray:
+    """(T, 2): the (phi, theta) the measured steering angles fit best, as the representation
+    (it or its antipode: angles alone cannot tell them apart) nearer the target used."""
+    fit, _ = icm_fit(trace.undercarriage, trace.steer_meas)
+    other = np.stack([wrap_angle(fit[:, 0] + np.pi), -fit[:, 1]], axis=-1)
+    target = trace.target_used[:, 1:]
+    use_other = icm_distance(other, target) < icm_distance(fit, target)
+    return np.where(use_other[:, None], other, fit)
+
+
+def measured_settle_times(
+    trace: Trace, tolerance: float = SETTLE_TOLERANCE
+) -> list[float]:
+    """Per section: settle time (s, as `settle_time`) of the ICM of the measured angles."""
+    meas = measured_icm(trace)
+    out = []
+    for index in range(len(trace.sections)):
+        rows = trace.section == index
+        if not np.any(rows):
+            out.append(math.nan)
+            continue
+        out.append(
+            settle_time(trace.t[rows], meas[rows], trace.target_used[rows, 1:], tolerance)
+        )
+    return out
 
 
 def section_lower_bounds(trace: Trace, v_max: float, projective: bool) -> list[float]:
@@ -159,6 +190,7 @@ def agreement_metrics(
     slip = trace.slip_residual
     incons = steer_inconsistency(uc, trace.steer_meas)
     bounds = section_lower_bounds(trace, v_max, projective)
+    measured = measured_settle_times(trace)
     use = [i for i, s in enumerate(sections) if s.section not in skip]
     return AgreementMetrics(
         run=run,
@@ -167,5 +199,6 @@ def agreement_metrics(
         inconsistency_p99=float(np.percentile(incons, 99)),
         max_steer_rate_meas=float(np.max(np.abs(trace.steer_rate_meas))),
         settle_time=float(sum(sections[i].settle_time for i in use)),
+        settle_measured=float(sum(measured[i] for i in use)),
         lower_bound=float(sum(bounds[i] for i in use)),
     )
