@@ -33,6 +33,7 @@ from ppf_driver.core.controllers import (
 )
 from ppf_driver.core.controllers.limits import (
     MotionLimits,
+    curvature_speed_cap,
     icm_velocity_bounds,
     project_velocity,
     rho_rate_limit,
@@ -280,7 +281,10 @@ class BaseController:
             bounds = icm_velocity_bounds(
                 uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt
             )
-            v_lim, _ = project_velocity(bounds, v_new)
+            speed = float(np.hypot(v_new[0], v_new[1]))
+            cap = curvature_speed_cap(uc, lim, p_new, v_new)
+            v_want = v_new * (cap / speed) if speed > cap else v_new
+            v_lim, _ = project_velocity(bounds, v_want)
             limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
             v_new = v_lim
         self._p, self._v = p_new, v_new

@@ -22,13 +22,14 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ppf_driver.core.kinematics import steer_rate_jacobian
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray, as_finite_array
 
 #: Share of the servo's max_rate / max_accel the planned ICM motion may demand: the rest is
 #: for the feedback that corrects the lag of the measured angles.
 RATE_MARGIN = 0.85
-ACCEL_MARGIN = 0.8
+ACCEL_MARGIN = 0.6
 #: Share of the drive acceleration the planned rolling may demand (the steer-drive coupling
 #: term takes part of the ramp too).
 DRIVE_MARGIN = 0.6
@@ -128,6 +129,38 @@ def rho_rate_limit(
     w = unit_rolling_speeds(undercarriage, as_finite_array(phi_theta, "phi_theta", (2,)))
     peak = float(np.max(np.abs(w))) / undercarriage.wheel_radius  # rad/s per m/s of rho
     return limits.drive_accel / max(peak, 1e-9)
+
+
+#: Share of steer_accel the change of the Jacobian along the path may take (the rest is for
+#: changes of the ICM velocity).
+CURVATURE_SHARE = 2.0
+
+
+def curvature_speed_cap(
+    undercarriage: Undercarriage, limits: MotionLimits, phi_theta: ArrayLike, v: ArrayLike
+) -> float:
+    """Largest ICM speed (rad/s) in the direction of v at which the steering acceleration
+    that the Jacobian's change along the path alone demands, |(dJ/ds . d) d| * speed^2, stays
+    within CURVATURE_SHARE*steer_accel for every wheel (inf if v = 0 or J is flat).
+
+    Moving at constant ICM velocity past a zone still accelerates the steering (J changes):
+    this slows the ICM before the one-step bounds of `icm_velocity_bounds` would be too late.
+    """
+    p = as_finite_array(phi_theta, "phi_theta", (2,))
+    vel = as_finite_array(v, "v", (2,))
+    speed = float(np.hypot(vel[0], vel[1]))
+    if speed == 0.0:
+        return math.inf
+    d = vel / speed
+    h = 1e-4
+    ends = np.stack([p + h * d, p - h * d])
+    j = steer_rate_jacobian(undercarriage, ends[:, 0], ends[:, 1])  # (2, M, 2)
+    if not np.all(np.isfinite(j)):
+        return math.inf
+    q = float(np.max(np.abs((j[0] - j[1]) @ d))) / (2 * h)
+    if q <= 0.0:
+        return math.inf
+    return math.sqrt(CURVATURE_SHARE * limits.steer_accel / q)
 
 
 @dataclass(frozen=True)
@@ -247,11 +280,13 @@ def project_velocity(bounds: VelocityBounds, v_target: ArrayLike) -> tuple[Float
 
 __all__ = [
     "ACCEL_MARGIN",
+    "CURVATURE_SHARE",
     "DRIVE_MARGIN",
     "RATE_MARGIN",
     "SOFT_RELAXATION",
     "MotionLimits",
     "VelocityBounds",
+    "curvature_speed_cap",
     "icm_velocity_bounds",
     "project_onto_bounds",
     "project_velocity",
