@@ -332,7 +332,13 @@ class BaseController:
             mid = np.array([rho + 0.5 * step_dt * rho_rate, *(p_new + 0.5 * step_dt * v_new)])
             rolling = rolling_for_headings(uc, twist_from_icm(mid, uc.d_max), heading)
         scale = desaturation_scale(uc, rolling)
-        if scale < 1.0:
+        if scale < 1.0 and lim is not None:
+            # at the drive limit: rho is what the scaled rolling gives, and it stops growing
+            rho = float(mid[0]) * scale
+            rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
+            self.rho_law.rho, self.rho_law.rate = rho, rho_rate
+            rolling = rolling * scale
+        elif scale < 1.0:
             self.rho_law.scale(scale)
             rho, rho_rate = self.rho_law.rho, self.rho_law.rate
             rolling = rolling * scale

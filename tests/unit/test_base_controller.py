@@ -59,7 +59,14 @@ def test_reaches_the_target_twist(ctl: BaseController) -> None:
     np.testing.assert_allclose(cmds[-1].twist, target, atol=2e-3)
 
 
-def test_reversal_moves_no_wheel(ctl: BaseController) -> None:
+@pytest.mark.parametrize("unlimited", [False, True], ids=["limited", "unlimited"])
+def test_reversal_moves_no_wheel(ctl: BaseController, unlimited: bool) -> None:
+    if unlimited:
+        ctl = BaseController(UC, ControllerParams(), ctl.kind, unlimited=True)
+        ctl.reset(np.zeros(4))
+    # Within the limits the ramps of rho' during the reversal slow the ICM's last creep a
+    # little (the wheels turn less, not more); without them the steering is identical.
+    tol = 1e-12 if unlimited else 1e-3
     forward = drive(ctl, (0.3, 0.1, 0.3), 5.0)
     icm_before = forward[-1].icm.copy()
     assert icm_before[0] > 0.29
@@ -68,11 +75,11 @@ def test_reversal_moves_no_wheel(ctl: BaseController) -> None:
     onward = drive(ahead, (0.3, 0.1, 0.3), 4.0)
     for cmd, same in zip(back, onward, strict=True):
         # The steering does exactly what it would have done had the command not reversed.
-        np.testing.assert_allclose(cmd.steer_target, same.steer_target, atol=1e-12)
-        np.testing.assert_allclose(cmd.steer_rate_demand, same.steer_rate_demand, atol=1e-12)
+        np.testing.assert_allclose(cmd.steer_target, same.steer_target, atol=tol)
+        np.testing.assert_allclose(cmd.steer_rate_demand, same.steer_rate_demand, atol=tol)
         assert np.max(np.abs(cmd.steer_target - forward[-1].steer_target)) < 0.01
     assert back[-1].icm[0] == pytest.approx(-icm_before[0], abs=2e-3)  # rho through zero
-    np.testing.assert_allclose(back[-1].icm[1:], onward[-1].icm[1:], atol=1e-12)
+    np.testing.assert_allclose(back[-1].icm[1:], onward[-1].icm[1:], atol=tol)
     np.testing.assert_allclose(back[-1].icm[1:], icm_before[1:], atol=1e-3)
     np.testing.assert_allclose(back[-1].twist, (-0.3, -0.1, -0.3), atol=2e-3)
     assert np.all(back[-1].rolling_cmd * forward[-1].rolling_cmd < 0)  # drives reversed

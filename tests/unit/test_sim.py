@@ -91,7 +91,9 @@ def test_ppf_is_at_least_as_fast_as_mpc_with_no_higher_peak(
     mpc = total_metrics(
         section_metrics(fig5_runs[ControllerKind.MPC], ZONES, UC.max_steer_rate), moves
     )
-    assert ppf.settle_time <= mpc.settle_time
+    # (MPC within the servo limits does not settle c -> d within the 3 s hold: NaN)
+    assert math.isnan(mpc.settle_time) or ppf.settle_time <= mpc.settle_time
+    assert math.isfinite(ppf.settle_time)
     assert ppf.peak_steer_rate <= mpc.peak_steer_rate
 
 
@@ -118,21 +120,30 @@ def test_defaults_are_the_sweep_choice() -> None:
 
 # ---------------------------------------------------------------------- reversal and seam
 @pytest.mark.parametrize("kind", list(ControllerKind))
-def test_reversal_seam_scenario(kind: ControllerKind) -> None:
+@pytest.mark.parametrize("unlimited", [False, True])
+def test_reversal_seam_scenario(kind: ControllerKind, unlimited: bool) -> None:
     scenario = reversal_seam()
-    trace = simulate(scenario, kind, PARAMS, UC)
+    trace = simulate(scenario, kind, PARAMS, UC, unlimited=unlimited)
     # The same run with every reversal and the stop replaced by "carry on as before".
     carry_on = list(scenario.sections)
     for i, sec in enumerate(carry_on):
         if sec.name in ("reverse", "reverse-2", "stop"):
             carry_on[i] = dataclasses.replace(sec, target=carry_on[i - 1].target)
-    same = simulate(dataclasses.replace(scenario, sections=tuple(carry_on)), kind, PARAMS, UC)
+    same = simulate(
+        dataclasses.replace(scenario, sections=tuple(carry_on)),
+        kind,
+        PARAMS,
+        UC,
+        unlimited=unlimited,
+    )
     names = list(trace.sections)
     for name in ("reverse", "reverse-2", "stop"):
         rows = trace.section == names.index(name)
         # The steering does what it would have done without the reversal (exactly) or the stop
         # (which holds the ICM where it is instead of where it was heading: MPC still creeps).
-        tol = 1e-3 if name == "stop" else 1e-9
+        # Within the servo and drive limits, rho' uses the drive ramps during a reversal and
+        # the last creep of the ICM is slowed a little: the wheels then turn less, not more.
+        tol = 1e-3 if name == "stop" else (1e-9 if unlimited else 2e-3)
         np.testing.assert_allclose(trace.steer_meas[rows], same.steer_meas[rows], atol=tol)
         np.testing.assert_allclose(trace.steer_target[rows], same.steer_target[rows], atol=tol)
         assert np.max(np.ptp(trace.steer_meas[rows], axis=0)) < 0.05
