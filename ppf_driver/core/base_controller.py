@@ -55,8 +55,9 @@ logger = logging.getLogger(__name__)
 
 #: Largest steering-angle mismatch (rad) for which measured angles count as one ICM.
 ICM_CONSISTENCY_TOLERANCE = 0.05
-#: Side slip (m/s) of a lagging wheel above which the base is slowed down (rho scaled).
-LATERAL_SLIP_ALLOWED = 1e9
+#: Side slip (m/s) a lagging wheel may take: the speed target is capped so that no wheel's
+#: axis would slide faster than this across its heading (within the drive ramps).
+LATERAL_SLIP_ALLOWED = 0.03
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,8 @@ class CycleCommand:
     rolling_cmd (M,): wheel rolling rates; drive_rate_cmd (M,): incl. the coupling.
     desaturation: the ratio-preserving scale applied (1.0 = none).
     steer_error (M,): wrap(steer_target - measured angle) (rad).
-    agreement_scale: the factor on rho this cycle because the wheels lag (1.0 = none).
+    agreement_scale: the factor on the speed target this cycle because the wheels lag their
+    targets (1.0 = none; `LATERAL_SLIP_ALLOWED`).
     icm_measured (2,): (phi, theta) that fits the measured angles best; steer_inconsistency:
     the largest angle error of a wheel against it (rad); icm_disagreement: the angle between
     the commanded and that ICM direction, modulo the antipode (rad).
@@ -169,6 +171,7 @@ class BaseController:
         self._steer_target = undercarriage.neutral_steer.copy()
         self._steer_rate_cmd = np.zeros(m)
         self._demand = np.zeros(m)
+        self._side_slip_per_rho = 0.0
 
     # ------------------------------------------------------------------ state
     @property
@@ -202,6 +205,7 @@ class BaseController:
         self._steer_target = meas.copy()
         self._steer_rate_cmd = np.zeros_like(meas)
         self._demand = np.zeros_like(meas)
+        self._side_slip_per_rho = 0.0
 
     def stop(self) -> None:
         """Stop at once: rho and all ICM rates to zero, the ICM (and so the wheels) kept.
@@ -268,9 +272,15 @@ class BaseController:
         lim = self.limits
         if lim is None:
             rho, rho_rate = self.rho_law.step(float(target[0]), step_dt)
+            agreement = 1.0
         else:
+            # Supervision: while the wheels lag their targets (last cycle's side slip per m/s
+            # of rho), the speed target is capped; rho follows within the drive ramps.
+            cap = LATERAL_SLIP_ALLOWED / max(self._side_slip_per_rho, 1e-12)
+            rho_cmd = float(np.clip(target[0], -cap, cap))
+            agreement = 1.0 if target[0] == 0.0 else abs(rho_cmd / target[0])
             rho, rho_rate = self.rho_law.step(
-                float(target[0]),
+                rho_cmd,
                 step_dt,
                 max_rate=rho_rate_limit(uc, lim, p_new),
                 max_jerk=lim.rho_jerk,
@@ -316,13 +326,7 @@ class BaseController:
         # Roll for the headings the wheels have over this step, not for the targets; slow
         # down while a lagging wheel would slide sideways.
         heading = now + 0.5 * step_dt * servo
-        agreement = 1.0
-        if lim is not None and rho != 0.0:
-            side = float(np.max(lateral_slip(uc, rho * direction, heading)))
-            if side > LATERAL_SLIP_ALLOWED:
-                agreement = LATERAL_SLIP_ALLOWED / side
-                self.rho_law.scale(agreement)
-                rho, rho_rate = self.rho_law.rho, self.rho_law.rate
+        self._side_slip_per_rho = float(np.max(lateral_slip(uc, direction, heading)))
         if self._hold_wheels:
             rolling = np.zeros_like(meas)
         elif lim is None:
