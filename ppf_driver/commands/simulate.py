@@ -29,6 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help="TOML file with optional [undercarriage] and [controller] tables",
     )
+    parser.add_argument(
+        "--targets",
+        type=Path,
+        help="CSV of your own targets: header duration,vx,vy,wz (twist targets, antipode "
+        "choice on) or duration,rho,phi,theta (ICM targets); one target per row",
+    )
     parser.add_argument("--hold", type=float, help="fig5: seconds each target is held (3)")
     parser.add_argument(
         "--compare",
@@ -62,6 +68,8 @@ def _load(path: Path | None) -> tuple[Undercarriage, ControllerParams]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from ppf_driver.core.controllers import ControllerKind, ZoneField
     from ppf_driver.sim.closed_loop import simulate, trace_header, trace_rows
     from ppf_driver.sim.metrics import section_metrics, total_metrics
@@ -75,7 +83,15 @@ def run(args: argparse.Namespace) -> int:
     if args.hold is not None and not (args.hold > 0):
         print(f"ppf-driver simulate: --hold must be > 0, got {args.hold}")
         return 2
-    if args.scenario == "fig5" and args.hold is not None:
+    if args.targets is not None:
+        from ppf_driver.sim.targets import TargetsError, scenario_from_csv
+
+        try:
+            scenario = scenario_from_csv(args.targets)
+        except TargetsError as err:
+            print(f"ppf-driver simulate: --targets: {err}")
+            return 2
+    elif args.scenario == "fig5" and args.hold is not None:
         scenario = fig5(hold=args.hold)
     else:
         scenario = scenario_by_name(args.scenario, uc.d_max)
@@ -90,6 +106,13 @@ def run(args: argparse.Namespace) -> int:
     metrics = section_metrics(trace, zones, uc.max_steer_rate)
     skip = ("a",) if scenario.name == "fig5" else ()
     print(f"{scenario.name} / {kind.value}: {scenario.description}")
+    slip = trace.slip_residual
+    print(
+        f"measured wheels: slip residual p99 {1000 * float(np.percentile(slip, 99)):.1f} mm/s, "
+        f"max {1000 * float(np.max(slip)):.1f} mm/s; max |steering rate| "
+        f"{float(np.max(np.abs(trace.steer_rate_meas))):.2f} rad/s "
+        f"(servo max_rate {uc.steer_servo.max_rate})"
+    )
     print(
         f"{'section':<12} {'settle_s':>8} {'peak_rate':>9} {'over_lim':>8} {'min_r':>6} {'rev':>4}"
     )
