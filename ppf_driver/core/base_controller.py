@@ -288,9 +288,7 @@ class BaseController:
         jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
         limited = False
         if lim is not None:
-            bounds = icm_velocity_bounds(
-                uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt
-            )
+            bounds = icm_velocity_bounds(uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt)
             speed = float(np.hypot(v_new[0], v_new[1]))
             cap = curvature_speed_cap(uc, lim, p_new, v_new)
             v_want = v_new * (cap / speed) if speed > cap else v_new

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from ppf_driver.core import icm_distance
-from ppf_driver.core.controllers import ZoneField
 from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.controllers import ZoneField
 from ppf_driver.core.slip import great_circle, icm_disagreement, icm_fit, steer_inconsistency
 from ppf_driver.sim.closed_loop import Trace
 
@@ -142,9 +142,7 @@ def measured_icm(trace: Trace) -> np.ndarray:
     return np.where(use_other[:, None], other, fit)
 
 
-def measured_settle_times(
-    trace: Trace, tolerance: float = SETTLE_TOLERANCE
-) -> list[float]:
+def measured_settle_times(trace: Trace, tolerance: float = SETTLE_TOLERANCE) -> list[float]:
     """Per section: settle time (s, as `settle_time`) of the ICM of the measured angles."""
     meas = measured_icm(trace)
     out = []
@@ -153,9 +151,7 @@ def measured_settle_times(
         if not np.any(rows):
             out.append(math.nan)
             continue
-        out.append(
-            settle_time(trace.t[rows], meas[rows], trace.target_used[rows, 1:], tolerance)
-        )
+        out.append(settle_time(trace.t[rows], meas[rows], trace.target_used[rows, 1:], tolerance))
     return out
 
 

@@ -44,8 +44,9 @@ def scenario_from_csv_text(text: str, name: str = "targets") -> Scenario:
     rows = list(csv.reader(text.splitlines()))
     rows = [r for r in rows if any(cell.strip() for cell in r)]
     if not rows:
-        raise TargetsError(f"{name}: empty file; expected a header duration,vx,vy,wz or "
-                           "duration,rho,phi,theta")
+        raise TargetsError(
+            f"{name}: empty file; expected a header duration,vx,vy,wz or duration,rho,phi,theta"
+        )
     header = [cell.strip() for cell in rows[0]]
     kinds = [k for k, cols in _COLUMNS.items() if set(cols) & set(header)]
     if len(kinds) != 1:

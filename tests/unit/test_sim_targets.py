@@ -30,8 +30,7 @@ def test_icm_targets_in_any_column_order() -> None:
 def test_a_file_with_reversal_seams_targets_runs_like_the_scenario() -> None:
     built_in = reversal_seam()
     lines = ["duration,vx,vy,wz"] + [
-        f"{s.duration!r},{s.target[0]!r},{s.target[1]!r},{s.target[2]!r}"
-        for s in built_in.sections
+        f"{s.duration!r},{s.target[0]!r},{s.target[1]!r},{s.target[2]!r}" for s in built_in.sections
     ]
     from_file = scenario_from_csv_text("\n".join(lines) + "\n", "rs.csv")
     a, b = simulate(built_in), simulate(from_file)
@@ -85,8 +84,11 @@ def test_cli_runs_targets_and_writes_the_trace(
 
 @pytest.mark.parametrize(
     ("text", "word"),
-    [("duration,vx,vy\n1,0,0\n", "wz"), ("duration,vx,vy,wz\n1,nan,0,0\n", "finite"),
-     ("duration,vx,vy,wz\n-2,0,0,0\n", "duration")],
+    [
+        ("duration,vx,vy\n1,0,0\n", "wz"),
+        ("duration,vx,vy,wz\n1,nan,0,0\n", "finite"),
+        ("duration,vx,vy,wz\n-2,0,0,0\n", "duration"),
+    ],
 )
 def test_cli_reports_bad_files_and_writes_nothing(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, word: str

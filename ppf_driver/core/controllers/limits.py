@@ -57,7 +57,9 @@ class MotionLimits:
             value = getattr(self, f.name)
             if f.name == "measurement_lead":
                 if not (isinstance(value, int | float) and 0 <= value < math.inf):
-                    raise ValueError(f"limits.{f.name}: must be a finite number >= 0, got {value!r}")
+                    raise ValueError(
+                        f"limits.{f.name}: must be a finite number >= 0, got {value!r}"
+                    )
                 object.__setattr__(self, f.name, float(value))
                 continue
             if not (isinstance(value, int | float) and value > 0 and not math.isnan(value)):
@@ -218,7 +220,9 @@ def _feasible(a: FloatArray, lo: FloatArray, hi: FloatArray, v: FloatArray) -> n
     return np.all((av >= lo - scale) & (av <= hi + scale), axis=1)
 
 
-def project_onto_bounds(a: ArrayLike, lo: ArrayLike, hi: ArrayLike, target: ArrayLike) -> FloatArray | None:
+def project_onto_bounds(
+    a: ArrayLike, lo: ArrayLike, hi: ArrayLike, target: ArrayLike
+) -> FloatArray | None:
     """The point v (2,) nearest `target` with lo <= a @ v <= hi (a: (R, 2)), or None if no
     point satisfies them. Exact: the nearest point is the target, its projection on one
     bounding line, or a corner (two lines meeting); every candidate is checked."""

@@ -59,6 +59,9 @@ class RhoLaw:
             else:
                 bound = max_rate
             rate = min(max(rate, -bound), bound) if gap * rate > 0 else rate
+            if math.isfinite(max_jerk):  # the braking bound moves: still within the jerk
+                step = max_jerk * dt
+                rate = min(max(rate, self.rate - step), self.rate + step)
             rate = min(max(rate, -max_rate), max_rate)
         self.rate = rate
         self.rho += dt * self.rate

@@ -1,0 +1,297 @@
+"""The ICM motion within what the servos and drives execute: limits, slip, agreement."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ppf_driver.core import Undercarriage
+from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.base_controller import BaseController
+from ppf_driver.core.controllers import ControllerKind, ControllerParams, RhoLaw
+from ppf_driver.core.controllers.limits import (
+    MotionLimits,
+    icm_velocity_bounds,
+    project_onto_bounds,
+    project_velocity,
+    rho_rate_limit,
+)
+from ppf_driver.core.icm import singular_points, twist_from_icm
+from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
+from ppf_driver.core.slip import icm_disagreement, icm_fit, slip_fit, steer_inconsistency
+from ppf_driver.core.wheel_modules import (
+    drive_rates_from_rolling,
+    lateral_slip,
+    rolling_for_headings,
+    steer_servo_step,
+)
+from ppf_driver.sim.closed_loop import simulate
+from ppf_driver.sim.scenarios import fig5, reversal_seam
+
+UC = Undercarriage.care_o_bot_3()
+LIM = MotionLimits.from_undercarriage(UC)
+DT = 0.02
+finite = st.floats(-50, 50, allow_nan=False)
+angle = st.floats(-math.pi, math.pi, allow_nan=False)
+
+
+def _away_from_axes(phi: float, theta: float) -> bool:
+    d = np.hypot(
+        np.remainder(singular_points(UC)[:, 0] - phi + math.pi, 2 * math.pi) - math.pi,
+        singular_points(UC)[:, 1] - theta,
+    )
+    return bool(np.min(d) > 0.05)
+
+
+# ---------------------------------------------------------------------- the limits themselves
+def test_limits_come_from_the_configuration() -> None:
+    servo = UC.steer_servo
+    assert LIM.steer_rate == pytest.approx(0.85 * servo.max_rate)
+    assert LIM.steer_accel == pytest.approx(0.6 * servo.max_accel)
+    assert LIM.drive_accel == pytest.approx(0.6 * UC.max_drive_accel)
+    slow = Undercarriage.from_toml_table(
+        {
+            **UC.to_toml_table(),
+            "steer_servo": {**UC.to_toml_table()["steer_servo"], "max_rate": 2.0},
+        }
+    )
+    assert MotionLimits.from_undercarriage(slow).steer_rate == pytest.approx(0.85 * 2.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "word"),
+    [
+        ({"rate_margin": 0.0}, "rate_margin"),
+        ({"drive_margin": 1.5}, "drive_margin"),
+        ({"measurement_lead": -0.01}, "measurement_lead"),
+    ],
+)
+def test_bad_margins_are_named(kwargs: dict[str, float], word: str) -> None:
+    with pytest.raises(ValueError, match=word):
+        MotionLimits.from_undercarriage(UC, **kwargs)
+
+
+def test_bad_limit_values_are_named() -> None:
+    with pytest.raises(ValueError, match="steer_accel"):
+        MotionLimits(steer_rate=1.0, steer_accel=float("nan"), drive_accel=1.0, rho_jerk=1.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    rows=st.lists(st.tuples(finite, finite), min_size=1, max_size=8),
+    widths=st.lists(st.tuples(st.floats(0, 5), st.floats(0, 5)), min_size=8, max_size=8),
+    target=st.tuples(finite, finite),
+    probes=st.lists(st.tuples(finite, finite), min_size=20, max_size=20),
+)
+def test_projection_is_admissible_and_nearest(rows, widths, target, probes) -> None:
+    a = np.array(rows)
+    lo = -np.array([w[0] for w in widths[: len(rows)]])
+    hi = np.array([w[1] for w in widths[: len(rows)]])  # 0 is always admissible
+    v = project_onto_bounds(a, lo, hi, target)
+    assert v is not None
+    av = a @ v
+    tol = 1e-6 * (1 + np.abs(a).sum(axis=1) * (1 + np.abs(v).max()))
+    assert np.all(av >= lo - tol) and np.all(av <= hi + tol)
+    dist = np.hypot(*(v - np.array(target)))
+    for p in [np.zeros(2), *map(np.array, probes)]:
+        if np.all(a @ p >= lo) and np.all(a @ p <= hi):
+            assert dist <= np.hypot(*(p - np.array(target))) + 1e-6 * (1 + dist)
+
+
+def test_projection_reports_an_empty_set() -> None:
+    assert project_onto_bounds([[1.0, 0.0], [1.0, 0.0]], [1.0, -3.0], [2.0, -2.0], (0, 0)) is None
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    phi=angle,
+    theta=st.floats(-1.5, 1.5),
+    v=st.tuples(finite, finite),
+    prev=st.lists(st.floats(-8, 8), min_size=4, max_size=4),
+    rho=st.floats(-1, 1),
+    rho_rate=st.floats(-2, 2),
+)
+def test_the_projected_icm_velocity_never_demands_more_than_the_servo(
+    phi, theta, v, prev, rho, rho_rate
+) -> None:
+    if not _away_from_axes(phi, theta):
+        return
+    p = np.array([phi, theta])
+    jac = steer_rate_jacobian(UC, phi, theta)
+    bounds = icm_velocity_bounds(UC, LIM, p, jac, prev, rho, rho_rate, DT)
+    out, relax = project_velocity(bounds, v)
+    assert np.all(np.abs(jac @ out) <= LIM.steer_rate * (1 + 1e-6) + 1e-9)
+    if relax == 1.0:  # soft bounds kept: the steering acceleration is within them too
+        assert np.all(np.abs(jac @ out - prev) <= LIM.steer_accel * DT * (1 + 1e-6) + 1e-9)
+    if np.all(np.abs(jac @ np.array(v)) <= LIM.steer_rate) and relax == 1.0:
+        # an admissible velocity is not changed ... unless a soft bound binds
+        admissible = np.all(np.abs(jac @ np.array(v) - prev) <= LIM.steer_accel * DT)
+        if admissible and np.allclose(out, v):
+            assert np.allclose(out, v)
+
+
+@settings(max_examples=100, deadline=None)
+@given(cmds=st.lists(st.floats(-1.2, 1.2), min_size=5, max_size=60))
+def test_rho_law_keeps_its_rate_and_jerk_bounds(cmds) -> None:
+    law = RhoLaw(ControllerParams())
+    max_rate, max_jerk = 1.1, 11.0
+    rate_prev = 0.0
+    for c in cmds:
+        for _ in range(5):
+            _, rate = law.step(c, DT, max_rate=max_rate, max_jerk=max_jerk)
+            assert abs(rate) <= max_rate + 1e-12
+            assert abs(rate - rate_prev) <= max_jerk * DT + 1e-9
+            rate_prev = rate
+
+
+def test_rho_law_reaches_its_target_without_limits_as_before() -> None:
+    a, b = RhoLaw(ControllerParams()), RhoLaw(ControllerParams())
+    for _ in range(200):
+        ra = a.step(0.5, DT)
+        rb = b.step(0.5, DT, max_rate=math.inf, max_jerk=math.inf)
+        assert ra == rb
+    assert a.rho == pytest.approx(0.5, abs=1e-4)
+    with pytest.raises(ValueError, match="max_rate"):
+        a.step(0.5, DT, max_rate=0.0)
+
+
+def test_rho_rate_limit_from_the_drive_ramp() -> None:
+    # pure translation: every wheel rolls at rho/radius, so rho' may be drive_accel*radius
+    assert rho_rate_limit(UC, LIM, (0.0, 0.0)) == pytest.approx(LIM.drive_accel * UC.wheel_radius)
+
+
+# ---------------------------------------------------------------------- the servo
+@settings(max_examples=200, deadline=None)
+@given(
+    target=st.lists(angle, min_size=4, max_size=4),
+    meas=st.lists(angle, min_size=4, max_size=4),
+    prev=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+    ff=st.lists(st.floats(-30, 30), min_size=4, max_size=4),
+    ff_prev=st.lists(st.floats(-30, 30), min_size=4, max_size=4),
+)
+def test_servo_with_feedforward_stays_within_rate_and_accel(target, meas, prev, ff, ff_prev):
+    g = UC.steer_servo
+    u = steer_servo_step(UC, target, meas, prev, DT, feedforward=ff, feedforward_prev=ff_prev)
+    assert np.all(np.abs(u) <= g.max_rate + 1e-12)
+    assert np.all(np.abs(u - np.array(prev)) <= g.max_accel * DT + 1e-9)
+    plain = steer_servo_step(UC, target, meas, prev, DT)
+    np.testing.assert_allclose(
+        plain,
+        np.clip(
+            np.array(prev)
+            + DT
+            * np.clip(
+                (g.spring * wrap_angle(np.subtract(target, meas)) - g.damping * np.array(prev))
+                / g.virtual_mass,
+                -g.max_accel,
+                g.max_accel,
+            ),
+            -g.max_rate,
+            g.max_rate,
+        ),
+        atol=1e-9,
+    )
+
+
+def test_feedforward_tracks_a_moving_target_without_lag() -> None:
+    # a target turning at 3 rad/s: with the rate fed forward the servo runs at 3 rad/s and
+    # the error stays at what it was; without, it lags
+    angle_now, target, u, ff = 0.0, 0.0, np.zeros(4), np.full(4, 3.0)
+    for _ in range(50):
+        u = steer_servo_step(UC, np.full(4, target), np.full(4, angle_now), u, DT, ff, ff)
+        angle_now += DT * u[0]
+        target += DT * 3.0
+    assert u[0] == pytest.approx(3.0, abs=1e-2)
+    assert abs(target - angle_now) < 0.07  # one step of 3 rad/s (the target leads by dt)
+
+
+# ---------------------------------------------------------------------- slip and agreement
+@settings(max_examples=100, deadline=None)
+@given(
+    twist=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-2, 2)),
+    steer_rate=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+)
+def test_a_rigid_motion_has_no_slip_and_no_inconsistency(twist, steer_rate) -> None:
+    if np.hypot(twist[0], twist[1]) + abs(twist[2]) < 1e-3:
+        return
+    steer, rolling = wheel_states_from_twist(UC, twist, UC.neutral_steer)
+    drive = drive_rates_from_rolling(UC, rolling, steer_rate)
+    fitted, rms = slip_fit(UC, steer, steer_rate, drive)
+    assert rms < 1e-9
+    np.testing.assert_allclose(fitted, twist, atol=1e-9)
+    assert steer_inconsistency(UC, steer) < 1e-6
+
+
+def test_a_lagging_wheel_shows_as_slip_and_inconsistency() -> None:
+    steer, rolling = wheel_states_from_twist(UC, (0.5, 0.0, 0.0), np.zeros(4))
+    steer = steer + np.array([0.2, 0.0, 0.0, 0.0])
+    _, rms = slip_fit(UC, steer, np.zeros(4), rolling)
+    assert rms > 0.02
+    assert steer_inconsistency(UC, steer) > 0.05
+
+
+def test_icm_fit_and_disagreement_modulo_the_antipode() -> None:
+    steer, _ = wheel_states_from_twist(UC, twist_from_icm((1.0, 0.7, 0.3), UC.d_max), np.zeros(4))
+    icm, err = icm_fit(UC, steer)
+    assert err < 1e-9
+    assert icm_disagreement(icm, (0.7, 0.3)) < 1e-6
+    assert icm_disagreement((0.7, 0.3), (0.7 - math.pi, -0.3)) < 1e-6  # the antipode
+    assert icm_disagreement((0.0, 0.0), (math.pi / 2, 0.0)) == pytest.approx(math.pi / 2)
+
+
+def test_rolling_for_the_real_headings() -> None:
+    twist = (0.4, 0.1, 0.3)
+    steer, rolling = wheel_states_from_twist(UC, twist, np.zeros(4))
+    np.testing.assert_allclose(rolling_for_headings(UC, twist, steer), rolling, atol=1e-12)
+    np.testing.assert_allclose(lateral_slip(UC, twist, steer), 0.0, atol=1e-12)
+    # a wheel 0.3 rad off rolls with the cosine of its error and slides with the sine
+    off = steer + np.array([0.3, 0, 0, 0])
+    speed = rolling[0] * UC.wheel_radius - twist[2] * UC.wheel_offset
+    assert rolling_for_headings(UC, twist, off)[0] * UC.wheel_radius - twist[
+        2
+    ] * UC.wheel_offset == (pytest.approx(speed * math.cos(0.3)))
+    assert lateral_slip(UC, twist, off)[0] == pytest.approx(abs(speed) * math.sin(0.3))
+
+
+# ---------------------------------------------------------------------- closed loop
+@pytest.mark.parametrize("scenario", [fig5(), reversal_seam()], ids=["fig5", "reversal-seam"])
+def test_the_planned_motion_stays_within_the_servo(scenario) -> None:
+    """Fails if the servo limits are ignored: the unlimited run demands more than the servo
+    executes (fig5: 12.8 rad/s of 10) and its wheels slip."""
+    limit = min(UC.steer_servo.max_rate, UC.max_steer_rate)
+    limited = simulate(scenario, ControllerKind.PPF)
+    assert np.max(np.abs(limited.steer_rate_demand)) <= LIM.steer_rate + 1e-9
+    assert np.max(np.abs(limited.steer_rate_meas)) <= limit + 1e-9
+    assert np.percentile(limited.slip_residual, 99) <= 0.010
+    assert np.percentile(steer_inconsistency(UC, limited.steer_meas), 99) <= 0.05
+    unlimited = simulate(scenario, ControllerKind.PPF, unlimited=True)
+    assert np.percentile(unlimited.slip_residual, 99) > 0.02  # what the limits take away
+    if scenario.name == "fig5":
+        assert np.max(np.abs(unlimited.steer_rate_demand)) > limit
+
+
+def test_cycle_reports_the_agreement() -> None:
+    ctl = BaseController(UC, ControllerParams())
+    ctl.reset(np.zeros(4))
+    cmd = ctl.step((0.3, 0.0, 0.0), np.zeros(4), DT)
+    assert cmd.steer_inconsistency < 1e-9 and cmd.icm_disagreement < 1e-9
+    assert cmd.agreement_scale == 1.0
+    # wheels all over the place: large inconsistency, and the speed target is capped
+    meas = np.array([0.0, 1.0, -1.0, 0.5])
+    for _ in range(3):
+        cmd = ctl.step((0.3, 0.0, 0.0), meas, DT)
+    assert cmd.steer_inconsistency > 0.3
+    assert cmd.agreement_scale < 0.5
+    np.testing.assert_allclose(cmd.steer_error, cmd.steer_target - meas)
+
+
+def test_theta_stays_on_its_chart() -> None:
+    ctl = BaseController(UC, ControllerParams(), ControllerKind.PF)
+    ctl.reset(np.zeros(4))
+    for _ in range(300):
+        cmd = ctl.step_icm((0.2, 0.0, math.pi / 2), np.zeros(4), DT, choose_antipode=False)
+        assert abs(cmd.icm[2]) <= math.pi / 2
