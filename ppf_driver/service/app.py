@@ -42,7 +42,12 @@ from ppf_driver.service.command_filter import CommandFilter, CommandState, scree
 from ppf_driver.service.config import DriverConfig
 from ppf_driver.service.loop import FixedRateLoop
 from ppf_driver.service.systemd import SystemdNotifier
-from ppf_driver.service.telemetry import OdometryIntegrator, odom_message, state_message
+from ppf_driver.service.telemetry import (
+    AgreementMonitor,
+    OdometryIntegrator,
+    odom_message,
+    state_message,
+)
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 from ppf_driver.service.zenoh_io import ZenohIO, ZenohKeys
 
@@ -123,6 +128,7 @@ class DriverService:
             on_error=self._on_loop_error,
         )
         self.odometry = OdometryIntegrator()
+        self.agreement = AgreementMonitor(uc)
         self._zones = singular_points(uc)
         self._zone_axes = np.array([config.controller.a, config.controller.b])
         self._status_snapshot: dict[str, Any] = {"mode": self.mode.value}
@@ -278,6 +284,7 @@ class DriverService:
         rolling = rolling_from_drive_rates(self.undercarriage, meas.drive_rate, meas.steer_rate)
         measured_twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
         pose = self.odometry.step(measured_twist, dt)
+        self.agreement.update(cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate)
         self._cycle_count += 1
 
         if self._cycle_count % self.config.service.telemetry_divisor == 0:
@@ -298,6 +305,7 @@ class DriverService:
                     counters=self.filter.counters(),
                 )
                 | {"drive_chain": state.value, "bus": self.driver.bus_state.value}
+                | {"agreement": self.agreement.section()}
             )
         # Also at once when the drive chain or the e-stop changes: ppf/status never reports a
         # healthy base for up to _STATUS_EVERY cycles after a fault.
@@ -402,6 +410,7 @@ class DriverService:
             ],
             "emcy": [str(e) for e in self.driver.emcy_log()[-20:]],
             "commands": self.filter.counters(),
+            "agreement": self.agreement.summary(),
             "configuration": self.config.summary(),
         }
 

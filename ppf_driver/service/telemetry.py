@@ -11,6 +11,7 @@ drive_rate_cmd: (M,); desaturation: float); it does not import the controller.
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -239,3 +240,75 @@ def state_message(
 def _pad(values: Sequence[Any], n: int) -> list[Any]:
     out = list(values)[:n]
     return out + [None] * (n - len(out))
+
+
+class AgreementMonitor:
+    """Do the real wheels agree on one rigid motion? (pure: values in, JSON-ready dicts out)
+
+    Each cycle `update` takes the controller's cycle result (`CycleCommand`: icm_measured,
+    icm_disagreement, steer_inconsistency, agreement_scale, steer_error) and the measured
+    wheel states, and computes the slip residual of the measured wheels
+    (`ppf_driver.core.slip.slip_fit`, m/s). `section()` is the ``agreement`` part of
+    ppf/state (this cycle); `summary()` the one of ppf/status (last `window` cycles: p99 and
+    max of the slip, max disagreement and inconsistency, the share of cycles slowed down).
+    """
+
+    def __init__(self, undercarriage: Any, window: int = 500) -> None:
+        if window < 1:
+            raise ValueError(f"AgreementMonitor window: must be >= 1, got {window!r}")
+        self.undercarriage = undercarriage
+        self._slip: collections.deque[float] = collections.deque(maxlen=window)
+        self._disagreement: collections.deque[float] = collections.deque(maxlen=window)
+        self._inconsistency: collections.deque[float] = collections.deque(maxlen=window)
+        self._slowed: collections.deque[bool] = collections.deque(maxlen=window)
+        self._last: dict[str, Any] = {}
+
+    def update(
+        self, cycle: Any, steer: ArrayLike, steer_rate: ArrayLike, drive_rate: ArrayLike
+    ) -> None:
+        """One cycle: the controller's result and the measured steer angle, steer rate and
+        drive rate (M,) each (rad, rad/s at the wheel)."""
+        from ppf_driver.core.slip import slip_fit
+
+        _, rms = slip_fit(self.undercarriage, steer, steer_rate, drive_rate)
+        slip = float(rms)
+        disagreement = float(getattr(cycle, "icm_disagreement", math.nan))
+        inconsistency = float(getattr(cycle, "steer_inconsistency", math.nan))
+        scale = float(getattr(cycle, "agreement_scale", 1.0))
+        self._slip.append(slip)
+        self._disagreement.append(disagreement)
+        self._inconsistency.append(inconsistency)
+        self._slowed.append(scale < 1.0)
+        measured = getattr(cycle, "icm_measured", None)
+        error = getattr(cycle, "steer_error", None)
+        self._last = {
+            "slip_residual": slip,
+            "icm_measured": None if measured is None else _vec(measured, "icm_measured", 2),
+            "icm_disagreement": disagreement,
+            "steer_inconsistency": inconsistency,
+            "steer_error": None if error is None else _vec(error, "steer_error"),
+            "speed_scale": scale,
+        }
+
+    def section(self) -> dict[str, Any]:
+        """ppf/state ``agreement``: slip_residual (m/s), icm_measured (phi, theta),
+        icm_disagreement, steer_inconsistency (rad), steer_error (M,) rad, speed_scale."""
+        return dict(self._last)
+
+    def summary(self) -> dict[str, Any]:
+        """ppf/status ``agreement`` over the last cycles (empty before the first)."""
+        if not self._slip:
+            return {"cycles": 0}
+        slip = np.asarray(self._slip)
+        return {
+            "cycles": int(slip.size),
+            "slip_residual_p99": float(np.percentile(slip, 99)),
+            "slip_residual_max": float(np.max(slip)),
+            "icm_disagreement_max": float(np.nanmax(self._disagreement))
+            if np.any(np.isfinite(self._disagreement))
+            else None,
+            "steer_inconsistency_max": float(np.nanmax(self._inconsistency))
+            if np.any(np.isfinite(self._inconsistency))
+            else None,
+            "slowed_share": float(np.mean(self._slowed)),
+        }

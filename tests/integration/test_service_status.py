@@ -145,3 +145,28 @@ def test_demo_subprocess_driven_from_outside(tmp_path: Path) -> None:
     assert status["commands"]["accepted"] > 0
     assert status["configuration"]["bus"].startswith("virtual:ppf-demo-")
     assert status["health"]["drive_chain"] == "operational", status["health"]
+
+
+def test_state_and_status_report_the_wheels_agreement(rig: Rig) -> None:
+    """ppf/state carries this cycle's slip residual and ICM disagreement; ppf/status their
+    recent worst. The simulated wheels follow a slow straight drive: they agree."""
+    rig.drive((0.2, 0.0, 0.0), 1.5)
+    state = rig.state_where(
+        lambda s: bool(s.get("agreement")) and s["agreement"]["slip_residual"] is not None,
+        "an agreement section in ppf/state",
+    )
+    agreement = state["agreement"]
+    assert set(agreement) >= {
+        "slip_residual",
+        "icm_measured",
+        "icm_disagreement",
+        "steer_inconsistency",
+        "steer_error",
+        "speed_scale",
+    }
+    assert 0.0 <= agreement["slip_residual"] < 0.05
+    assert len(agreement["steer_error"]) == 4 and len(agreement["icm_measured"]) == 2
+    rig.wait_for(lambda: rig.status()["agreement"]["cycles"] > 10, "agreement in ppf/status")
+    summary = rig.status()["agreement"]
+    assert 0.0 <= summary["slip_residual_p99"] <= summary["slip_residual_max"]
+    assert 0.0 <= summary["slowed_share"] <= 1.0

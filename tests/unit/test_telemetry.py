@@ -148,3 +148,32 @@ def test_state_message_checks_wheel_shapes() -> None:
         state_message(
             t=0.0, cycle=bad, command=command, steer_meas=np.zeros(4), drive_rate_meas=np.zeros(4)
         )
+
+
+def test_agreement_monitor_reports_slip_and_disagreement() -> None:
+    import numpy as np
+
+    from ppf_driver.core import Undercarriage
+    from ppf_driver.core.base_controller import BaseController
+    from ppf_driver.core.controllers import ControllerParams
+    from ppf_driver.core.kinematics import wheel_states_from_twist
+    from ppf_driver.service.telemetry import AgreementMonitor
+
+    uc = Undercarriage.care_o_bot_3()
+    monitor = AgreementMonitor(uc, window=3)
+    assert monitor.summary() == {"cycles": 0} and monitor.section() == {}
+    ctl = BaseController(uc, ControllerParams())
+    ctl.reset(np.zeros(4))
+    cycle = ctl.step((0.3, 0.0, 0.0), np.zeros(4), 0.02)
+    steer, rolling = wheel_states_from_twist(uc, (0.3, 0.0, 0.0), np.zeros(4))
+    monitor.update(cycle, steer, np.zeros(4), rolling)  # a rigid motion: no slip
+    assert monitor.section()["slip_residual"] < 1e-9
+    bad = steer + np.array([0.3, 0.0, 0.0, 0.0])  # one wheel 0.3 rad off: it slides
+    for _ in range(4):
+        monitor.update(cycle, bad, np.zeros(4), rolling)
+    summary = monitor.summary()
+    assert summary["cycles"] == 3  # the window
+    assert summary["slip_residual_max"] > 0.02
+    assert summary["slip_residual_p99"] <= summary["slip_residual_max"]
+    with pytest.raises(ValueError, match="window"):
+        AgreementMonitor(uc, window=0)
