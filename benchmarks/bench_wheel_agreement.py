@@ -98,8 +98,8 @@ def summary(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> li
     """Markdown: per controller, worst case over all runs and the criteria met."""
     lines = [
         "| controller | worst slip p99 mm/s | worst incons. p99 rad | max meas rate rad/s "
-        "| fig5 settle s (commanded / measured) | time cost, all runs: settle - bound s "
-        "(commanded / measured) | settled runs (meas.) | criteria met |",
+        "| fig5 settle s (commanded / measured) | time cost over its settled runs: settle - "
+        "bound s (commanded / measured) | settled runs (meas.) | criteria met |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, per_run in results.items():
@@ -107,14 +107,17 @@ def summary(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> li
         slip = max(m.slip_p99 for m in ms)
         inc = max(m.inconsistency_p99 for m in ms)
         rate = max(m.max_steer_rate_meas for m in ms)
-        cost = sum(m.settle_time - m.lower_bound for m in ms)
-        cost_meas = sum(m.settle_measured - m.lower_bound for m in ms)
-        settled = sum(math.isfinite(m.settle_measured) for m in ms)
+        done = [m for m in ms if math.isfinite(m.settle_measured)]
+        cost = sum(m.settle_time - m.lower_bound for m in done)
+        cost_meas = sum(m.settle_measured - m.lower_bound for m in done)
+        bound = sum(m.lower_bound for m in done)
+        settled = len(done)
         ok = slip <= SLIP_CRITERION and inc <= INCONSISTENCY_CRITERION and rate <= limit + 1e-9
         fig = per_run["fig5"]
         lines.append(
             f"| {name.upper()} | {_ms(slip)} | {inc:.3f} | {rate:.2f} | "
             f"{_s(fig.settle_time)} / {_s(fig.settle_measured)} | {_s(cost)} / {_s(cost_meas)} "
+            f"(bound {bound:.2f}) "
             f"| {settled} / {len(ms)} | {'yes' if ok else 'no'} |"
         )
     return lines
