@@ -62,34 +62,39 @@ def _s(x: float) -> str:
 
 
 def table(results: dict[str, dict[str, AgreementMetrics]], limit: float) -> list[str]:
-    """Markdown: one row per run, PF | MPC | PPF side by side for each figure."""
+    """Markdown: one row per run, each cell PF / MPC / PPF."""
     names = [k.value for k in KINDS]
-    head = ["run"]
-    for fig in (
+    head = [
+        "run",
         "slip p99 mm/s",
-        ">20 mm/s",
+        "steps > 20 mm/s",
         "incons. p99 rad",
-        "max meas rate",
-        "settle s",
-        "settle meas. s",
-    ):
-        head += [f"{fig} {n.upper()}" for n in names]
-    head += ["bound s"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        "max meas. rate rad/s",
+        "settle s (commanded)",
+        "settle s (measured)",
+        "bound s",
+    ]
+    lines = [
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+        f"| (each cell: {' / '.join(n.upper() for n in names)}) |" + " |" * (len(head) - 1),
+    ]
     runs = list(next(iter(results.values())))
     for run in runs:
-        cells = [run]
         ms = [results[n][run] for n in names]
-        cells += [_ms(m.slip_p99) for m in ms]
-        cells += [f"{100 * m.slip_over_share:.0f} %" for m in ms]
-        cells += [f"{m.inconsistency_p99:.3f}" for m in ms]
-        cells += [
-            f"{m.max_steer_rate_meas:.2f}" + ("!" if m.max_steer_rate_meas > limit else "")
-            for m in ms
+        cells = [
+            run,
+            " / ".join(_ms(m.slip_p99) for m in ms),
+            " / ".join(f"{100 * m.slip_over_share:.0f} %" for m in ms),
+            " / ".join(f"{m.inconsistency_p99:.3f}" for m in ms),
+            " / ".join(
+                f"{m.max_steer_rate_meas:.2f}" + ("!" if m.max_steer_rate_meas > limit else "")
+                for m in ms
+            ),
+            " / ".join(_s(m.settle_time) for m in ms),
+            " / ".join(_s(m.settle_measured) for m in ms),
+            f"{ms[-1].lower_bound:.2f}",
         ]
-        cells += [_s(m.settle_time) for m in ms]
-        cells += [_s(m.settle_measured) for m in ms]
-        cells += [f"{ms[0].lower_bound:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
