@@ -1,11 +1,18 @@
 """One control cycle of the base: target twist -> ICM controller -> wheel-module commands.
 
     target twist --icm_from_twist, nearer_antipode--> target ICM (rho, phi, theta)
-    --PF/MPC/PPF on (phi, theta), rho law--> commanded ICM and rates
+    --PF/MPC/PPF on (phi, theta)--> the ICM velocity the controller wants
+    --limits (icm_velocity_bounds, curvature_speed_cap, project_velocity)--> the ICM velocity
+      the steering servos and drives execute (fed back: the controller's state)
+    --rho law within the drive ramps (speed target capped while wheels lag)--> rho, rho'
     --twist_from_icm--> twist --wheel_states_from_twist (flip hysteresis)--> steering targets
-    --steer_rates_from_icm_rates--> steering-rate demand (paper eq. 4)
-    --steer_servo_step--> steering-rate commands --drive_rates_from_rolling--> drive commands
+    --eq. 4 Jacobian--> steering-rate demand --steer_servo_step (demand fed forward)-->
+      steering-rate commands --rolling_for_headings (the headings the wheels have)-->
+      rolling --drive_rates_from_rolling--> drive commands
     --desaturation_scale--> one factor on rho (fed back into the rho state: no wind-up)
+    measured angles --icm_fit--> measured ICM, inconsistency, disagreement (reported)
+
+`limits=None` with `unlimited=True` runs the chain without the limits (for comparisons).
 
 Pure: no clock, no I/O; dt is passed in. Angles rad, rates rad/s, rho and twist m/s (wz rad/s).
 The steering targets come from the ICM direction (rho = +1), so a reversal (rho changing
