@@ -295,3 +295,35 @@ def test_theta_stays_on_its_chart() -> None:
     for _ in range(300):
         cmd = ctl.step_icm((0.2, 0.0, math.pi / 2), np.zeros(4), DT, choose_antipode=False)
         assert abs(cmd.icm[2]) <= math.pi / 2
+
+
+NAN4 = [math.nan, 0.0, 0.0, 0.0]
+Z4 = np.zeros(4)
+
+
+@pytest.mark.parametrize(
+    ("word", "call"),
+    [
+        ("steer", lambda: slip_fit(UC, NAN4, Z4, Z4)),
+        ("drive_rate", lambda: slip_fit(UC, Z4, Z4, np.zeros(3))),
+        ("steer", lambda: steer_inconsistency(UC, NAN4)),
+        ("heading", lambda: rolling_for_headings(UC, (0.1, 0, 0), NAN4)),
+        ("twist", lambda: lateral_slip(UC, (math.inf, 0, 0), Z4)),
+        ("feedforward", lambda: steer_servo_step(UC, Z4, Z4, Z4, DT, feedforward=NAN4)),
+        (
+            "demand_prev",
+            lambda: icm_velocity_bounds(UC, LIM, (0, 0), np.zeros((4, 2)), NAN4, 0, 0, DT),
+        ),
+        ("jacobian", lambda: icm_velocity_bounds(UC, LIM, (0, 0), np.zeros((3, 2)), Z4, 0, 0, DT)),
+        (
+            "v_target",
+            lambda: project_velocity(
+                icm_velocity_bounds(UC, LIM, (0, 0), np.zeros((4, 2)), Z4, 0, 0, DT), (math.nan, 0)
+            ),
+        ),
+        ("phi_theta", lambda: rho_rate_limit(UC, LIM, (math.nan, 0.0))),
+    ],
+)
+def test_bad_input_is_named(word: str, call) -> None:
+    with pytest.raises(ValueError, match=word):
+        call()
