@@ -327,3 +327,33 @@ Z4 = np.zeros(4)
 def test_bad_input_is_named(word: str, call) -> None:
     with pytest.raises(ValueError, match=word):
         call()
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    kind=st.sampled_from(list(ControllerKind)),
+    targets=st.lists(
+        st.tuples(st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(-1.8, 1.8)),
+        min_size=1,
+        max_size=4,
+    ),
+)
+def test_any_command_sequence_stays_within_the_servo_and_drive_limits(kind, targets) -> None:
+    """Closed loop on ideal wheel modules (they do what the servo commands): whatever the
+    targets, the planned demand, the servo output and rho' stay within their bounds."""
+    g = UC.steer_servo
+    ctl = BaseController(UC, ControllerParams(), kind)
+    meas = UC.neutral_steer.copy()
+    ctl.reset(meas)
+    servo_prev = np.zeros(4)
+    for target in targets:
+        for _ in range(40):
+            cmd = ctl.step(target, meas, DT)
+            assert np.all(np.abs(cmd.steer_rate_demand) <= LIM.steer_rate * (1 + 1e-9) + 1e-9)
+            assert np.all(np.abs(cmd.steer_rate_cmd) <= g.max_rate + 1e-12)
+            assert np.all(np.abs(cmd.steer_rate_cmd - servo_prev) <= g.max_accel * DT + 1e-9)
+            assert abs(cmd.icm_rate[0]) <= rho_rate_limit(UC, LIM, cmd.icm[1:]) + 1e-9
+            assert abs(cmd.icm[2]) <= math.pi / 2
+            assert np.all(np.abs(cmd.rolling_cmd) <= UC.max_drive_rate * (1 + 1e-12))
+            servo_prev = cmd.steer_rate_cmd
+            meas = meas + DT * cmd.steer_rate_cmd
