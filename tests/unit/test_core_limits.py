@@ -260,8 +260,7 @@ def test_rolling_for_the_real_headings() -> None:
 # ---------------------------------------------------------------------- closed loop
 @pytest.mark.parametrize("scenario", [fig5(), reversal_seam()], ids=["fig5", "reversal-seam"])
 def test_the_planned_motion_stays_within_the_servo(scenario) -> None:
-    """Fails if the servo limits are ignored: the unlimited run demands more than the servo
-    executes (fig5: 12.8 rad/s of 10) and its wheels slip."""
+    """Fails if the servo limits are ignored: without them the wheels slip (p99 > 20 mm/s)."""
     limit = min(UC.steer_servo.max_rate, UC.max_steer_rate)
     limited = simulate(scenario, ControllerKind.PPF)
     assert np.max(np.abs(limited.steer_rate_demand)) <= LIM.steer_rate + 1e-9
@@ -270,8 +269,20 @@ def test_the_planned_motion_stays_within_the_servo(scenario) -> None:
     assert np.percentile(steer_inconsistency(UC, limited.steer_meas), 99) <= 0.05
     unlimited = simulate(scenario, ControllerKind.PPF, unlimited=True)
     assert np.percentile(unlimited.slip_residual, 99) > 0.02  # what the limits take away
-    if scenario.name == "fig5":
-        assert np.max(np.abs(unlimited.steer_rate_demand)) > limit
+
+
+def test_a_slower_servo_is_planned_for() -> None:
+    """The limits come from the configured servo: with max_rate 5 rad/s the plan stays within
+    0.85 x 5, where the unlimited plan demands more than the servo does."""
+    table = UC.to_toml_table()
+    table["steer_servo"] = {**table["steer_servo"], "max_rate": 5.0}
+    slow = Undercarriage.from_toml_table(table)
+    limited = simulate(fig5(), ControllerKind.PPF, undercarriage=slow)
+    assert np.max(np.abs(limited.steer_rate_demand)) <= 0.85 * 5.0 + 1e-9
+    assert np.max(np.abs(limited.steer_rate_meas)) <= 5.0 + 1e-9
+    assert np.percentile(limited.slip_residual, 99) <= 0.010
+    unlimited = simulate(fig5(), ControllerKind.PPF, undercarriage=slow, unlimited=True)
+    assert np.max(np.abs(unlimited.steer_rate_demand)) > 5.0
 
 
 def test_cycle_reports_the_agreement() -> None:
@@ -357,3 +368,17 @@ def test_any_command_sequence_stays_within_the_servo_and_drive_limits(kind, targ
             assert np.all(np.abs(cmd.rolling_cmd) <= UC.max_drive_rate * (1 + 1e-12))
             servo_prev = cmd.steer_rate_cmd
             meas = meas + DT * cmd.steer_rate_cmd
+
+
+def test_keeping_the_direction_only_reduces_the_speed() -> None:
+    p = np.array([0.3, 0.6])
+    jac = steer_rate_jacobian(UC, *p)
+    bounds = icm_velocity_bounds(UC, LIM, p, jac, np.zeros(4), 0.3, 0.0, DT)
+    want = np.array([40.0, -25.0])  # far too fast
+    v, relax = project_velocity(bounds, want, keep_direction=True)
+    assert relax == 1.0
+    assert v[0] * want[1] - v[1] * want[0] == pytest.approx(0.0, abs=1e-9)  # parallel
+    assert 0.0 < v @ want < want @ want
+    assert np.all(np.abs(jac @ v) <= LIM.steer_rate + 1e-9)
+    nearest, _ = project_velocity(bounds, want, keep_direction=False)
+    assert np.hypot(*(nearest - want)) <= np.hypot(*(v - want)) + 1e-9

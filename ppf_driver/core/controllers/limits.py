@@ -259,14 +259,43 @@ def project_onto_bounds(
     return np.asarray(best, dtype=np.float64)
 
 
+def scale_into_bounds(bounds: VelocityBounds, v_target: ArrayLike) -> float | None:
+    """The largest s in [0, 1] with s*v_target within all bounds (the direction the
+    controller chose kept, only its speed reduced), or None if no such s exists."""
+    t = as_finite_array(v_target, "v_target", (2,))
+    a = bounds.a @ t
+    lo_s, hi_s = 0.0, 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pos, neg = a > 1e-15, a < -1e-15
+        if np.any(pos):
+            hi_s = min(hi_s, float(np.min(bounds.hi[pos] / a[pos])))
+            lo_s = max(lo_s, float(np.max(bounds.lo[pos] / a[pos])))
+        if np.any(neg):
+            hi_s = min(hi_s, float(np.min(bounds.lo[neg] / a[neg])))
+            lo_s = max(lo_s, float(np.max(bounds.hi[neg] / a[neg])))
+    flat = ~(pos | neg)
+    if np.any((bounds.lo[flat] > 1e-12) | (bounds.hi[flat] < -1e-12)):
+        return None
+    if lo_s > hi_s + 1e-12:
+        return None
+    return hi_s
+
+
 #: How far the soft bands are widened, in turn, when they cannot hold with the hard ones.
 SOFT_RELAXATION = (1.0, 1.5, 2.5, 4.0)
+#: Reduce the controller's ICM speed, keeping its direction, where that is admissible (off:
+#: the nearest admissible velocity met the agreement criteria better in bench_wheel_agreement).
+KEEP_DIRECTION = False
 
 
-def project_velocity(bounds: VelocityBounds, v_target: ArrayLike) -> tuple[FloatArray, float]:
-    """(v, relaxation): the admissible velocity nearest v_target, and by how much the soft
-    bands had to be widened about their centres for a point to exist (`SOFT_RELAXATION`;
-    inf: the soft rows were dropped, only the hard ones hold)."""
+def project_velocity(
+    bounds: VelocityBounds, v_target: ArrayLike, *, keep_direction: bool = KEEP_DIRECTION
+) -> tuple[FloatArray, float]:
+    """(v, relaxation): the admissible velocity for v_target, and by how much the soft bands
+    had to be widened about their centres for one to exist (`SOFT_RELAXATION`; inf: the soft
+    rows were dropped, only the hard ones hold). With keep_direction the controller's
+    direction is kept and only its speed reduced (`scale_into_bounds`) where that is
+    admissible; otherwise (and then) the admissible velocity nearest v_target."""
     t = as_finite_array(v_target, "v_target", (2,))
     h = bounds.hard
     centre = 0.5 * (bounds.lo[h:] + bounds.hi[h:])
@@ -274,6 +303,10 @@ def project_velocity(bounds: VelocityBounds, v_target: ArrayLike) -> tuple[Float
     for factor in SOFT_RELAXATION:
         lo = np.concatenate([bounds.lo[:h], centre - factor * half])
         hi = np.concatenate([bounds.hi[:h], centre + factor * half])
+        if keep_direction:
+            scale = scale_into_bounds(VelocityBounds(bounds.a, lo, hi, h), t)
+            if scale is not None:
+                return t * scale, factor
         v = project_onto_bounds(bounds.a, lo, hi, t)
         if v is not None:
             return v, factor
@@ -286,6 +319,7 @@ __all__ = [
     "ACCEL_MARGIN",
     "CURVATURE_SHARE",
     "DRIVE_MARGIN",
+    "KEEP_DIRECTION",
     "RATE_MARGIN",
     "SOFT_RELAXATION",
     "MotionLimits",
@@ -296,5 +330,6 @@ __all__ = [
     "project_velocity",
     "rho_rate_limit",
     "rolling_gradient",
+    "scale_into_bounds",
     "unit_rolling_speeds",
 ]
