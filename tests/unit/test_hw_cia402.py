@@ -50,6 +50,8 @@ class Responder:
         self.silent: set[int] = set()
         self.abort: dict[tuple[int, int, int], int] = {}
         self.device_type = 0x00020192
+        self.identity = {1: 0x0000_009A, 2: 0x0001_2345, 3: 0x0002_0003}  # 0x1018 subs
+        self.supported_modes = (1 << 2) | (1 << 8)  # 0x6502: pv and csv
         self.fault_persists: set[int] = set()
 
     def reply(self, cob: int, data: bytes) -> None:
@@ -74,6 +76,12 @@ class Responder:
                     self.reply(
                         0x580 + node, b"\x43" + head + self.device_type.to_bytes(4, "little")
                     )
+                elif index == 0x1018 and sub in self.identity:
+                    value = self.identity[sub].to_bytes(4, "little")
+                    self.reply(0x580 + node, b"\x43" + head + value)
+                elif index == 0x6502:
+                    value = self.supported_modes.to_bytes(4, "little")
+                    self.reply(0x580 + node, b"\x43" + head + value)
                 elif index == 0x6041:
                     sw = self.statusword[node].to_bytes(2, "little")
                     self.reply(0x580 + node, b"\x4b" + head + sw + b"\0\0")
@@ -117,7 +125,7 @@ def test_start_configures_each_drive_by_sdo_in_order(rig):
     got = downloads(resp.written[3])
     expected_head = [
         (0x1017, 0, 100),  # producer heartbeat 100 ms
-        (0x1016, 1, 0x000000FA),  # consumer: host node 0, 250 ms
+        (0x1016, 1, 0x007F00FA),  # consumer: host node 127, 250 ms
         (0x6007, 0, 3),  # quick stop on heartbeat loss
         (0x605A, 0, 2),
         (0x6060, 0, 3),  # profile velocity
@@ -175,9 +183,9 @@ def test_start_names_the_node_when_an_sdo_write_is_aborted(rig):
 
 def test_start_names_the_node_that_does_not_answer(rig):
     proto, resp = rig
-    resp.silent.add(4)
-    with pytest.raises(DriveError, match=r"node 4 \(drive2\).*does not answer"):
-        proto.start(deadline=1e9)
+    resp.silent.add(4)  # waited for until the deadline (a drive may still be booting)
+    with pytest.raises(DriveError, match=r"node 4 \(drive2\): not booted.*does not answer"):
+        proto.start(deadline=proto.clock() + 0.02)
 
 
 def test_start_rejects_a_device_that_is_not_cia402(rig):
@@ -185,6 +193,32 @@ def test_start_rejects_a_device_that_is_not_cia402(rig):
     resp.device_type = 0x00000191  # CiA 401 I/O module
     with pytest.raises(DriveError, match=r"node 1 \(steer1\).*not a CiA 402"):
         proto.start(deadline=1e9)
+
+
+def test_start_logs_each_drives_identity(rig, caplog):
+    proto, _resp = rig
+    with caplog.at_level("INFO", logger="hw.cia402"):
+        proto.start(deadline=1e9)
+    assert (
+        "node 3 (steer2): vendor 0x0000009A, product 0x00012345, revision 0x00020003" in caplog.text
+    )
+
+
+def test_start_goes_on_without_an_identity_object_but_warns(rig, caplog):
+    proto, resp = rig
+    for sub in (1, 2, 3):
+        resp.abort[(2, 0x1018, sub)] = 0x06020000  # object does not exist
+    proto.start(deadline=1e9)
+    assert "node 2 (drive1): no identity object 0x1018" in caplog.text
+
+
+def test_start_refuses_a_drive_without_the_configured_mode(rig):
+    proto, resp = rig
+    resp.supported_modes = 1 << 8  # cyclic sync velocity only; the profile uses mode 3
+    with pytest.raises(DriveError, match=r"node 1 \(steer1\).*does not support mode 3.*0x6502"):
+        proto.start(deadline=1e9)
+    # nothing enabled: no controlword was written to any drive
+    assert all(index != 0x6040 for w in resp.written.values() for index, _s, _v in w)
 
 
 def test_start_names_the_node_stuck_in_fault(rig):
@@ -214,7 +248,7 @@ def test_cyclic_frames_are_exact(rig):
         0x206,
         0x208,
         0x080,
-        0x700,
+        0x77F,  # host heartbeat, node 127
     ]
     assert resp.sent[8][1] == b"" and resp.sent[9][1] == b"\x05"
     resp.sent.clear()
@@ -275,7 +309,7 @@ def test_recover_reconfigures_a_restarted_drive_only(rig):
     resp.statusword[2] = 0x0240
     resp.statusword[4] = 0x0218  # node 4 faulted
     proto.recover(deadline=1e9)
-    assert (0x1016, 1, 0xFA) in downloads(resp.written[2])
+    assert (0x1016, 1, (127 << 16) | 0xFA) in downloads(resp.written[2])
     assert downloads(resp.written[1]) == []  # untouched, already enabled
     assert [v for i, s, v in downloads(resp.written[4]) if i == 0x6040] == [0, 0x80, 6, 7, 0x0F]
 
@@ -288,16 +322,16 @@ def test_recover_keeps_the_host_heartbeat_going_but_start_does_not():
     proto = Cia402Protocol(cfg, resp, clock)
     resp.proto = proto
     proto.start(deadline=1e9)
-    assert 0x700 not in [cob for cob, _ in resp.sent]  # drives arm at the first cycle
+    assert 0x77F not in [cob for cob, _ in resp.sent]  # drives arm at the first cycle
     resp.sent.clear()
     resp.statusword[2] = 0x0218
     t0 = clock.t
     proto.recover(deadline=1e9)
     elapsed = clock.t - t0
-    beats = [d for cob, d in resp.sent if cob == 0x700]
+    beats = [d for cob, d in resp.sent if cob == 0x77F]
     assert elapsed > 0.2  # longer than the 62.5 ms keep-alive period, several times
     assert all(d == b"\x05" for d in beats)
     assert len(beats) >= int(elapsed / 0.0625) - 1  # every 1/4 of the 250 ms consumer time
     resp.sent.clear()
     proto.write_setpoints(np.zeros(8, dtype=np.int64), enable=True)
-    assert 0x700 not in [cob for cob, _ in resp.sent]  # only while recovering
+    assert 0x77F not in [cob for cob, _ in resp.sent]  # only while recovering

@@ -51,7 +51,8 @@ def test_boot_up_message_and_defaults(drive):
     d, net = drive
     assert net.out[0] == (0x705, b"\x00")
     assert sdo(d, net, "4000100000000000") == bytes.fromhex("4300100092010200")  # device type
-    assert sdo(d, net, "4041600000000000")[:6] == bytes.fromhex("4b4160004002")  # SOD
+    # switch on disabled, at rest: bits 10 (target reached) and 12 (speed zero) set
+    assert sdo(d, net, "4041600000000000")[:6] == bytes.fromhex("4b4160004016")
     assert sdo(d, net, "4000140100000000") == bytes.fromhex("4300140105020000")  # RPDO1 0x205
 
 
@@ -104,10 +105,13 @@ def test_host_heartbeat_consumer(drive):
     assert sdo(d, net, "2b07600003000000")[0] == 0x60  # 0x6007 = 3: quick stop
     d.node.nmt.on_command(0, b"\x01\x05", 0.0)
     enable(d)
+    d.on_heartbeat(producer=0, now=10.0)  # CiA 301: a node-ID-0 entry is unused
+    assert d.check_host_heartbeat(11.0) is None and d.heartbeat_losses == []
+    assert sdo(d, net, "23161001fa007f00")[0] == 0x60  # 0x1016:1 = node 127, 250 ms
     assert d.check_host_heartbeat(10.0) is None  # not armed before the first heartbeat
     d.on_heartbeat(producer=9, now=10.0)  # another producer: ignored
     assert d.check_host_heartbeat(11.0) is None
-    d.on_heartbeat(producer=0, now=10.0)
+    d.on_heartbeat(producer=127, now=10.0)
     assert d.check_host_heartbeat(10.25) is None
     net.out.clear()
     loss = d.check_host_heartbeat(10.2501)
@@ -139,7 +143,7 @@ def test_pdos_follow_the_mapping_the_host_writes(drive):
     d.position = -2
     assert d.on_sync() == []  # pre-operational: no PDOs
     d.node.nmt.on_command(0, b"\x01\x00", 0.0)
-    assert d.on_sync() == [(0x185, bytes.fromhex("feffffff4002"))]
+    assert d.on_sync() == [(0x185, bytes.fromhex("feffffff4016"))]  # at rest: bits 10, 12
     cobs = d.rpdo_cob_ids()
     assert cobs == {0x205: 0}
     d.on_rpdo(0, bytes.fromhex("0600e8030000"))
