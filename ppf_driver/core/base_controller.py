@@ -1,11 +1,18 @@
 """One control cycle of the base: target twist -> ICM controller -> wheel-module commands.
 
     target twist --icm_from_twist, nearer_antipode--> target ICM (rho, phi, theta)
-    --PF/MPC/PPF on (phi, theta), rho law--> commanded ICM and rates
+    --PF/MPC/PPF on (phi, theta)--> the ICM velocity the controller wants
+    --limits (icm_velocity_bounds, curvature_speed_cap, project_velocity)--> the ICM velocity
+      the steering servos and drives execute (fed back: the controller's state)
+    --rho law within the drive ramps (speed target capped while wheels lag)--> rho, rho'
     --twist_from_icm--> twist --wheel_states_from_twist (flip hysteresis)--> steering targets
-    --steer_rates_from_icm_rates--> steering-rate demand (paper eq. 4)
-    --steer_servo_step--> steering-rate commands --drive_rates_from_rolling--> drive commands
+    --eq. 4 Jacobian--> steering-rate demand --steer_servo_step (demand fed forward)-->
+      steering-rate commands --rolling_for_headings (the headings the wheels have)-->
+      rolling --drive_rates_from_rolling--> drive commands
     --desaturation_scale--> one factor on rho (fed back into the rho state: no wind-up)
+    measured angles --icm_fit--> measured ICM, inconsistency, disagreement (reported)
+
+`limits=None` with `unlimited=True` runs the chain without the limits (for comparisons).
 
 Pure: no clock, no I/O; dt is passed in. Angles rad, rates rad/s, rho and twist m/s (wz rad/s).
 The steering targets come from the ICM direction (rho = +1), so a reversal (rho changing
@@ -31,13 +38,23 @@ from ppf_driver.core.controllers import (
     ZoneField,
     make_controller,
 )
+from ppf_driver.core.controllers.limits import (
+    MotionLimits,
+    curvature_speed_cap,
+    icm_velocity_bounds,
+    project_velocity,
+    rho_rate_limit,
+)
 from ppf_driver.core.icm import icm_from_twist, nearer_antipode, twist_from_icm
-from ppf_driver.core.kinematics import steer_rates_from_icm_rates, wheel_states_from_twist
+from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
+from ppf_driver.core.slip import icm_disagreement, icm_fit
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray, as_finite_array, as_positive_float
 from ppf_driver.core.wheel_modules import (
     desaturation_scale,
     drive_rates_from_rolling,
+    lateral_slip,
+    rolling_for_headings,
     steer_servo_step,
 )
 
@@ -45,6 +62,9 @@ logger = logging.getLogger(__name__)
 
 #: Largest steering-angle mismatch (rad) for which measured angles count as one ICM.
 ICM_CONSISTENCY_TOLERANCE = 0.05
+#: Side slip (m/s) a lagging wheel may take: the speed target is capped so that no wheel's
+#: axis would slide faster than this across its heading (within the drive ramps).
+LATERAL_SLIP_ALLOWED = 0.03
 
 
 @dataclass(frozen=True)
@@ -60,6 +80,13 @@ class CycleCommand:
     steer_rate_cmd (M,): output of the steering servos (rad/s at the wheel).
     rolling_cmd (M,): wheel rolling rates; drive_rate_cmd (M,): incl. the coupling.
     desaturation: the ratio-preserving scale applied (1.0 = none).
+    steer_error (M,): wrap(steer_target - measured angle) (rad).
+    agreement_scale: the factor on the speed target this cycle because the wheels lag their
+    targets (1.0 = none; `LATERAL_SLIP_ALLOWED`).
+    icm_measured (2,): (phi, theta) that fits the measured angles best; steer_inconsistency:
+    the largest angle error of a wheel against it (rad); icm_disagreement: the angle between
+    the commanded and that ICM direction, modulo the antipode (rad).
+    limited: whether the servo/drive limits changed the ICM velocity the controller chose.
     """
 
     target_icm: FloatArray
@@ -73,6 +100,12 @@ class CycleCommand:
     rolling_cmd: FloatArray
     drive_rate_cmd: FloatArray
     desaturation: float
+    steer_error: FloatArray
+    agreement_scale: float
+    icm_measured: FloatArray
+    steer_inconsistency: float
+    icm_disagreement: float
+    limited: bool
 
 
 def icm_from_steer_angles(
@@ -110,6 +143,8 @@ class BaseController:
     undercarriage: geometry and limits.
     params: every gain (`ControllerParams`).
     kind: which ICM controller (PPF by default).
+    limits: what the ICM motion may demand of the wheel modules (default: from the
+    undercarriage, `MotionLimits.from_undercarriage`); None in `unlimited` studies only.
     """
 
     def __init__(
@@ -117,6 +152,9 @@ class BaseController:
         undercarriage: Undercarriage,
         params: ControllerParams,
         kind: ControllerKind = ControllerKind.PPF,
+        limits: MotionLimits | None = None,
+        *,
+        unlimited: bool = False,
     ) -> None:
         if not isinstance(kind, ControllerKind):
             raise ValueError(f"kind: expected a ControllerKind, got {kind!r}")
@@ -126,6 +164,9 @@ class BaseController:
         self.zones = ZoneField.for_undercarriage(undercarriage, params)
         self.controller: IcmController = make_controller(kind, self.zones, params)
         self.rho_law = RhoLaw(params)
+        self.limits: MotionLimits | None = (
+            None if unlimited else (limits or MotionLimits.from_undercarriage(undercarriage))
+        )
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
         # After a reset from angles that agree on no ICM the wheels stay where they are until
@@ -136,6 +177,8 @@ class BaseController:
         self._v = np.zeros(2)
         self._steer_target = undercarriage.neutral_steer.copy()
         self._steer_rate_cmd = np.zeros(m)
+        self._demand = np.zeros(m)
+        self._side_slip_per_rho = 0.0
 
     # ------------------------------------------------------------------ state
     @property
@@ -168,6 +211,8 @@ class BaseController:
         self.controller.reset()
         self._steer_target = meas.copy()
         self._steer_rate_cmd = np.zeros_like(meas)
+        self._demand = np.zeros_like(meas)
+        self._side_slip_per_rho = 0.0
 
     def stop(self) -> None:
         """Stop at once: rho and all ICM rates to zero, the ICM (and so the wheels) kept.
@@ -178,6 +223,7 @@ class BaseController:
         self.rho_law.reset()
         self.controller.reset()
         self._steer_rate_cmd = np.zeros_like(self._steer_rate_cmd)
+        self._demand = np.zeros_like(self._demand)
 
     # ------------------------------------------------------------------ one cycle
     def step(self, target_twist: ArrayLike, steer_measured: ArrayLike, dt: float) -> CycleCommand:
@@ -225,8 +271,38 @@ class BaseController:
         p_new = self._p + step_dt * self._v
         v_new = self._v + (step_dt / self.params.m) * force
         p_new[0] = wrap_angle(p_new[0])
+        # Keep theta on its chart: |theta| <= pi/2, no motion further out.
+        if abs(p_new[1]) >= math.pi / 2:
+            p_new[1] = math.copysign(math.pi / 2, p_new[1])
+            if v_new[1] * p_new[1] > 0:
+                v_new[1] = 0.0
+        lim = self.limits
+        if lim is None:
+            rho, rho_rate = self.rho_law.step(float(target[0]), step_dt)
+            agreement = 1.0
+        else:
+            # Supervision: while the wheels lag their targets (last cycle's side slip per m/s
+            # of rho), the speed target is capped; rho follows within the drive ramps.
+            cap = LATERAL_SLIP_ALLOWED / max(self._side_slip_per_rho, 1e-12)
+            rho_cmd = float(np.clip(target[0], -cap, cap))
+            agreement = 1.0 if target[0] == 0.0 else abs(rho_cmd / target[0])
+            rho, rho_rate = self.rho_law.step(
+                rho_cmd,
+                step_dt,
+                max_rate=rho_rate_limit(uc, lim, p_new),
+                max_jerk=lim.rho_jerk,
+            )
+        jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+        limited = False
+        if lim is not None:
+            bounds = icm_velocity_bounds(uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt)
+            speed = float(np.hypot(v_new[0], v_new[1]))
+            cap = curvature_speed_cap(uc, lim, p_new, v_new)
+            v_want = v_new * (cap / speed) if speed > cap else v_new
+            v_lim, _ = project_velocity(bounds, v_want)
+            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            v_new = v_lim
         self._p, self._v = p_new, v_new
-        rho, rho_rate = self.rho_law.step(float(target[0]), step_dt)
 
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
         direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
@@ -237,17 +313,49 @@ class BaseController:
             steer_target, unit_rolling = wheel_states_from_twist(
                 uc, direction, self._steer_target, meas
             )
-        rolling = rho * unit_rolling
+        with np.errstate(invalid="ignore"):
+            demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
+        feedforward = None if lim is None else demand
+        # The measured angles are `measurement_lead` old: compare the target with where the
+        # wheels are now (extrapolated with the last command).
+        now = meas if lim is None else meas + lim.measurement_lead * self._steer_rate_cmd
+        servo = steer_servo_step(
+            uc,
+            steer_target,
+            now,
+            self._steer_rate_cmd,
+            step_dt,
+            feedforward=feedforward,
+            feedforward_prev=None if lim is None else self._demand,
+        )
+        # Roll for the headings the wheels have over this step, not for the targets; slow
+        # down while a lagging wheel would slide sideways.
+        heading = now + 0.5 * step_dt * servo
+        self._side_slip_per_rho = float(np.max(lateral_slip(uc, direction, heading)))
+        if self._hold_wheels:
+            rolling = np.zeros_like(meas)
+        elif lim is None:
+            rolling = rho * unit_rolling
+        else:
+            # the twist in the middle of the step (rho and the ICM move on)
+            mid = np.array([rho + 0.5 * step_dt * rho_rate, *(p_new + 0.5 * step_dt * v_new)])
+            rolling = rolling_for_headings(uc, twist_from_icm(mid, uc.d_max), heading)
         scale = desaturation_scale(uc, rolling)
-        if scale < 1.0:
+        if scale < 1.0 and lim is not None:
+            # at the drive limit: rho is what the scaled rolling gives, and it stops growing
+            rho = float(mid[0]) * scale
+            rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
+            self.rho_law.rho, self.rho_law.rate = rho, rho_rate
+            rolling = rolling * scale
+        elif scale < 1.0:
             self.rho_law.scale(scale)
             rho, rho_rate = self.rho_law.rho, self.rho_law.rate
             rolling = rolling * scale
         icm = np.array([rho, p_new[0], p_new[1]])
         self._steer_target = steer_target
-        demand = steer_rates_from_icm_rates(uc, p_new, v_new)
-        servo = steer_servo_step(uc, steer_target, meas, self._steer_rate_cmd, step_dt)
         self._steer_rate_cmd = servo
+        self._demand = demand
+        icm_meas, inconsistency = icm_fit(uc, meas)
         predicted = result.predicted.copy()
         predicted[:, 0] = wrap_angle(predicted[:, 0])
         return CycleCommand(
@@ -262,6 +370,12 @@ class BaseController:
             rolling_cmd=rolling,
             drive_rate_cmd=drive_rates_from_rolling(uc, rolling, servo),
             desaturation=float(scale),
+            steer_error=wrap_angle(steer_target - meas),
+            agreement_scale=float(agreement),
+            icm_measured=icm_meas,
+            steer_inconsistency=float(inconsistency),
+            icm_disagreement=float(icm_disagreement(p_new, icm_meas)),
+            limited=limited,
         )
 
 

@@ -61,7 +61,12 @@ from ppf_driver.service.state_file import (
     resolve_state_dir,
 )
 from ppf_driver.service.systemd import SystemdNotifier
-from ppf_driver.service.telemetry import OdometryIntegrator, odom_message, state_message
+from ppf_driver.service.telemetry import (
+    AgreementMonitor,
+    OdometryIntegrator,
+    odom_message,
+    state_message,
+)
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 from ppf_driver.service.zenoh_io import ZenohIO, ZenohKeys
 
@@ -148,6 +153,7 @@ class DriverService:
             on_error=self._on_loop_error,
         )
         self.odometry = OdometryIntegrator()
+        self.agreement = AgreementMonitor(uc)
         self._zones = singular_points(uc)
         self._zone_axes = np.array([config.controller.a, config.controller.b])
         self._status_snapshot: dict[str, Any] = {"mode": self.mode.value}
@@ -295,6 +301,7 @@ class DriverService:
         rolling = rolling_from_drive_rates(self.undercarriage, meas.drive_rate, meas.steer_rate)
         measured_twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
         pose = self.odometry.step(measured_twist, dt)
+        self.agreement.update(cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate)
         self._cycle_count += 1
         request = self.zenoh.take_reset()
         if request is not None:
@@ -320,6 +327,7 @@ class DriverService:
                 )
                 | {"drive_chain": state.value, "bus": self.driver.bus_state.value}
                 | {"arbitration": self.zenoh.arbitration_active()}
+                | {"agreement": self.agreement.section()}
             )
         # Also at once when the drive chain or the e-stop changes: ppf/status never reports a
         # healthy base for up to _STATUS_EVERY cycles after a fault.
@@ -461,6 +469,7 @@ class DriverService:
             },
             "rearm_gate": self.filter.gated,
             "reset": self._reset_report.to_dict(),
+            "agreement": self.agreement.summary(),
             "configuration": self.config.summary(),
         }
 
