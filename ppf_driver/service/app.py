@@ -194,12 +194,14 @@ class DriverService:
             if interval is not None:
                 # Feed at least twice per watchdog interval.
                 self._watchdog_every = max(1, int(interval / 2 / self.config.service.period_s))
+            # RUNNING before the loop's first cycle, so no status snapshot the loop builds
+            # can say "starting" after start() returned.
+            self.mode = ServiceMode.RUNNING
             self.loop.start()
         except BaseException:
             self.mode = ServiceMode.FAILED
             self._close_all()
             raise
-        self.mode = ServiceMode.RUNNING
         self._refresh_status()
         self.notifier.ready(
             f"running at {self.config.service.rate_hz:g} Hz on {self.config.hw.bus.spec}"
