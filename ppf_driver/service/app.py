@@ -19,6 +19,7 @@ from __future__ import annotations
 import enum
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -41,6 +42,7 @@ from ppf_driver.errors import PpfError
 from ppf_driver.service.command_filter import CommandFilter, CommandState, screen_twist
 from ppf_driver.service.config import DriverConfig
 from ppf_driver.service.loop import FixedRateLoop
+from ppf_driver.service.ros_messages import OdometrySample
 from ppf_driver.service.systemd import SystemdNotifier
 from ppf_driver.service.telemetry import OdometryIntegrator, odom_message, state_message
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
@@ -56,6 +58,35 @@ _STATUS_EVERY = 10
 #: instead of the slow exponential tail of the rho law (measured: 0.3 m/s still at 0.046 m/s
 #: 0.5 s after an e-stop without this).
 _STOPPING = (CommandState.ESTOP, CommandState.STALE)
+
+
+def ros_sample(
+    stamp_ns: int,
+    pose: Any,
+    twist: Any,
+    odometry: OdometryIntegrator,
+    meas: Any,
+    rolling: Any,
+    undercarriage: Any,
+) -> OdometrySample:
+    """The OdometrySample of one cycle: pose (telemetry.Pose2D), measured twist (3,), the
+    measured wheel states (hw.types.WheelMeasurements) and rolling rates (M,) (rad/s)."""
+    wheel_angle = rolling_from_drive_rates(undercarriage, meas.drive_angle, meas.steer_angle)
+    return OdometrySample(
+        stamp_ns=stamp_ns,
+        x=pose.x,
+        y=pose.y,
+        yaw=pose.yaw,
+        vx=float(twist[0]),
+        vy=float(twist[1]),
+        wz=float(twist[2]),
+        distance=odometry.distance,
+        turned=odometry.turned,
+        steer_position=tuple(float(v) for v in meas.steer_angle),
+        steer_velocity=tuple(float(v) for v in meas.steer_rate),
+        wheel_position=tuple(float(v) for v in wheel_angle),
+        wheel_velocity=tuple(float(v) for v in rolling),
+    )
 
 
 class ServiceMode(enum.Enum):
@@ -88,6 +119,7 @@ class DriverService:
         zenoh_config: zenoh.Config | None = None,
         notifier: SystemdNotifier | None = None,
         clock: Callable[[], float] = time.monotonic,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.config = config
         self.mode = ServiceMode.CREATED
@@ -100,7 +132,7 @@ class DriverService:
         self.driver = UndercarriageDriver(config.hw, bus, clock=clock)
         keys = ZenohKeys(
             prefix=config.zenoh.prefix,
-            ros_topic=config.zenoh.ros_topic,
+            ros_topic=config.zenoh.ros_cmd_vel_topic,
             ros_domain=config.zenoh.ros_domain,
         )
         if zenoh_config is None:
@@ -115,7 +147,12 @@ class DriverService:
             status_provider=self._status,
             clock=clock,
             twist_screen=partial(screen_twist, config.command_filter),
+            ros=config.zenoh.ros_settings(),
+            num_wheels=uc.num_wheels,
         )
+        self._wall_clock_ns = wall_clock_ns
+        self._ros_period = 1.0 / config.zenoh.ros_rate_hz
+        self._ros_due = -math.inf
         self.loop = FixedRateLoop(
             config.service.period_s,
             self._cycle,
@@ -279,6 +316,20 @@ class DriverService:
         measured_twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
         pose = self.odometry.step(measured_twist, dt)
         self._cycle_count += 1
+        if now >= self._ros_due:
+            # On a grid of the ROS period (no drift, no burst after a late cycle).
+            self._ros_due = max(self._ros_due + self._ros_period, now)
+            self.zenoh.publish_ros(
+                ros_sample(
+                    self._wall_clock_ns(),
+                    pose,
+                    measured_twist,
+                    self.odometry,
+                    meas,
+                    rolling,
+                    self.undercarriage,
+                )
+            )
 
         if self._cycle_count % self.config.service.telemetry_divisor == 0:
             self.zenoh.publish_odom(odom_message(now, pose, measured_twist))

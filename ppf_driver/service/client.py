@@ -13,8 +13,10 @@ with PpfClient(loopback_config(connect=[7448])) as client:
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -29,6 +31,8 @@ from ppf_driver.service.codecs import (
     twist_to_cdr,
     twist_to_json,
 )
+from ppf_driver.service.ros_graph import RosTopic
+from ppf_driver.service.ros_messages import Attachment, RosType, twist_stamped_to_cdr
 from ppf_driver.service.zenoh_io import ZenohKeys
 
 _log = logging.getLogger(__name__)
@@ -61,6 +65,10 @@ class PpfClient:
         except zenoh.ZError as err:
             raise ZenohError(f"PpfClient: cannot open the Zenoh session: {err}") from err
         self._entities: list[Any] = []
+        self._rmw_sequence = 0
+        self._rmw_gid = hashlib.blake2b(
+            f"ppf-client/{self._session.zid()}".encode(), digest_size=16
+        ).digest()
         self._alive = threading.Event()
         self._alive_sub: Any = None
 
@@ -75,16 +83,33 @@ class PpfClient:
         encoding: Encoding = "json",
         big_endian: bool = False,
         stamp: float | None = None,
+        stamped: bool = False,
     ) -> None:
-        """Send a velocity command (m/s, m/s, rad/s) in one of the three conventions."""
+        """Send a velocity command (m/s, m/s, rad/s) in one of the three conventions.
+
+        stamped: a geometry_msgs/TwistStamped (CDR_LE, stamped with `stamp` or the wall clock)
+        instead of a Twist (the CDR encodings only). "cdr-rmw" adds rmw_zenoh's attachment
+        (sequence number, source time, this client's GID), as a ROS 2 publisher does.
+        """
         if encoding == "json":
             payload = twist_to_json(vx, vy, wz, source=self.source, stamp=stamp)
             key = self.keys.cmd_vel
-        elif encoding == "cdr-bridge":
-            payload, key = twist_to_cdr(vx, vy, wz, big_endian=big_endian), self.keys.cmd_vel_bridge
-        elif encoding == "cdr-rmw":
-            payload = twist_to_cdr(vx, vy, wz, big_endian=big_endian)
-            key = self.keys.cmd_vel_rmw_publish(self._ros_domain)
+        elif encoding in ("cdr-bridge", "cdr-rmw"):
+            ros_type = RosType.TWIST_STAMPED if stamped else RosType.TWIST
+            if stamped:
+                ns = time.time_ns() if stamp is None else int(stamp * 1e9)
+                payload = twist_stamped_to_cdr(vx, vy, wz, ns)
+            else:
+                payload = twist_to_cdr(vx, vy, wz, big_endian=big_endian)
+            if encoding == "cdr-bridge":
+                self.put(self.keys.cmd_vel_bridge, payload)
+                return
+            domain = self._ros_domain if self.keys.ros_domain is None else self.keys.ros_domain
+            topic = RosTopic("/" + self.keys.ros_topic, ros_type)
+            self._rmw_sequence += 1
+            meta = Attachment(self._rmw_sequence, time.time_ns(), self._rmw_gid)
+            self._session.put(topic.key(domain), payload, attachment=meta.encode())
+            return
         else:
             raise ValueError(
                 f"send_twist: encoding must be 'json', 'cdr-bridge' or 'cdr-rmw', got {encoding!r}"

@@ -73,12 +73,42 @@ class ServiceSettings:
 
 @dataclass(frozen=True)
 class ZenohSettings:
-    """[zenoh]: prefix of the ppf keys, the ROS 2 topic, and an optional Zenoh JSON5 file."""
+    """[zenoh]: prefix of the ppf keys, the ROS 2 node and topics, an optional Zenoh JSON5 file.
+
+    ros_topic: the cmd_vel topic, relative to ros_namespace. ros_domain: the ROS domain
+    accepted and published on (default 0). ros_node, ros_namespace, ros_rate_hz,
+    ros_odom_frame, ros_base_frame, ros_joint_names: see ros_graph.RosSettings.
+    """
 
     prefix: str = "ppf"
     ros_topic: str = "cmd_vel"
-    ros_domain: int | None = None
+    ros_domain: int | None = 0
     config_file: str | None = None
+    ros_node: str = "ppf_driver"
+    ros_namespace: str = ""
+    ros_rate_hz: float = 20.0
+    ros_odom_frame: str = "odom"
+    ros_base_frame: str = "base_link"
+    ros_joint_names: tuple[str, ...] = ()
+
+    @property
+    def ros_cmd_vel_topic(self) -> str:
+        """The cmd_vel topic with the namespace, without a leading '/' ("robot1/cmd_vel")."""
+        ns = self.ros_namespace.strip("/")
+        return f"{ns}/{self.ros_topic}" if ns else self.ros_topic
+
+    def ros_settings(self) -> Any:
+        """The ros_graph.RosSettings of these keys."""
+        from ppf_driver.service.ros_graph import RosSettings
+
+        return RosSettings(
+            node=self.ros_node,
+            namespace=self.ros_namespace,
+            rate_hz=self.ros_rate_hz,
+            odom_frame=self.ros_odom_frame,
+            base_frame=self.ros_base_frame,
+            joint_names=self.ros_joint_names,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,6 +150,9 @@ class DriverConfig:
                 "ros_topic": self.zenoh.ros_topic,
                 "ros_domain": self.zenoh.ros_domain,
                 "config_file": self.zenoh.config_file,
+                "ros_node": self.zenoh.ros_node,
+                "ros_namespace": self.zenoh.ros_namespace,
+                "ros_rate_hz": self.zenoh.ros_rate_hz,
             },
         }
 
@@ -174,12 +207,21 @@ def _zenoh_from(table: dict[str, Any], where: str, base: Path | None) -> ZenohSe
 
     check_known_keys(table, {f.name for f in fields(ZenohSettings)}, where)
     values = dict(table)
+    names = values.get("ros_joint_names", [])
+    if not isinstance(names, list | tuple):
+        raise ConfigError(f"{where}.ros_joint_names: expected a list of names, got {names!r}")
+    values["ros_joint_names"] = tuple(names)
+    rate = values.get("ros_rate_hz")
+    if isinstance(rate, int) and not isinstance(rate, bool):
+        values["ros_rate_hz"] = float(rate)
     try:
+        settings = ZenohSettings(**values)
         ZenohKeys(
-            prefix=values.get("prefix", "ppf"),
-            ros_topic=values.get("ros_topic", "cmd_vel"),
-            ros_domain=values.get("ros_domain"),
+            prefix=settings.prefix,
+            ros_topic=settings.ros_cmd_vel_topic,
+            ros_domain=settings.ros_domain,
         )
+        settings.ros_settings()
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from err
     cfg_file = values.get("config_file")

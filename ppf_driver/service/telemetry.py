@@ -108,17 +108,20 @@ class OdometryIntegrator:
     def __init__(self, pose: Pose2D | None = None) -> None:
         self.pose = pose or Pose2D()
         self.distance = 0.0  # path length so far (m)
+        self.turned = 0.0  # total |rotation| so far (rad)
 
     def step(self, twist: ArrayLike, dt: float) -> Pose2D:
         """Advance by dt (s) with the measured twist (3,) (m/s, m/s, rad/s); returns the pose."""
         self.pose = pose_from_twist(self.pose, twist, dt)
-        vx, vy, _ = _vec(twist, "twist", 3)
+        vx, vy, wz = _vec(twist, "twist", 3)
         self.distance += math.hypot(vx, vy) * dt
+        self.turned += abs(wz) * dt
         return self.pose
 
     def reset(self, pose: Pose2D | None = None) -> None:
         self.pose = pose or Pose2D()
         self.distance = 0.0
+        self.turned = 0.0
 
 
 def odom_message(t: float, pose: Pose2D, twist: ArrayLike) -> dict[str, float]:

@@ -12,8 +12,13 @@ Keys (prefix ``ppf`` by default, see ZenohKeys):
 
     {prefix}/cmd_vel                                  in  JSON twist
     {topic}  (default cmd_vel)                        in  CDR twist, zenoh-bridge-ros2dds
-    {domain}/{topic}/geometry_msgs::msg::dds_::Twist_/*   in  CDR twist, rmw_zenoh (domain
-                                                      * = any ROS_DOMAIN_ID, * = any type hash)
+    {topic}  (default cmd_vel)                        in  CDR TwistStamped (not 52 bytes)
+    */{topic}/*/*                                     in  CDR Twist / TwistStamped, rmw_zenoh:
+                                                      only the configured domain (default 0),
+                                                      the right type hash and an attachment
+                                                      (ros_io.RosEdge screens and counts)
+    {domain}/odom|tf|joint_states/<type>/<hash>, odom, tf, joint_states   out  CDR (ros_io)
+    @ros2_lv/{domain}/...                             liveliness: the ROS 2 node (ros_graph)
     {prefix}/estop                                    in  JSON {"stop": bool}
     {prefix}/odom, {prefix}/state                     out JSON telemetry
     {prefix}/status                                   queryable, JSON
@@ -40,10 +45,12 @@ from ppf_driver.service.codecs import (
     TwistCommand,
     encode_json,
     estop_from_json,
-    twist_from_cdr,
     twist_from_json,
 )
 from ppf_driver.service.command_filter import CommandFilter, InputBatch, RejectReason, reason_for
+from ppf_driver.service.ros_graph import RosSettings
+from ppf_driver.service.ros_io import RosEdge
+from ppf_driver.service.ros_messages import OdometrySample, twist_command_from_bridge
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 
 _log = logging.getLogger(__name__)
@@ -76,12 +83,13 @@ class ZenohKeys:
 
     prefix: of every ppf key (default "ppf"). ros_topic: the ROS 2 topic without its leading
     slash (default "cmd_vel"; "robot1/cmd_vel" for a namespace). ros_domain: ROS_DOMAIN_ID the
-    rmw_zenoh subscriber listens on (None: any domain).
+    rmw_zenoh subscriber accepts and the ROS outputs use (default 0; None: accept any, publish
+    on 0).
     """
 
     prefix: str = "ppf"
     ros_topic: str = "cmd_vel"
-    ros_domain: int | None = None
+    ros_domain: int | None = 0
 
     def __post_init__(self) -> None:
         _check_key_path(self.prefix, "prefix")
@@ -100,8 +108,8 @@ class ZenohKeys:
 
     @property
     def cmd_vel_rmw(self) -> str:
-        domain = "*" if self.ros_domain is None else str(self.ros_domain)
-        return f"{domain}/{self.ros_topic}/{ROS_TWIST_TYPE}/*"
+        """Every domain, type and hash: RosEdge screens them (and counts what is not ours)."""
+        return f"*/{self.ros_topic}/*/*"
 
     def cmd_vel_rmw_publish(self, domain: int = 0) -> str:
         """The concrete key an rmw_zenoh publisher in `domain` uses (for the client)."""
@@ -280,8 +288,16 @@ class ZenohIO:
         clock: Callable[[], float] = time.monotonic,
         background_publish: bool = True,
         twist_screen: TwistScreen | None = None,
+        ros: RosSettings | None = None,
+        num_wheels: int = 4,
     ) -> None:
         self.keys = keys or ZenohKeys()
+        self._ros = RosEdge(
+            ros or RosSettings(),
+            cmd_vel_topic=self.keys.ros_topic,
+            domain=self.keys.ros_domain,
+            num_wheels=num_wheels,
+        )
         self._config = load_config(config) if isinstance(config, str | Path) else config
         self._status_provider = status_provider
         self._clock = clock
@@ -337,6 +353,7 @@ class ZenohIO:
                 self._pub_thread = _Publisher(self._publishers)
                 self._pub_thread.start()
             self._token = session.liveliness().declare_token(k.alive)
+            self._ros.open(session)
         except zenoh.ZError as err:
             self.close()
             raise ZenohError(f"cannot declare the Zenoh entities: {err}") from err
@@ -348,6 +365,7 @@ class ZenohIO:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
+        self._ros.close()
         if self._pub_thread is not None:
             self._pub_thread.stop()
         for entity in self._declared:
@@ -411,18 +429,19 @@ class ZenohIO:
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         self._guard(
             "cmd_vel bridge",
-            lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_BRIDGE)
-            ),
+            lambda: self._put_twist(twist_command_from_bridge(sample.payload.to_bytes())),
         )
 
     def _on_rmw_twist(self, sample: zenoh.Sample) -> None:
-        self._guard(
-            "cmd_vel rmw",
-            lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_RMW)
-            ),
-        )
+        def handle() -> None:
+            attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+            command = self._ros.command_from_rmw(
+                str(sample.key_expr), sample.payload.to_bytes(), attachment
+            )
+            if command is not None:
+                self._put_twist(command)
+
+        self._guard("cmd_vel rmw", handle)
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         def handle() -> None:
@@ -450,6 +469,7 @@ class ZenohIO:
         else:
             out["published"] = dict(self._direct_published)
         out["keys"] = self.keys.as_dict()
+        out["ros"] = self._ros.stats()
         if self._session is not None:
             out["zid"] = str(self._session.zid())
         return out
@@ -477,6 +497,10 @@ class ZenohIO:
         """Publish a ``{prefix}/state`` message (see telemetry.state_message)."""
         self._publish("state", message)
 
+    def publish_ros(self, sample: OdometrySample) -> None:
+        """Publish odom, tf and joint_states for ROS 2 (ros_io.RosEdge, off-thread)."""
+        self._ros.submit(sample)
+
     def _publish(self, name: str, message: Mapping[str, Any]) -> None:
         if self._pub_thread is not None:
             self._pub_thread.submit(name, message)
@@ -494,6 +518,8 @@ class ZenohIO:
         if self._pub_thread is not None and self._pub_thread.error is not None:
             err = self._pub_thread.error
             raise PpfError(f"telemetry publisher thread failed: {err!r}") from err
+        if self._ros.error is not None:
+            raise PpfError(f"ROS publisher thread failed: {self._ros.error!r}") from self._ros.error
         if self._callback_error is not None:
             err2, self._callback_error = self._callback_error, None
             raise PpfError(f"a zenoh callback failed: {err2!r}") from err2
