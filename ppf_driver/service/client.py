@@ -45,7 +45,7 @@ class PpfClient:
 
     config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)).
     keys: the service's keys (same prefix / ROS topic). ros_domain: the ROS_DOMAIN_ID used for
-    ``encoding="cdr-rmw"`` when keys.ros_domain is None. source: the name sent with JSON
+    ``encoding="cdr-rmw"`` (default: keys.ros_domain, or 0 if that is None). source: the name sent with JSON
     commands.
     """
 
@@ -54,7 +54,7 @@ class PpfClient:
         config: zenoh.Config,
         *,
         keys: ZenohKeys | None = None,
-        ros_domain: int = 0,
+        ros_domain: int | None = None,
         source: str = "ppf-client",
     ) -> None:
         self.keys = keys or ZenohKeys()
@@ -104,11 +104,11 @@ class PpfClient:
             if encoding == "cdr-bridge":
                 self.put(self.keys.cmd_vel_bridge, payload)
                 return
-            domain = self._ros_domain if self.keys.ros_domain is None else self.keys.ros_domain
+            domain = self._ros_domain
+            if domain is None:
+                domain = 0 if self.keys.ros_domain is None else self.keys.ros_domain
             topic = RosTopic("/" + self.keys.ros_topic, ros_type)
-            self._rmw_sequence += 1
-            meta = Attachment(self._rmw_sequence, time.time_ns(), self._rmw_gid)
-            self._session.put(topic.key(domain), payload, attachment=meta.encode())
+            self.put(topic.key(domain), payload, attachment=self.rmw_attachment())
             return
         else:
             raise ValueError(
@@ -120,9 +120,14 @@ class PpfClient:
         """Engage (True) or release (False) the e-stop."""
         self.put(self.keys.estop, estop_to_json(stop, source=self.source))
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, *, attachment: bytes | None = None) -> None:
         """Raw put (tests use it to send garbage)."""
-        self._session.put(key, payload)
+        self._session.put(key, payload, attachment=attachment)
+
+    def rmw_attachment(self) -> bytes:
+        """The next rmw_zenoh attachment of this client (sequence number, now, its GID)."""
+        self._rmw_sequence += 1
+        return Attachment(self._rmw_sequence, time.time_ns(), self._rmw_gid).encode()
 
     # --------------------------------------------------------------------------- telemetry
 

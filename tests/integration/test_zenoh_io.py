@@ -139,23 +139,26 @@ def test_cdr_twist_arrives_decoded(
     assert command.encoding is CommandEncoding(encoding)
 
 
-def test_rmw_any_domain_and_a_fixed_domain(port: int) -> None:
+def test_rmw_only_the_configured_domain(port: int) -> None:
     keys = ZenohKeys(ros_domain=3)
     with (
         ZenohIO(loopback_config(listen_port=port), keys=keys) as io,
-        PpfClient(loopback_config(connect=[port]), ros_domain=3) as c3,
+        PpfClient(loopback_config(connect=[port]), keys=keys) as c3,
+        PpfClient(loopback_config(connect=[port]), keys=keys, ros_domain=7) as c7,
     ):
         receive_twist(io, lambda: c3.send_twist(0.1, 0, 0, encoding="cdr-rmw"))
         settle(io, lambda v: c3.send_twist(v, 0, 0, encoding="cdr-rmw"))
+        wait_for(
+            lambda: io.stats()["ros"]["rejected"]["wrong_domain"] > 0,
+            "a Twist on domain 7 counted as not ours",
+            lambda: c7.send_twist(0.9, 0, 0, encoding="cdr-rmw"),
+        )
         before = io.stats()["received"]["cdr-rmw"]
-        # another domain on the same topic: not ours; then ours, in order on one link
-        c3.put("7/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_x", twist_to_cdr(0.9, 0, 0))
-        c3.put(keys.cmd_vel_rmw_publish(), twist_to_cdr(0.2, 0, 0))
-        command, _ = receive_twist(io, lambda: None)
-        assert command.as_tuple() == (0.2, 0.0, 0.0)
+        c7.send_twist(0.9, 0, 0, encoding="cdr-rmw")
+        settle(io, lambda v: c3.send_twist(v, 0, 0, encoding="cdr-rmw"), marker=0.2)
         assert io.stats()["received"]["cdr-rmw"] == before + 1
-    anydomain = ZenohKeys()
-    assert anydomain.cmd_vel_rmw == "*/cmd_vel/geometry_msgs::msg::dds_::Twist_/*"
+    assert ZenohKeys().ros_domain == 0
+    assert ZenohKeys().cmd_vel_rmw == "*/cmd_vel/*/*"
 
 
 def test_namespaced_ros_topic(port: int) -> None:
@@ -296,7 +299,8 @@ def test_garbage_is_counted_and_never_passed_on(service: ZenohIO, client: PpfCli
         (client.keys.estop, b'{"stop": "yes"}'),
     ]
     for key, payload in garbage:
-        client.put(key, payload)
+        rmw = key == client.keys.cmd_vel_rmw_publish()
+        client.put(key, payload, attachment=client.rmw_attachment() if rmw else None)
     client.send_twist(50.0, 0.0, 0.0)  # decodes, but far out of range
 
     def counted() -> bool:
@@ -553,5 +557,5 @@ def test_keys_validation() -> None:
     with pytest.raises(ConfigError, match="ros_domain"):
         ZenohKeys(ros_domain=-1)
     keys = ZenohKeys(prefix="base2", ros_domain=5)
-    assert keys.cmd_vel_rmw == "5/cmd_vel/geometry_msgs::msg::dds_::Twist_/*"
+    assert keys.cmd_vel_rmw == "*/cmd_vel/*/*"
     assert keys.as_dict()["alive"] == "base2/alive"
