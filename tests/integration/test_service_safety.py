@@ -142,7 +142,9 @@ def test_garbage_leaves_the_base_standing_and_is_counted(rig: Rig) -> None:
     for _ in range(3):
         for key, payload, reason in _garbage(rig):
             total = rejected()
-            rig.client.put(key, payload)
+            # rmw_zenoh samples carry an attachment (without one they are dropped unread).
+            att = rig.client.rmw_attachment() if key.startswith("0/") else None
+            rig.client.put(key, payload, attachment=att)
             sent[reason] = sent.get(reason, 0) + 1
             # One at a time: the edge keeps only the newest decoded twist per cycle (latest
             # wins), so an out-of-range twist replaced before the loop looked is not counted.
