@@ -45,8 +45,8 @@ class PpfClient:
 
     config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)).
     keys: the service's keys (same prefix / ROS topic). ros_domain: the ROS_DOMAIN_ID used for
-    ``encoding="cdr-rmw"`` (default: keys.ros_domain, or 0 if that is None). source: the name sent with JSON
-    commands.
+    ``encoding="cdr-rmw"`` (default: keys.ros_domain, or 0 if that is None). source: the name
+    sent with JSON commands.
     """
 
     def __init__(

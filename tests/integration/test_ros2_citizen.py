@@ -65,7 +65,8 @@ class Token:
 def parse_token(key: str) -> Token:
     parts = key.split("/")
     assert parts[0] == "@ros2_lv", key
-    # @ros2_lv/<domain>/<zid>/<nid>/<id>/<kind>/<enclave>/<namespace>/<node>[/<topic>/<type>/<hash>/<qos>]
+    # @ros2_lv/<domain>/<zid>/<nid>/<id>/<kind>/<enclave>/<namespace>/<node>
+    #     [/<topic>/<type>/<hash>/<qos>]
     assert len(parts) in (9, 13), key
     demangle = lambda s: s.replace("%", "/")  # noqa: E731
     topic = type_ = type_hash = None
