@@ -23,6 +23,12 @@ HELP = "the viser dashboard alone, fed from Zenoh"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="TOML file with a [dashboard] table")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 configuration file")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="the service's Zenoh endpoint, e.g. tcp/robot.local:7448 (default: a demo running "
+        "on this host, else tcp/127.0.0.1:7448; never scouts the LAN)",
+    )
     parser.add_argument("--host", help="bind address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="http port (default 8080)")
     parser.add_argument("--prefix", help="Zenoh key prefix of the service (default ppf)")
@@ -57,7 +63,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         config = config_from_args(args)
-        zconf = client_config(None if args.zenoh_config is None else str(args.zenoh_config))
+        zconf = client_config(
+            None if args.zenoh_config is None else str(args.zenoh_config), args.connect
+        )
     except (ConfigError, ValueError) as err:
         print(f"ppf-driver dashboard: {err}", file=sys.stderr)
         return 2

@@ -1,11 +1,15 @@
 """`ppf-driver demo`: simulated undercarriage + driver service + dashboard, nothing to configure.
 
 Everything runs in this process on a private in-process CAN bus (python-can `virtual`); the
-Zenoh session listens on tcp/127.0.0.1 only (port 7447, or the next free one), so outside
-clients on this machine can drive the base:
+Zenoh session listens on tcp/127.0.0.1 only (port 7450, or the next free one up to 7499; never
+rmw_zenohd's 7447), prints the endpoint and writes it to an endpoint file (see
+ppf_driver.service.endpoints), where clients on this machine find it with nothing configured:
 
     ppf-driver teleop --keyboard
-    python -c "from ppf_driver.service.client import PpfClient; ..."
+    python -c "from ppf_driver.service.client import PpfClient; PpfClient().send_twist(...)"
+
+It also connects to a Zenoh router on this host (tcp/127.0.0.1:7447: rmw_zenohd), retried in
+the background while none runs, so ROS 2 nodes with rmw_zenoh see the demo's node.
 """
 
 from __future__ import annotations
@@ -14,14 +18,12 @@ import argparse
 import dataclasses
 import logging
 import os
-import socket
 import sys
 
 HELP = "simulated undercarriage + service + dashboard in one command, nothing to configure"
 
 log = logging.getLogger("ppf_driver.demo")
 
-DEMO_ZENOH_PORT = 7447
 
 #: The demo's simulated drives share this process (and its GIL) with the service and the
 #: dashboard, so on a busy laptop their answers can be late by tens of milliseconds. These
@@ -47,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--zenoh-config",
         default=None,
         help="Zenoh JSON5 file for the service (default: listen on "
-        "tcp/127.0.0.1:7447 or the next free port, scouting off)",
+        "tcp/127.0.0.1:7450 or the next free port, scouting off)",
     )
     parser.add_argument(
         "--config", default=None, help="TOML config (default: the packaged Care-O-bot 3 profile)"
@@ -61,18 +63,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--teleop", action="store_true", help="enable the dashboard's browser teleop pad"
     )
-
-
-def _free_loopback_port(preferred: int) -> int:
-    for port in [preferred, *range(preferred + 1, preferred + 50)]:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise OSError(f"no free TCP port on 127.0.0.1 in {preferred}..{preferred + 49}")
 
 
 def _loopback_endpoints(config: object) -> list[int | str]:
@@ -107,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         load_config,
         service_settings_from_table,
     )
+    from ppf_driver.service.endpoints import ROUTER_PORT, EndpointFile, free_demo_port
     from ppf_driver.service.zenoh_config import load_config as load_zenoh_config
     from ppf_driver.service.zenoh_config import loopback_config, loopback_settings
 
@@ -128,8 +119,8 @@ def run(args: argparse.Namespace) -> int:
             connect = _loopback_endpoints(zenoh_config)
             endpoint_note = f"as configured in {args.zenoh_config}"
         else:
-            port = _free_loopback_port(DEMO_ZENOH_PORT)
-            zenoh_config = loopback_config(listen_port=port)
+            port = free_demo_port()
+            zenoh_config = loopback_config(listen_port=port, connect=[ROUTER_PORT])
             connect = [f"tcp/127.0.0.1:{port}"]
             endpoint_note = f"tcp/127.0.0.1:{port}"
     except (PpfError, OSError) as err:
@@ -138,10 +129,16 @@ def run(args: argparse.Namespace) -> int:
 
     sim = start_sim(config.hw)
     dashboard = None
+    endpoint_file = EndpointFile(str(connect[0]))
 
     def start_dashboard() -> None:
         nonlocal dashboard
         print(f"ppf-driver demo: service up; Zenoh {endpoint_note}", flush=True)
+        try:
+            where = f"written to {endpoint_file.write()}: clients on this host find it"
+        except OSError as err:
+            where = f"not written ({err}): clients need --connect {connect[0]}"
+        print(f"ppf-driver demo: endpoint {where}", flush=True)
         if args.headless:
             return
         from dashboard.config import DashboardConfig
@@ -164,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
             on_started=start_dashboard,
         )
     finally:
+        endpoint_file.remove()
         if dashboard is not None:
             dashboard.stop()
         sim.stop()

@@ -34,6 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode.add_argument("--keyboard", action="store_true", help="keys in this terminal")
     parser.add_argument("--config", type=Path, help="TOML file with [teleop] (and [dashboard])")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 configuration file")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="the service's Zenoh endpoint, e.g. tcp/robot.local:7448 (default: a demo running "
+        "on this host, else tcp/127.0.0.1:7448; never scouts the LAN)",
+    )
     parser.add_argument("--prefix", default=None, help="Zenoh key prefix (default ppf)")
     parser.add_argument(
         "--duration", type=float, default=None, help="stop after S seconds (tests, demos)"
@@ -63,7 +69,9 @@ def run(args: argparse.Namespace) -> int:
         config = TeleopConfig.from_toml_table(tables.get("teleop"))
         prefix = args.prefix or (tables.get("dashboard") or {}).get("prefix", "ppf")
         keys = ZenohKeys(prefix=prefix)
-        zconf = client_config(None if args.zenoh_config is None else str(args.zenoh_config))
+        zconf = client_config(
+            None if args.zenoh_config is None else str(args.zenoh_config), args.connect
+        )
     except (ConfigError, ValueError) as err:
         print(f"ppf-driver teleop: {err}", file=sys.stderr)
         return 2

@@ -1,9 +1,7 @@
 """PpfClient: a small Zenoh client of the driver service (tests, teleop, the dashboard).
 
 from ppf_driver.service.client import PpfClient
-from ppf_driver.service.zenoh_config import loopback_config
-
-with PpfClient(loopback_config(connect=[7448])) as client:
+with PpfClient() as client:       # a demo on this host, else tcp/127.0.0.1:7448
     client.send_twist(0.2, 0.0, 0.1)                       # JSON on ppf/cmd_vel
     client.send_twist(0.2, 0.0, 0.1, encoding="cdr-rmw")   # as a ROS 2 node with rmw_zenoh
     client.subscribe_odom(lambda odom: print(odom.x, odom.y))
@@ -43,7 +41,9 @@ Encoding = Literal["json", "cdr-bridge", "cdr-rmw"]
 class PpfClient:
     """A Zenoh session that speaks the service's keys.
 
-    config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)).
+    config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)); None: the
+    endpoint rule of ppf_driver.service.endpoints (a demo on this host, else the service at
+    tcp/127.0.0.1:7448; never scouting).
     keys: the service's keys (same prefix / ROS topic). ros_domain: the ROS_DOMAIN_ID used for
     ``encoding="cdr-rmw"`` (default: keys.ros_domain, or 0 if that is None). source: the name
     sent with JSON commands.
@@ -51,7 +51,7 @@ class PpfClient:
 
     def __init__(
         self,
-        config: zenoh.Config,
+        config: zenoh.Config | None = None,
         *,
         keys: ZenohKeys | None = None,
         ros_domain: int | None = None,
@@ -60,6 +60,10 @@ class PpfClient:
         self.keys = keys or ZenohKeys()
         self.source = source
         self._ros_domain = ros_domain
+        if config is None:
+            from ppf_driver.service.endpoints import client_config
+
+            config = client_config()
         try:
             self._session = zenoh.open(config)
         except zenoh.ZError as err:

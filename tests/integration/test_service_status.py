@@ -7,6 +7,7 @@ F a loopback Zenoh file); an outside PpfClient connects to it, drives it and see
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import subprocess
 import sys
@@ -145,3 +146,50 @@ def test_demo_subprocess_driven_from_outside(tmp_path: Path) -> None:
     assert status["commands"]["accepted"] > 0
     assert status["configuration"]["bus"].startswith("virtual:ppf-demo-")
     assert status["health"]["drive_chain"] == "operational", status["health"]
+
+
+@pytest.mark.slow
+def test_demo_default_endpoint_is_found_by_a_client_with_nothing_configured(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The demo prints and writes its endpoint (not 7447 or 7448); PpfClient() finds it."""
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    monkeypatch.delenv("PPF_ZENOH_CONNECT", raising=False)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ppf_driver.cli", "demo", "--headless", "--duration", "8"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=_read_lines, args=(proc, lines), daemon=True)
+    reader.start()
+    endpoint_file = tmp_path / "ppf-driver" / f"demo-{proc.pid}.json"
+    try:
+        deadline = time.monotonic() + 60.0
+        while not endpoint_file.exists() and time.monotonic() < deadline:
+            assert proc.poll() is None, "".join(lines)
+            time.sleep(0.1)
+        endpoint = json.loads(endpoint_file.read_text())["endpoint"]
+        port = int(endpoint.rsplit(":", 1)[1])
+        assert endpoint.startswith("tcp/127.0.0.1:") and 7450 <= port <= 7499
+        odom: list[OdomMessage] = []
+        with PpfClient(source="nothing-configured") as client:
+            client.subscribe_odom(odom.append)
+            assert client.wait_alive(30.0), "".join(lines)
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end:
+                client.send_twist(0.2, 0.0, 0.0)
+                time.sleep(0.05)
+            assert odom and odom[-1].x > 0.05, "".join(lines)
+        assert proc.wait(timeout=60) == 0, "".join(lines)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        reader.join(5)
+    out = "".join(lines)
+    assert f"Zenoh {endpoint}\n" in out, out
+    assert f"endpoint written to {endpoint_file}" in out, out
+    assert not endpoint_file.exists(), "the demo left its endpoint file behind"
