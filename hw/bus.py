@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 
 import can
@@ -25,6 +26,27 @@ CAN_ERR_CRTL_WARNING = 0x04 | 0x08
 CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20
 
 
+def bus_hint(bus: BusConfig, err: BaseException) -> str:
+    """What to do about a failure to open `bus` (docs/robot.md, troubleshooting); "" if none."""
+    code = getattr(err, "errno", None)
+    if code == errno.EAFNOSUPPORT:
+        return (
+            "this kernel has no SocketCAN (modprobe can can_raw; in containers and CI use "
+            "--bus virtual:NAME or --sim)"
+        )
+    if code == errno.ENODEV:
+        return (
+            f"no interface {bus.channel!r}: check `ip -details link show {bus.channel}` "
+            "(USB adapter plugged in? driver loaded?)"
+        )
+    if code == errno.ENETDOWN:
+        return (
+            f"{bus.channel} is down: ip link set {bus.channel} up type can bitrate "
+            f"{bus.bitrate} (docs/robot.md)"
+        )
+    return ""
+
+
 def open_bus(bus: BusConfig) -> can.BusABC:
     """Open the configured bus, e.g. socketcan:can0 or virtual:ppf; BusError on failure."""
     try:
@@ -32,7 +54,10 @@ def open_bus(bus: BusConfig) -> can.BusABC:
             return can.Bus(interface=bus.interface, channel=bus.channel)
         return can.Bus(interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
     except (can.CanError, OSError, ValueError, ImportError) as err:
-        raise BusError(f"cannot open CAN bus {bus.spec}: {err}") from err
+        hint = bus_hint(bus, err)
+        raise BusError(
+            f"cannot open CAN bus {bus.spec}: {err}" + (f"; {hint}" if hint else "")
+        ) from err
 
 
 def health_from_error_frame(msg: can.Message) -> BusHealth | None:

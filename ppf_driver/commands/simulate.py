@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -67,6 +68,15 @@ def run(args: argparse.Namespace) -> int:
     from ppf_driver.sim.metrics import section_metrics, total_metrics
     from ppf_driver.sim.scenarios import fig5, scenario_by_name
 
+    if args.plot is not None:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            print(
+                "ppf-driver simulate: --plot needs matplotlib: pip install 'ppf-driver[plot]'",
+                file=sys.stderr,
+            )
+            return 2
     try:
         uc, params = _load(args.config)
     except ConfigError as err:
