@@ -19,6 +19,7 @@ from dashboard.shaping import IcmView, PlotSeries, StatusView
 
 ICM_PANEL_TITLE = "ICM (instantaneous centre of motion)"
 NO_TELEMETRY = "**NO TELEMETRY** from the service"
+WAITING = "waiting for the service's telemetry (ppf/state)"
 
 _COLOURS = ("#1f5fd6", "#7fa8f0", "#d62f1f", "#f09a8f", "#1a9a3a", "#8fd6a0")
 _WHEEL_COLOURS = ("#1f5fd6", "#d62f1f", "#1a9a3a", "#b05fd6", "#d6a01f", "#1fb0d6")
@@ -54,8 +55,46 @@ def icm_markdown(icm: IcmView) -> str:
     return "\n".join(lines)
 
 
+#: The CAN controller states (hw.types.BusHealth values) in plain words.
+BUS_WORDS = {
+    "error active": "OK: the normal state of a healthy bus (CAN calls it 'error active')",
+    "error warning": (
+        "WARNING: the controller counts transmission errors but still sends "
+        "('error warning'); check cabling if it stays"
+    ),
+    "error passive": (
+        "DEGRADED: many errors, the controller may no longer signal them ('error passive'); "
+        "check termination (120 ohm at both ends) and wiring"
+    ),
+    "bus off": (
+        "OFF: the controller left the bus after too many errors ('bus off'); every motor is stopped"
+    ),
+    "unknown": "unknown: no state from the service yet",
+}
+
+
+def bus_words(bus: str) -> str:
+    """The CAN bus state in plain words (the raw state if it is not a known one)."""
+    return BUS_WORDS.get(bus, bus)
+
+
+def _drives_summary(status: StatusView) -> str:
+    if not status.drives:
+        return "drives: no report yet"
+    states = [row.state for row in status.drives]
+    faults = [row for row in status.drives if row.fault]
+    common = max(set(states), key=states.count)
+    text = f"drives: {states.count(common)} of {len(states)} {common}"
+    others = [f"{row.index + 1} {row.state}" for row in status.drives if row.state != common]
+    if others:
+        text += "; " + ", ".join(others)
+    if faults:
+        text += "; **FAULT** " + ", ".join(f"{row.index + 1}: {row.fault}" for row in faults)
+    return text
+
+
 def status_markdown(status: StatusView, telemetry_age: float, service_alive: bool | None) -> str:
-    """The status panel's text: service, e-stop, command, bus, drives."""
+    """The status panel's text (compact): service, e-stop, command, CAN bus, drives."""
     alive = {True: "alive", False: "GONE", None: "unknown"}[service_alive]
     estop = "**ENGAGED**" if status.estop else "released"
     age = "n/a" if not math.isfinite(status.command_age) else f"{status.command_age:.2f} s"
@@ -69,11 +108,18 @@ def status_markdown(status: StatusView, telemetry_age: float, service_alive: boo
         f"command: {status.command_state}, age {age}, source {status.command_source or 'none'}"
         + (" (clamped)" if status.clamped else ""),
         "",
-        f"bus: {status.bus}; desaturation {_fmt(status.desaturation, digits=2)}",
+        f"CAN bus: {bus_words(status.bus)}",
         "",
-        "| drive | state | fault |",
-        "|---|---|---|",
+        _drives_summary(status) + f"; desaturation {_fmt(status.desaturation, digits=2)}",
     ]
+    return "\n".join(lines)
+
+
+def drives_markdown(status: StatusView) -> str:
+    """The drives panel: one row per drive, then the loop figures."""
+    if not status.drives:
+        return "no drive states yet (waiting for ppf/state)"
+    lines = ["| drive | state | fault |", "|---|---|---|"]
     for row in status.drives:
         lines.append(f"| {row.index + 1} | {row.state} | {row.fault or '-'} |")
     loop = status.loop
@@ -122,13 +168,11 @@ class Panels:
         self.release_button = gui.add_button("Release e-stop", color="gray")
         self.estop_button.on_click(lambda _e: self._on_estop(True))
         self.release_button.on_click(lambda _e: self._on_estop(False))
-        self.estop_state = gui.add_markdown("e-stop: n/a")
-        with gui.add_folder(ICM_PANEL_TITLE):
-            self.icm = gui.add_markdown(f"**{ICM_PANEL_TITLE}**\n\nwaiting for ppf/state")
+        self.estop_state = gui.add_markdown(f"e-stop: {WAITING}")
+        # Order: what an operator needs first fits a 1400x900 window without scrolling (the
+        # status lines, then the twist and steering plots); the details follow, folded.
         with gui.add_folder("Status"):
-            self.status = gui.add_markdown(NO_TELEMETRY)
-        with gui.add_folder("EMCY log", expand_by_default=False):
-            self.emcy = gui.add_markdown(emcy_markdown([]))
+            self.status = gui.add_markdown(status_markdown(_EMPTY, math.inf, None))
         self.plots: dict[str, Any] = {}
         titles = {
             "twist": "Twist: commanded vs measured (m/s, rad/s)",
@@ -137,16 +181,32 @@ class Panels:
         }
         with gui.add_folder("Plots"):
             for key, series in plots.items():
-                colours = _WHEEL_COLOURS if key == "steer" else _COLOURS
-                self.plots[key] = gui.add_uplot(
-                    data=tuple(np.zeros(1) for _ in range(len(series.labels) + 1)),
-                    series=_series(series.labels, colours),
-                    title=titles.get(key, key),
-                    scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)},
-                    legend=uplot.Legend(show=True),
-                    aspect=1.6,
+                if key == "jitter":
+                    continue
+                self.plots[key] = self._add_plot(gui, key, series, titles.get(key, key))
+        with gui.add_folder(ICM_PANEL_TITLE):
+            self.icm = gui.add_markdown(f"**{ICM_PANEL_TITLE}**\n\n{WAITING}")
+        with gui.add_folder("Drives and loop", expand_by_default=False):
+            self.drives = gui.add_markdown(drives_markdown(_EMPTY))
+            if "jitter" in plots:
+                self.plots["jitter"] = self._add_plot(
+                    gui, "jitter", plots["jitter"], titles["jitter"]
                 )
+        with gui.add_folder("EMCY log", expand_by_default=False):
+            self.emcy = gui.add_markdown(emcy_markdown([]))
         self._content: dict[str, str] = {}
+
+    @staticmethod
+    def _add_plot(gui: Any, key: str, series: PlotSeries, title: str) -> Any:
+        colours = _WHEEL_COLOURS if key == "steer" else _COLOURS
+        return gui.add_uplot(
+            data=tuple(np.zeros(1) for _ in range(len(series.labels) + 1)),
+            series=_series(series.labels, colours),
+            title=title,
+            scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=True)},
+            legend=uplot.Legend(show=True),
+            aspect=2.2,
+        )
 
     def _set(self, name: str, handle: Any, text: str) -> None:
         if self._content.get(name) != text:
@@ -163,6 +223,7 @@ class Panels:
         if frame is None:
             self._set("status", self.status, status_markdown(_EMPTY, math.inf, service_alive))
             return
+        self._set("drives", self.drives, drives_markdown(frame.status))
         self._set("icm", self.icm, icm_markdown(frame.icm))
         self._set(
             "status", self.status, status_markdown(frame.status, telemetry_age, service_alive)

@@ -4,8 +4,10 @@ Feeds: ``demo`` runs ``ppf-driver demo --port P`` (simulated undercarriage + ser
 dashboard) as a subprocess; ``kinematic`` runs the dashboard beside the kinematic stand-in of
 the service (real Zenoh edge, command filter and PPF controller, ideal wheels). In both an
 outside Zenoh client drives the base, the page must show the ICM panel and the scene and update,
-and the page's E-STOP button must stop the base (odometry velocity -> 0). Screenshots go to
-docs/img/. Skipped without chromium or playwright unless PPF_REQUIRE_BROWSER=1 (then fails).
+and the page's E-STOP button must stop the base (odometry velocity -> 0). The window is
+1400x900: the panel must be complete on the first load and the key plots visible without
+scrolling. Screenshots go to build/screenshots/ (untracked; PPF_SCREENSHOTS=docs/img retakes the
+documented images). Skipped without chromium or playwright unless PPF_REQUIRE_BROWSER=1.
 PPF_DEMO_COMMAND replaces ``ppf-driver demo`` (e.g. to try a variant of the demo).
 """
 
@@ -34,7 +36,8 @@ pytestmark = pytest.mark.browser
 
 CHROMIUM = "/usr/bin/chromium"
 REPO = Path(__file__).resolve().parents[2]
-IMG = REPO / "docs" / "img"
+IMG = REPO / os.environ.get("PPF_SCREENSHOTS", "build/screenshots")
+VIEWPORT = {"width": 1400, "height": 900}
 CHROMIUM_ARGS = [
     "--headless",
     "--no-sandbox",
@@ -168,6 +171,31 @@ def _dismiss_toasts(page: Any) -> None:
     page.add_style_tag(content="[class*='mantine-Notification'] { visibility: hidden !important; }")
 
 
+PANEL_SECTIONS = (
+    "E-STOP",
+    "Release e-stop",
+    "Status",
+    "Plots",
+    "Twist: commanded vs measured",
+    "Steering rates vs limit",
+    ICM_PANEL_TITLE,
+    "Drives and loop",
+    "EMCY log",
+)
+
+
+def _assert_key_plots_visible(page: Any) -> None:
+    """The twist and steering plots lie inside the 1400x900 window, nothing scrolled."""
+    assert page.evaluate("window.scrollY") == 0
+    for title in ("Twist: commanded vs measured", "Steering rates vs limit"):
+        box = page.get_by_text(title).first.bounding_box()
+        assert box is not None, title
+        plot = page.locator(".uplot").filter(has_text=title).first.bounding_box()
+        assert plot is not None, title
+        bottom = plot["y"] + plot["height"]
+        assert box["y"] >= 0 and bottom <= VIEWPORT["height"], (title, box, plot)
+
+
 def test_dashboard_in_chromium(feed: Feed, tmp_path: Path, request: pytest.FixtureRequest) -> None:
     sync_playwright = _require_browser()
     driver = PpfClient(loopback_config(connect=[feed.zenoh_port]), source="browser-test")
@@ -192,7 +220,7 @@ def test_dashboard_in_chromium(feed: Feed, tmp_path: Path, request: pytest.Fixtu
                 executable_path=CHROMIUM,
                 headless=True,
                 args=CHROMIUM_ARGS,
-                viewport={"width": 1600, "height": 1000},
+                viewport=VIEWPORT,
             )
             try:
                 page = browser.new_page()
@@ -200,10 +228,15 @@ def test_dashboard_in_chromium(feed: Feed, tmp_path: Path, request: pytest.Fixtu
                 page.goto(feed.url)
                 page.get_by_text(ICM_PANEL_TITLE).first.wait_for()
                 assert page.locator("canvas").count() >= 1  # the 3-D scene
+                # Complete on the first load: every section there, the status lines filled.
+                assert wait_for(lambda: "CAN bus:" in page.inner_text("body"), 30)
                 body = page.inner_text("body")
-                for panel in ("Status", "Plots", "E-STOP", "EMCY log"):
-                    assert panel in body
+                for panel in PANEL_SECTIONS:
+                    assert panel in body, panel
                 assert "Share" not in body
+                if request.node.callspec.id == "demo":  # the kinematic stand-in has no CAN
+                    assert wait_for(lambda: "CAN bus: OK" in page.inner_text("body"), 60)
+                _assert_key_plots_visible(page)
                 # The base moves: odometry velocity up, the ICM panel shows a moving ICM.
                 if not wait_for(lambda: odom and odom[-1] > 0.1, 60):
                     health = driver.get_status().get("health")

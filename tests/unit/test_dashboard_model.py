@@ -9,7 +9,15 @@ import pytest
 
 from dashboard.config import DashboardConfig
 from dashboard.model import DashboardModel, trail_points
-from dashboard.panels import ICM_PANEL_TITLE, emcy_markdown, icm_markdown, status_markdown
+from dashboard.panels import (
+    BUS_WORDS,
+    ICM_PANEL_TITLE,
+    bus_words,
+    drives_markdown,
+    emcy_markdown,
+    icm_markdown,
+    status_markdown,
+)
 from dashboard.shaping import BaseGeometry, RingBuffer
 from ppf_driver.core import singular_points
 from ppf_driver.core.undercarriage import Undercarriage
@@ -117,3 +125,14 @@ def test_panel_texts() -> None:
     assert "NO TELEMETRY" in status_markdown(frame.status, math.inf, None)
     assert emcy_markdown([]) == "EMCY log: no faults"
     assert "`b`" in emcy_markdown(["a", "b"])
+    assert "| 1 | OPERATION_ENABLED | - |" in drives_markdown(frame.status)
+
+
+def test_can_states_in_plain_words() -> None:
+    """The healthy state does not read as an alarm; every BusHealth value has words."""
+    from hw.types import BusHealth
+
+    assert bus_words("error active").startswith("OK")
+    assert bus_words("bus off").startswith("OFF")
+    assert {b.value for b in BusHealth} <= set(BUS_WORDS)
+    assert bus_words("something new") == "something new"
