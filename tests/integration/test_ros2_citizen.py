@@ -254,3 +254,17 @@ def test_an_outside_ros2_client_sees_decodes_and_drives_the_node(
     finally:
         session.close()
     wait_for(rig.standing, "the base to stop when the TwistStamped stops", deadline=DEADLINE)
+
+
+def test_ros_outputs_follow_ros_rate_hz_not_the_loop_rate(make_rig: Callable[..., Rig]) -> None:
+    """At 50 Hz with ros_rate_hz = 10, one ROS publication per 5 cycles (counts, not times)."""
+    rig = make_rig("cia402", service={"rate_hz": 50.0}, zenoh={"ros_rate_hz": 10.0})
+    first = rig.status()
+    time.sleep(2.0)
+    last = rig.status()
+    cycles = last["health"]["loop"]["cycles"] - first["health"]["loop"]["cycles"]
+    published = last["zenoh"]["ros"]["published"]
+    before = first["zenoh"]["ros"]["published"]
+    for topic in ("/odom", "/tf", "/joint_states"):
+        n = published[topic] - before[topic]
+        assert cycles / 5 - 3 <= n <= cycles / 5 + 3, (topic, n, cycles)

@@ -139,6 +139,17 @@ def test_cdr_twist_arrives_decoded(
     assert command.encoding is CommandEncoding(encoding)
 
 
+@pytest.mark.parametrize("encoding", ["cdr-bridge", "cdr-rmw"])
+def test_twist_stamped_arrives_decoded(service: ZenohIO, client: PpfClient, encoding: Any) -> None:
+    command, _ = receive_twist(
+        service,
+        lambda: client.send_twist(0.4, 0.1, -0.2, encoding=encoding, stamped=True, stamp=12.5),
+    )
+    assert command.as_tuple() == (0.4, 0.1, -0.2)
+    assert command.encoding is CommandEncoding(encoding)
+    assert command.stamp == 12.5
+
+
 def test_rmw_only_the_configured_domain(port: int) -> None:
     keys = ZenohKeys(ros_domain=3)
     with (
