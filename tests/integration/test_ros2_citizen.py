@@ -256,7 +256,9 @@ def test_an_outside_ros2_client_sees_decodes_and_drives_the_node(
     wait_for(rig.standing, "the base to stop when the TwistStamped stops", deadline=DEADLINE)
 
 
-def test_ros_outputs_follow_ros_rate_hz_not_the_loop_rate(make_rig: Callable[..., Rig]) -> None:
+def test_ros_outputs_follow_ros_rate_hz_and_the_node_leaves_with_the_service(
+    make_rig: Callable[..., Rig],
+) -> None:
     """At 50 Hz with ros_rate_hz = 10, one ROS publication per 5 cycles (counts, not times)."""
     rig = make_rig("cia402", service={"rate_hz": 50.0}, zenoh={"ros_rate_hz": 10.0})
     first = rig.status()
@@ -268,3 +270,16 @@ def test_ros_outputs_follow_ros_rate_hz_not_the_loop_rate(make_rig: Callable[...
     for topic in ("/odom", "/tf", "/joint_states"):
         n = published[topic] - before[topic]
         assert cycles / 5 - 3 <= n <= cycles / 5 + 3, (topic, n, cycles)
+    # The node leaves the ROS graph with the service: its tokens are withdrawn.
+    session = zenoh.open(loopback_config(connect=[rig.port]))
+    try:
+
+        def tokens() -> int:
+            replies = session.liveliness().get("@ros2_lv/0/**", timeout=2.0)
+            return sum(1 for r in replies if r.ok is not None)
+
+        wait_for(lambda: tokens() == 6, "the six tokens of the running node")
+        rig.service.stop()
+        wait_for(lambda: tokens() == 0, "the tokens withdrawn when the service stops")
+    finally:
+        session.close()
