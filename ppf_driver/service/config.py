@@ -216,12 +216,12 @@ def _zenoh_from(table: dict[str, Any], where: str, base: Path | None) -> ZenohSe
         values["ros_rate_hz"] = float(rate)
     try:
         settings = ZenohSettings(**values)
+        settings.ros_settings()  # first: the namespace must be a string before it is joined
         ZenohKeys(
             prefix=settings.prefix,
             ros_topic=settings.ros_cmd_vel_topic,
             ros_domain=settings.ros_domain,
         )
-        settings.ros_settings()
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from err
     cfg_file = values.get("config_file")
