@@ -502,6 +502,17 @@ def test_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
         service.check()
 
 
+def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
+    from ppf_driver.service.ros_messages import OdometrySample
+
+    three = (0.0, 0.0, 0.0)  # 3 wheels for 8 joint names: a loop bug
+    bad = OdometrySample(1, 0, 0, 0, 0, 0, 0, 0, 0, three, three, three, three)
+    service.publish_ros(bad)
+    wait_for(lambda: service._ros.error is not None, "the ROS publisher thread to fail")
+    with pytest.raises(PpfError, match=r"ROS publisher thread failed.*8 names for 3 positions"):
+        service.check()
+
+
 def test_callback_error_is_not_lost(port: int) -> None:
     calls = [0]
 
