@@ -509,7 +509,7 @@ def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
     bad = OdometrySample(1, 0, 0, 0, 0, 0, 0, 0, 0, three, three, three, three)
     service.publish_ros(bad)
     wait_for(lambda: service._ros.error is not None, "the ROS publisher thread to fail")
-    with pytest.raises(PpfError, match=r"ROS publisher thread failed.*8 names for 3 positions"):
+    with pytest.raises(PpfError, match=r"ROS publisher thread failed.*8 names for 6 positions"):
         service.check()
 
 
