@@ -75,9 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     text = eds_text()
     if args.check:
         if EDS_PATH.read_text() != text:
-            print(
-                f"{EDS_PATH} is stale: run python -m sim_backend.eds_export", file=sys.stderr
-            )
+            print(f"{EDS_PATH} is stale: run python -m sim_backend.eds_export", file=sys.stderr)
             return 1
         return 0
     EDS_PATH.write_text(text)
