@@ -4,6 +4,7 @@ from ppf_driver.service.client import PpfClient
 with PpfClient() as client:       # a demo on this host, else tcp/127.0.0.1:7448
     client.send_twist(0.2, 0.0, 0.1)                       # JSON on ppf/cmd_vel
     client.send_twist(0.2, 0.0, 0.1, encoding="cdr-rmw")   # as a ROS 2 node with rmw_zenoh
+    client.send_twist(0.2, 0.0, 0.1, source="nav")         # JSON under another source name
     client.subscribe_odom(lambda odom: print(odom.x, odom.y))
     print(client.get_status()["zenoh"]["received"])
     client.estop(True)
@@ -11,8 +12,8 @@ with PpfClient() as client:       # a demo on this host, else tcp/127.0.0.1:7448
 
 from __future__ import annotations
 
-import hashlib
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -29,8 +30,9 @@ from ppf_driver.service.codecs import (
     twist_to_cdr,
     twist_to_json,
 )
+from ppf_driver.service.rmw_attachment import GID_BYTES, attachment_to_bytes
 from ppf_driver.service.ros_graph import RosTopic
-from ppf_driver.service.ros_messages import Attachment, RosType, twist_stamped_to_cdr
+from ppf_driver.service.ros_messages import RosType, twist_stamped_to_cdr
 from ppf_driver.service.zenoh_io import ZenohKeys
 
 _log = logging.getLogger(__name__)
@@ -46,7 +48,9 @@ class PpfClient:
     tcp/127.0.0.1:7448; never scouting).
     keys: the service's keys (same prefix / ROS topic). ros_domain: the ROS_DOMAIN_ID used for
     ``encoding="cdr-rmw"`` (default: keys.ros_domain, or 0 if that is None). source: the name
-    sent with JSON commands.
+    sent with JSON commands (and e-stops). rmw_gid: the 16-byte publisher GID sent in the
+    rmw_zenoh attachment of ``cdr-rmw`` commands (the service's arbitration tells senders apart
+    by it); default: a random one per client, as each rmw_zenoh publisher has its own.
     """
 
     def __init__(
@@ -56,9 +60,14 @@ class PpfClient:
         keys: ZenohKeys | None = None,
         ros_domain: int | None = None,
         source: str = "ppf-client",
+        rmw_gid: bytes | None = None,
     ) -> None:
         self.keys = keys or ZenohKeys()
         self.source = source
+        self.rmw_gid = os.urandom(GID_BYTES) if rmw_gid is None else bytes(rmw_gid)
+        if len(self.rmw_gid) != GID_BYTES:
+            raise ValueError(f"PpfClient: rmw_gid must be {GID_BYTES} bytes, got {rmw_gid!r}")
+        self._rmw_sequence = 0
         self._ros_domain = ros_domain
         if config is None:
             from ppf_driver.service.endpoints import client_config
@@ -69,10 +78,6 @@ class PpfClient:
         except zenoh.ZError as err:
             raise ZenohError(f"PpfClient: cannot open the Zenoh session: {err}") from err
         self._entities: list[Any] = []
-        self._rmw_sequence = 0
-        self._rmw_gid = hashlib.blake2b(
-            f"ppf-client/{self._session.zid()}".encode(), digest_size=16
-        ).digest()
         self._alive = threading.Event()
         self._alive_sub: Any = None
 
@@ -88,15 +93,21 @@ class PpfClient:
         big_endian: bool = False,
         stamp: float | None = None,
         stamped: bool = False,
+        source: str | None = None,
+        rmw_attachment: bool = True,
     ) -> None:
         """Send a velocity command (m/s, m/s, rad/s) in one of the three conventions.
 
         stamped: a geometry_msgs/TwistStamped (CDR_LE, stamped with `stamp` or the wall clock)
-        instead of a Twist (the CDR encodings only). "cdr-rmw" adds rmw_zenoh's attachment
-        (sequence number, source time, this client's GID), as a ROS 2 publisher does.
+        instead of a Twist (the CDR encodings only). source: the JSON ``source`` for this
+        command (default: the client's). rmw_attachment: send the rmw_zenoh attachment
+        (sequence number, time stamp, `rmw_gid`) with a ``cdr-rmw`` command, as rmw_zenoh does;
+        False sends none (the service then drops it, as rmw_zenoh would).
         """
+        attachment = None
         if encoding == "json":
-            payload = twist_to_json(vx, vy, wz, source=self.source, stamp=stamp)
+            name = self.source if source is None else source
+            payload = twist_to_json(vx, vy, wz, source=name, stamp=stamp)
             key = self.keys.cmd_vel
         elif encoding in ("cdr-bridge", "cdr-rmw"):
             ros_type = RosType.TWIST_STAMPED if stamped else RosType.TWIST
@@ -106,19 +117,19 @@ class PpfClient:
             else:
                 payload = twist_to_cdr(vx, vy, wz, big_endian=big_endian)
             if encoding == "cdr-bridge":
-                self.put(self.keys.cmd_vel_bridge, payload)
-                return
-            domain = self._ros_domain
-            if domain is None:
-                domain = 0 if self.keys.ros_domain is None else self.keys.ros_domain
-            topic = RosTopic("/" + self.keys.ros_topic, ros_type)
-            self.put(topic.key(domain), payload, attachment=self.rmw_attachment())
-            return
+                key = self.keys.cmd_vel_bridge
+            else:
+                domain = self._ros_domain
+                if domain is None:
+                    domain = 0 if self.keys.ros_domain is None else self.keys.ros_domain
+                key = RosTopic("/" + self.keys.ros_topic, ros_type).key(domain)
+                if rmw_attachment:
+                    attachment = self.rmw_attachment()
         else:
             raise ValueError(
                 f"send_twist: encoding must be 'json', 'cdr-bridge' or 'cdr-rmw', got {encoding!r}"
             )
-        self.put(key, payload)
+        self._session.put(key, payload, attachment=attachment)
 
     def estop(self, stop: bool = True) -> None:
         """Engage (True) or release (False) the e-stop."""
@@ -131,7 +142,7 @@ class PpfClient:
     def rmw_attachment(self) -> bytes:
         """The next rmw_zenoh attachment of this client (sequence number, now, its GID)."""
         self._rmw_sequence += 1
-        return Attachment(self._rmw_sequence, time.time_ns(), self._rmw_gid).encode()
+        return attachment_to_bytes(self._rmw_sequence, time.time_ns(), self.rmw_gid)
 
     # --------------------------------------------------------------------------- telemetry
 
