@@ -1,9 +1,7 @@
 """PpfClient: a small Zenoh client of the driver service (tests, teleop, the dashboard).
 
 from ppf_driver.service.client import PpfClient
-from ppf_driver.service.zenoh_config import loopback_config
-
-with PpfClient(loopback_config(connect=[7448])) as client:
+with PpfClient() as client:       # a demo on this host, else tcp/127.0.0.1:7448
     client.send_twist(0.2, 0.0, 0.1)                       # JSON on ppf/cmd_vel
     client.send_twist(0.2, 0.0, 0.1, encoding="cdr-rmw")   # as a ROS 2 node with rmw_zenoh
     client.send_twist(0.2, 0.0, 0.1, source="nav")         # JSON under another source name
@@ -34,6 +32,8 @@ from ppf_driver.service.codecs import (
     twist_to_json,
 )
 from ppf_driver.service.rmw_attachment import GID_BYTES, attachment_to_bytes
+from ppf_driver.service.ros_graph import RosTopic
+from ppf_driver.service.ros_messages import RosType, twist_stamped_to_cdr
 from ppf_driver.service.zenoh_io import ZenohKeys
 
 _log = logging.getLogger(__name__)
@@ -44,20 +44,22 @@ Encoding = Literal["json", "cdr-bridge", "cdr-rmw"]
 class PpfClient:
     """A Zenoh session that speaks the service's keys.
 
-    config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)).
+    config: zenoh.Config (e.g. loopback_config(connect=[port]) or load_config(path)); None: the
+    endpoint rule of ppf_driver.service.endpoints (a demo on this host, else the service at
+    tcp/127.0.0.1:7448; never scouting).
     keys: the service's keys (same prefix / ROS topic). ros_domain: the ROS_DOMAIN_ID used for
-    ``encoding="cdr-rmw"`` when keys.ros_domain is None. source: the name sent with JSON
-    commands (and e-stops). rmw_gid: the 16-byte publisher GID sent in the rmw_zenoh
-    attachment of ``cdr-rmw`` commands (the service's arbitration tells senders apart by it);
-    default: a random one per client, as each rmw_zenoh publisher has its own.
+    ``encoding="cdr-rmw"`` (default: keys.ros_domain, or 0 if that is None). source: the name
+    sent with JSON commands (and e-stops). rmw_gid: the 16-byte publisher GID sent in the
+    rmw_zenoh attachment of ``cdr-rmw`` commands (the service's arbitration tells senders apart
+    by it); default: a random one per client, as each rmw_zenoh publisher has its own.
     """
 
     def __init__(
         self,
-        config: zenoh.Config,
+        config: zenoh.Config | None = None,
         *,
         keys: ZenohKeys | None = None,
-        ros_domain: int = 0,
+        ros_domain: int | None = None,
         source: str = "ppf-client",
         rmw_gid: bytes | None = None,
     ) -> None:
@@ -68,6 +70,10 @@ class PpfClient:
             raise ValueError(f"PpfClient: rmw_gid must be {GID_BYTES} bytes, got {rmw_gid!r}")
         self._rmw_sequence = 0
         self._ros_domain = ros_domain
+        if config is None:
+            from ppf_driver.service.endpoints import client_config
+
+            config = client_config()
         try:
             self._session = zenoh.open(config)
         except zenoh.ZError as err:
@@ -87,28 +93,39 @@ class PpfClient:
         encoding: Encoding = "json",
         big_endian: bool = False,
         stamp: float | None = None,
+        stamped: bool = False,
         source: str | None = None,
         rmw_attachment: bool = True,
     ) -> None:
         """Send a velocity command (m/s, m/s, rad/s) in one of the three conventions.
 
-        source: the JSON ``source`` for this command (default: the client's). rmw_attachment:
-        send the rmw_zenoh attachment (sequence number, time stamp, `rmw_gid`) with a
-        ``cdr-rmw`` command, as rmw_zenoh does; False sends none (an anonymous sender).
+        stamped: a geometry_msgs/TwistStamped (CDR_LE, stamped with `stamp` or the wall clock)
+        instead of a Twist (the CDR encodings only). source: the JSON ``source`` for this
+        command (default: the client's). rmw_attachment: send the rmw_zenoh attachment
+        (sequence number, time stamp, `rmw_gid`) with a ``cdr-rmw`` command, as rmw_zenoh does;
+        False sends none (the service then drops it, as rmw_zenoh would).
         """
         attachment = None
         if encoding == "json":
             name = self.source if source is None else source
             payload = twist_to_json(vx, vy, wz, source=name, stamp=stamp)
             key = self.keys.cmd_vel
-        elif encoding == "cdr-bridge":
-            payload, key = twist_to_cdr(vx, vy, wz, big_endian=big_endian), self.keys.cmd_vel_bridge
-        elif encoding == "cdr-rmw":
-            payload = twist_to_cdr(vx, vy, wz, big_endian=big_endian)
-            key = self.keys.cmd_vel_rmw_publish(self._ros_domain)
-            if rmw_attachment:
-                self._rmw_sequence += 1
-                attachment = attachment_to_bytes(self._rmw_sequence, time.time_ns(), self.rmw_gid)
+        elif encoding in ("cdr-bridge", "cdr-rmw"):
+            ros_type = RosType.TWIST_STAMPED if stamped else RosType.TWIST
+            if stamped:
+                ns = time.time_ns() if stamp is None else int(stamp * 1e9)
+                payload = twist_stamped_to_cdr(vx, vy, wz, ns)
+            else:
+                payload = twist_to_cdr(vx, vy, wz, big_endian=big_endian)
+            if encoding == "cdr-bridge":
+                key = self.keys.cmd_vel_bridge
+            else:
+                domain = self._ros_domain
+                if domain is None:
+                    domain = 0 if self.keys.ros_domain is None else self.keys.ros_domain
+                key = RosTopic("/" + self.keys.ros_topic, ros_type).key(domain)
+                if rmw_attachment:
+                    attachment = self.rmw_attachment()
         else:
             raise ValueError(
                 f"send_twist: encoding must be 'json', 'cdr-bridge' or 'cdr-rmw', got {encoding!r}"
@@ -127,9 +144,14 @@ class PpfClient:
         """Ask for a fault reset (``{prefix}/reset``); refused while the base moves."""
         self.put(self.keys.reset, reset_to_json(source=self.source))
 
-    def put(self, key: str, payload: bytes) -> None:
+    def put(self, key: str, payload: bytes, *, attachment: bytes | None = None) -> None:
         """Raw put (tests use it to send garbage)."""
-        self._session.put(key, payload)
+        self._session.put(key, payload, attachment=attachment)
+
+    def rmw_attachment(self) -> bytes:
+        """The next rmw_zenoh attachment of this client (sequence number, now, its GID)."""
+        self._rmw_sequence += 1
+        return attachment_to_bytes(self._rmw_sequence, time.time_ns(), self.rmw_gid)
 
     # --------------------------------------------------------------------------- telemetry
 
