@@ -102,27 +102,35 @@ def test_rmw_senders_are_told_apart_by_their_gid(edge: tuple[ZenohIO, int]) -> N
         _slot_until(io, lambda v: nav.send_twist(v, 0, 0, encoding="cdr-rmw"), 0.1)
         start = _received(io, "cdr-rmw")
         other.send_twist(0.5, 0, 0, encoding="cdr-rmw")
-        other.send_twist(0.5, 0, 0, encoding="cdr-rmw", rmw_attachment=False)  # anonymous
-        other.put(nav.keys.cmd_vel_rmw_publish(0), twist_to_cdr(0.5, 0, 0))  # no attachment
-        wait_for(lambda: _received(io, "cdr-rmw") >= start + 3, "the three commands")
+        # Without an attachment rmw_zenoh drops a sample; so does the service's rmw screening,
+        # before the arbitration (counted as bad_attachment, never an anonymous sender).
+        other.send_twist(0.5, 0, 0, encoding="cdr-rmw", rmw_attachment=False)
+        other.put(nav.keys.cmd_vel_rmw_publish(0), twist_to_cdr(0.5, 0, 0))
+        wait_for(lambda: _received(io, "cdr-rmw") >= start + 1, "the other sender's command")
+        wait_for(
+            lambda: io.stats()["ros"]["rejected"]["bad_attachment"] >= 2,
+            "the two samples without an attachment dropped",
+        )
         assert io.take_inputs().twist is None
         sources = io.arbitration()["inputs"]["rmw"]["sources"]
         assert sources["01" * 16]["accepted"] >= 1
         assert sources["02" * 16]["conflict"] == 1
-        assert sources["cdr-rmw"]["conflict"] == 2
+        assert "cdr-rmw" not in sources
         assert io.arbitration_active() == {"input": "rmw", "source": "01" * 16}
 
 
-def test_a_garbage_attachment_is_the_anonymous_source(edge: tuple[ZenohIO, int]) -> None:
+def test_a_garbage_attachment_never_reaches_the_arbiter(edge: tuple[ZenohIO, int]) -> None:
     io, port = edge
     with PpfClient(loopback_config(connect=[port])) as c:
         key = c.keys.cmd_vel_rmw_publish(0)
-        _slot_until(
-            io,
-            lambda v: c._session.put(key, twist_to_cdr(v, 0, 0), attachment=b"\xff" * 5),
-            0.2,
+        wait_for(
+            lambda: io.stats()["ros"]["rejected"]["bad_attachment"] >= 3,
+            "garbage attachments dropped",
+            lambda: c._session.put(key, twist_to_cdr(0.2, 0, 0), attachment=b"\xff" * 5),
         )
-        assert io.arbitration_active() == {"input": "rmw", "source": "cdr-rmw"}
+        assert io.take_inputs().twist is None
+        assert _received(io, "cdr-rmw") == 0
+        assert "rmw" not in (io.arbitration_active() or {}).values()
 
 
 def test_without_an_arbiter_the_status_says_so() -> None:
