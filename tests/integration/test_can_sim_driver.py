@@ -249,6 +249,13 @@ def test_silent_host_makes_every_drive_quick_stop_after_its_consumer_time(rig: R
         assert loss.detected >= loss.deadline
         assert loss.reaction is Cia402State.QUICK_STOP_ACTIVE
     assert rig.wait_all_still()
+    # The quick stop completes (to switch on disabled) once a drive's own standstill window
+    # (50 counts/s) is reached, which can be a few ticks after the rig's 0.05 rad/s.
+    until = time.monotonic() + 2.0
+    while time.monotonic() < until and set(rig.sim.drive_states().values()) != {
+        Cia402State.SWITCH_ON_DISABLED
+    }:
+        time.sleep(0.02)
     assert set(rig.sim.drive_states().values()) == {Cia402State.SWITCH_ON_DISABLED}
     emcy = [m for m in rig.frames() if 0x081 <= m.arbitration_id <= 0x088]
     assert sorted(m.arbitration_id for m in emcy) == list(range(0x081, 0x089))
