@@ -446,6 +446,11 @@ class UndercarriageDriver:
             for i, mc in enumerate(self._motors)
         ]
 
+    def motor_states(self) -> tuple[MotorState, ...]:
+        """Per motor: the state only (what `motor_status` reports without its details);
+        cheap enough for every control cycle's telemetry."""
+        return tuple(self._protocol.feedback().motor_state)
+
     def wait_for_feedback(self, timeout_s: float) -> bool:
         """Block until every motor answered the last SYNC (True) or timeout_s passed (False).
 

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 
 from ppf_driver.core.angles import wrap_angle
 from ppf_driver.core.undercarriage import Undercarriage
-from ppf_driver.core.validation import FloatArray, as_finite_array, as_finite_float
+from ppf_driver.core.validation import FloatArray, all_finite, as_finite_array, as_finite_float
 
 #: Below this speed (m/s) a steering axis counts as at rest: its angle is held.
 AXIS_AT_REST_SPEED = 1e-9
@@ -30,7 +30,7 @@ def _finite_last_axis(value: ArrayLike, name: str, size: int) -> FloatArray:
         raise ValueError(f"{name}: expected numbers of shape (..., {size}), got {value!r}") from err
     if arr.ndim == 0 or arr.shape[-1] != size:
         raise ValueError(f"{name}: expected shape (..., {size}), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
 
@@ -40,7 +40,7 @@ def _finite_any_shape(value: ArrayLike, name: str) -> FloatArray:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name}: expected numbers, got {value!r}") from err
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
 

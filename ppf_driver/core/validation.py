@@ -17,15 +17,31 @@ def as_finite_array(value: ArrayLike, name: str, shape: tuple[int | None, ...]) 
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name}: expected numbers of shape {_fmt(shape)}, got {value!r}") from err
-    if arr.ndim != len(shape) or any(
-        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    if arr.shape != shape and (
+        arr.ndim != len(shape)
+        or any(
+            want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+        )
     ):
         raise ValueError(
             f"{name}: expected shape {_fmt(shape)}, got shape {arr.shape}: {value!r:.80}"
         )
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
+
+
+def all_finite(arr: FloatArray) -> bool:
+    """True if every element of the float64 array `arr` is finite (no NaN, no inf).
+
+    The control loop checks a few dozen small arrays per cycle: one sum (a single ufunc
+    reduce) answers for all of them unless it is not finite, which a NaN or inf element makes
+    it; only then (or when finite elements overflow the sum) are the elements looked at.
+    """
+    total = arr.sum()
+    if total - total == 0.0:
+        return True
+    return bool(np.isfinite(arr).all())
 
 
 def as_finite_float(value: float, name: str) -> float:

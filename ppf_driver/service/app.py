@@ -139,6 +139,7 @@ class DriverService:
         self._reset_sub: Any = None
         self._error: BaseException | None = None
         self._timing_cache: dict[str, Any] | None = None
+        self._timing_cycle = -1
         self._status_key: tuple[DriveChainState, bool] | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -292,7 +293,7 @@ class DriverService:
                     steer_meas=meas.steer_angle,
                     drive_rate_meas=rolling,
                     measured_twist=measured_twist,
-                    drive_states=[s.state for s in self.driver.motor_status(now)],
+                    drive_states=self.driver.motor_states(),
                     drive_faults=self._drive_faults(),
                     singular_points=self._zones,
                     zone_axes=self._zone_axes,
@@ -345,10 +346,13 @@ class DriverService:
     def _timing(self) -> dict[str, Any]:
         """Loop figures for telemetry; the percentiles are recomputed every _STATUS_EVERY
         cycles only (they cost about a millisecond), the counters every cycle."""
-        if self._timing_cache is None or self._cycle_count % _STATUS_EVERY == 0:
+        if self._timing_cache is None or (
+            self._cycle_count % _STATUS_EVERY == 0 and self._timing_cycle != self._cycle_count
+        ):  # once per such cycle: the telemetry and the status snapshot share it
             summary = self.loop.summary().to_dict()
             summary["period"] = self.config.service.period_s
             self._timing_cache = summary
+            self._timing_cycle = self._cycle_count
         timing = self.loop.timing
         return self._timing_cache | {
             "cycles": timing.cycles,

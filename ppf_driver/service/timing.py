@@ -66,14 +66,17 @@ class LoopTiming:
             return TimingSummary(self.cycles, self.overruns, self.missed_deadlines, *([0.0] * 6))
         jitter = np.abs(self._periods[:n] - self.period_s)
         work = self._work[:n]
+        # One percentile call per array (one partition for both quantiles, not two).
+        j50, j99 = np.percentile(jitter, (50, 99))
+        w50, w99 = np.percentile(work, (50, 99))
         return TimingSummary(
             cycles=self.cycles,
             overruns=self.overruns,
             missed_deadlines=self.missed_deadlines,
-            jitter_p50=float(np.percentile(jitter, 50)),
-            jitter_p99=float(np.percentile(jitter, 99)),
-            jitter_max=float(np.max(jitter)),
-            cycle_p50=float(np.percentile(work, 50)),
-            cycle_p99=float(np.percentile(work, 99)),
-            cycle_max=float(np.max(work)),
+            jitter_p50=float(j50),
+            jitter_p99=float(j99),
+            jitter_max=float(jitter.max()),
+            cycle_p50=float(w50),
+            cycle_p99=float(w99),
+            cycle_max=float(work.max()),
         )

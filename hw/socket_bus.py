@@ -1,0 +1,137 @@
+"""A two-ended CAN bus across processes: python-can `BusABC` over a Unix socket pair.
+
+python-can's `virtual` bus joins buses of one process only; its cross-process choices are
+`udp_multicast` (a multicast group on a real network interface: other machines on the LAN
+would see it, and other runs on this machine would share the group) and `socketcand` (a
+daemon in front of a real SocketCAN interface). Neither fits "the simulated drives in their
+own process, on this machine only". `SocketPairBus` is the missing piece: the two ends of an
+AF_UNIX SOCK_SEQPACKET socket pair (no address, no network, no file system name; reliable,
+ordered, one datagram per frame), one end in each process. What one end sends the other
+receives, in order, like two nodes on a CAN bus; an end does not receive its own frames
+(as SocketCAN without receive_own_messages).
+
+Wire format of one frame (one datagram, 14 bytes): arbitration id (u32 LE), flags (u8: bit 0
+extended id, bit 1 remote frame, bit 2 error frame), dlc (u8), data (8 bytes, zero padded).
+The receive timestamp is time.time() on arrival, as the virtual bus stamps frames.
+
+When the other end closes (its process ended), `recv` raises `can.CanOperationError`, so a
+Notifier's listener sees a dead bus (the driver then faults the chain: dead drives stop the
+motors) and a simulator process sees its host gone.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import threading
+import time
+from typing import Any
+
+import can
+
+_FRAME = struct.Struct("<IBB8s")
+_EXTENDED, _REMOTE, _ERROR = 0x01, 0x02, 0x04
+
+
+def socket_pair() -> tuple[socket.socket, socket.socket]:
+    """A connected AF_UNIX SOCK_SEQPACKET pair: one end for each process."""
+    return socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+
+
+class SocketPairBus(can.BusABC):
+    """One end of a `socket_pair()` as a python-can bus (classic CAN frames only).
+
+    sock: this process's end (or `fd`, an inherited file descriptor of one). The bus owns the
+    socket and closes it on `shutdown()`.
+    """
+
+    def __init__(
+        self,
+        channel: Any = "socketpair",
+        *,
+        sock: socket.socket | None = None,
+        fd: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if (sock is None) == (fd is None):
+            raise ValueError("SocketPairBus: give exactly one of sock or fd")
+        if sock is None:
+            assert fd is not None
+            sock = socket.socket(fileno=fd)
+        if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_SEQPACKET:
+            raise ValueError(
+                f"SocketPairBus: needs an AF_UNIX SOCK_SEQPACKET socket, got {sock.family!r}, "
+                f"{sock.type!r}"
+            )
+        self._sock = sock
+        self._send_lock = threading.Lock()
+        self._closed = False
+        self.channel_info = f"socketpair fd {sock.fileno()}"
+        super().__init__(channel=channel, **kwargs)
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd or msg.dlc > 8:
+            raise can.CanOperationError(f"SocketPairBus: classic CAN only, got {msg!r}")
+        data = bytes(msg.data)
+        flags = (
+            (_EXTENDED if msg.is_extended_id else 0)
+            | (_REMOTE if msg.is_remote_frame else 0)
+            | (_ERROR if msg.is_error_frame else 0)
+        )
+        frame = _FRAME.pack(msg.arbitration_id, flags, msg.dlc, data)
+        try:
+            with self._send_lock:
+                self._sock.send(frame)
+        except OSError as err:
+            raise can.CanOperationError(f"SocketPairBus: send failed: {err}") from err
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._closed:
+            raise can.CanOperationError("SocketPairBus: closed")
+        try:
+            ready, _, _ = select.select([self._sock], [], [], timeout)
+        except (OSError, ValueError) as err:  # closed under us
+            raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
+        if not ready:
+            return None, False
+        try:
+            frame = self._sock.recv(64)
+        except OSError as err:
+            raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
+        if not frame:
+            raise can.CanOperationError("SocketPairBus: the other end closed")
+        if len(frame) != _FRAME.size:
+            raise can.CanOperationError(
+                f"SocketPairBus: malformed frame of {len(frame)} bytes (want {_FRAME.size})"
+            )
+        cob, flags, dlc, data = _FRAME.unpack(frame)
+        msg = can.Message(
+            timestamp=time.time(),
+            arbitration_id=cob,
+            is_extended_id=bool(flags & _EXTENDED),
+            is_remote_frame=bool(flags & _REMOTE),
+            is_error_frame=bool(flags & _ERROR),
+            dlc=dlc,
+            data=b"" if flags & _REMOTE else data[: min(dlc, 8)],
+            channel=self.channel_info,
+        )
+        return msg, False
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self._sock.close()
+
+    @property
+    def state(self) -> can.BusState:
+        return can.BusState.ACTIVE
