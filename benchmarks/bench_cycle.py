@@ -140,10 +140,10 @@ def instrument(service: Any, timer: StageTimer) -> None:
         ("steer_servo_step", "servo"),
     ]:
         if hasattr(bc, fn):
-            patch_attr(timer, bc, fn, stage)
+            patch_attr(timer, bc, fn, f"{stage}: {fn}")
     for fn in ("rolling_from_drive_rates", "twist_from_wheel_states"):
-        patch_attr(timer, app, fn, "odometry")
-    patch_attr(timer, service.odometry, "step", "odometry")
+        patch_attr(timer, app, fn, f"odometry: {fn}")
+    patch_attr(timer, service.odometry, "step", "odometry: integration")
     for fn in ("state_message", "odom_message"):
         patch_attr(timer, app, fn, "telemetry: shaping")
     patch_attr(timer, z, "publish_state", "telemetry: publish (hand-off)")

@@ -21,6 +21,7 @@ motors) and a simulator process sees its host gone.
 
 from __future__ import annotations
 
+import contextlib
 import select
 import socket
 import struct
@@ -126,10 +127,8 @@ class SocketPairBus(can.BusABC):
             return
         self._closed = True
         super().shutdown()
-        try:
+        with contextlib.suppress(OSError):
             self._sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
         self._sock.close()
 
     @property

@@ -13,6 +13,7 @@ real ones do (their heartbeat consumer times out) when the service process dies.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import subprocess
@@ -37,7 +38,9 @@ class SimProcess:
         try:
             self._doc_line = json.dumps(dict(document)) + "\n"
         except (TypeError, ValueError) as err:
-            raise PpfError(f"SimProcess: the configuration is not JSON-serialisable: {err}") from err
+            raise PpfError(
+                f"SimProcess: the configuration is not JSON-serialisable: {err}"
+            ) from err
         self._ready_timeout_s = ready_timeout_s
         self._child: subprocess.Popen[str] | None = None
         self.bus: SocketPairBus | None = None
@@ -79,10 +82,8 @@ class SimProcess:
         if child is None:
             return None
         if child.stdin is not None and not child.stdin.closed:
-            try:
+            with contextlib.suppress(OSError):
                 child.stdin.close()
-            except OSError:
-                pass
         try:
             code = child.wait(timeout_s)
         except subprocess.TimeoutExpired:
@@ -128,10 +129,8 @@ def child_main(fd: int) -> int:
     sim = SimUndercarriage(hw, SocketPairBus(fd=fd), own_bus=True).start()
     print("ready", flush=True)
     sys.stdin.read()  # returns at EOF: the parent closed it, or died
-    try:
+    with contextlib.suppress(can.CanOperationError):  # the service's end closed first
         sim.stop()
-    except can.CanOperationError:
-        pass  # the service's end closed first
     return 0
 
 

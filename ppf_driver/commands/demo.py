@@ -1,7 +1,9 @@
 """`ppf-driver demo`: simulated undercarriage + driver service + dashboard, nothing to configure.
 
-Everything runs in this process on a private in-process CAN bus (python-can `virtual`); the
-Zenoh session listens on tcp/127.0.0.1 only (port 7447, or the next free one), so outside
+The simulated drives run in a process of their own (`sim_backend.process.SimProcess`),
+joined to the service by a CAN bus over a Unix socket pair (`hw.socket_bus`: no network, no
+address), so the service's CPU figures are its own; the dashboard has its own process too.
+The Zenoh session listens on tcp/127.0.0.1 only (port 7447, or the next free one), so outside
 clients on this machine can drive the base:
 
     ppf-driver teleop --keyboard
@@ -99,7 +101,7 @@ def _loopback_endpoints(config: object) -> list[int | str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ppf_driver.commands.run import serve, start_sim
+    from ppf_driver.commands.run import serve
     from ppf_driver.errors import PpfError
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.config import (
@@ -109,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from ppf_driver.service.zenoh_config import load_config as load_zenoh_config
     from ppf_driver.service.zenoh_config import loopback_config, loopback_settings
+    from sim_backend.process import SimProcess
 
     try:
         config = load_config(args.config)
@@ -116,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         document["drives"] = {**document["drives"], **DEMO_DRIVE_SUPERVISION}
         config = config_from_document(document, config.source + " (demo supervision)")
         config = dataclasses.replace(
-            config, hw=config.hw.with_bus(f"virtual:ppf-demo-{os.getpid()}")
+            config, hw=config.hw.with_bus(f"socketpair:ppf-demo-sim-{os.getpid()}")
         )
         if args.controller:
             table = {**config.document.get("service", {}), "controller": args.controller}
@@ -136,7 +139,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"ppf-driver demo: {err}", file=sys.stderr)
         return 2
 
-    sim = start_sim(config.hw)
+    try:
+        sim = SimProcess(document).start()
+    except PpfError as err:
+        print(f"ppf-driver demo: {err}", file=sys.stderr)
+        return 1
     dashboard = None
 
     def start_dashboard() -> None:
@@ -159,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         return serve(
-            DriverService(config, zenoh_config=zenoh_config),
+            DriverService(config, bus=sim.bus, zenoh_config=zenoh_config),
             args.duration,
             on_started=start_dashboard,
         )

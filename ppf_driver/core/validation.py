@@ -19,9 +19,7 @@ def as_finite_array(value: ArrayLike, name: str, shape: tuple[int | None, ...]) 
         raise ValueError(f"{name}: expected numbers of shape {_fmt(shape)}, got {value!r}") from err
     if arr.shape != shape and (
         arr.ndim != len(shape)
-        or any(
-            want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
-        )
+        or any(want is not None and got != want for got, want in zip(arr.shape, shape, strict=True))
     ):
         raise ValueError(
             f"{name}: expected shape {_fmt(shape)}, got shape {arr.shape}: {value!r:.80}"

@@ -6,6 +6,7 @@ F a loopback Zenoh file); an outside PpfClient connects to it, drives it and see
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import subprocess
@@ -95,6 +96,18 @@ def _read_lines(proc: subprocess.Popen[str], out: list[str]) -> None:
 
 
 @pytest.mark.slow
+def _child_cmdlines(pid: int) -> list[str]:
+    """The command lines of the child processes of `pid` (from /proc)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            with contextlib.suppress(OSError):
+                out.append(
+                    Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+                )
+    return out
+
+
 def test_demo_subprocess_driven_from_outside(tmp_path: Path) -> None:
     port = free_port()
     zenoh_file = zenoh_loopback_file(tmp_path, port)
@@ -129,6 +142,7 @@ def test_demo_subprocess_driven_from_outside(tmp_path: Path) -> None:
                 client.send_twist(0.2, 0.0, 0.0)
                 time.sleep(0.05)
             status = client.get_status(timeout=5.0)
+            children = _child_cmdlines(proc.pid)
             assert odom, "no ppf/odom from the demo"
             cruising = [o for o in odom if abs(o.vx - 0.2) < 0.02]
             assert cruising, f"the demo never drove at 0.2 m/s: {odom[-1]}\n" + "".join(lines)
@@ -143,5 +157,7 @@ def test_demo_subprocess_driven_from_outside(tmp_path: Path) -> None:
     assert "ppf-driver demo: service up" in out, out
     assert "Traceback" not in out, out
     assert status["commands"]["accepted"] > 0
-    assert status["configuration"]["bus"].startswith("virtual:ppf-demo-")
+    # the simulated drives ran in their own process, on a socket-pair bus
+    assert status["configuration"]["bus"].startswith("socketpair:ppf-demo-sim-")
+    assert any("sim_backend.process" in c for c in children), children
     assert status["health"]["drive_chain"] == "operational", status["health"]

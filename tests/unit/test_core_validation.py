@@ -136,3 +136,26 @@ def test_bad_argument_raises_value_error_naming_it(name: str, call: Callable[[],
     assert re.match(rf"(.*: )?{re.escape(name)}\b", message) or re.search(
         rf"\b{re.escape(name)}:", message
     ), message
+
+
+def test_all_finite_fast_path_is_exact() -> None:
+    """The one-sum check: NaN / inf anywhere is caught, and finite values whose sum
+    overflows (or cancels to a NaN through inf - inf) are still finite."""
+    import numpy as np
+
+    from ppf_driver.core.validation import all_finite, as_finite_array
+
+    assert all_finite(np.zeros(0))
+    assert all_finite(np.array([1.0, -2.0, 3.0]))
+    assert all_finite(np.array([1e308, 1e308, -1e308]))  # the sum overflows: still finite
+    assert all_finite(np.array([1.7e308, 1.7e308, -1.7e308, -1.7e308]))
+    for bad in (np.nan, np.inf, -np.inf):
+        for i in range(4):
+            arr = np.ones(4)
+            arr[i] = bad
+            assert not all_finite(arr)
+            assert not all_finite(arr.reshape(2, 2))
+    assert not all_finite(np.array([np.inf, -np.inf]))  # the sum is NaN either way
+    with pytest.raises(ValueError, match="x: must be finite"):
+        as_finite_array(np.array([1e308, np.nan, 1e308]), "x", (3,))
+    assert as_finite_array(np.array([1e308, 1e308]), "x", (2,)).shape == (2,)
