@@ -130,7 +130,3 @@ class SocketPairBus(can.BusABC):
         with contextlib.suppress(OSError):
             self._sock.shutdown(socket.SHUT_RDWR)
         self._sock.close()
-
-    @property
-    def state(self) -> can.BusState:
-        return can.BusState.ACTIVE
