@@ -1,11 +1,12 @@
 """Profile of one control cycle of the running DriverService: where its CPU goes, by stage.
 
-It starts the simulated undercarriage and the DriverService (packaged Care-O-bot 3 config,
-telemetry every cycle, loopback Zenoh) on a python-can virtual bus, feeds a 20 Hz command
-stream (a slow circle, so the ICM and the wheels really move) from a Zenoh client in this
-process, and times every stage of the loop thread's cycle with time.thread_time_ns (CPU of the
-loop thread only: neither the simulator's, the CAN receive thread's nor Zenoh's threads count,
-and time the thread spends preempted on the shared cores does not either).
+It starts the simulated undercarriage in its own process (sim_backend.process, joined by a
+socket-pair CAN bus; --virtual: in this process on a python-can virtual bus) and the
+DriverService (packaged Care-O-bot 3 config, telemetry every cycle, loopback Zenoh), feeds a
+20 Hz command stream (a slow circle, so the ICM and the wheels really move) from a Zenoh
+client in this process, and times every stage of the loop thread's cycle with
+time.thread_time_ns: CPU of the loop thread only (neither the simulator's, the CAN receive
+thread's nor Zenoh's threads count, nor time the thread spends preempted on the shared cores).
 
 The stages are the service's own objects and functions, wrapped on the instance (or in the
 module namespace that calls them), so the cycle code runs unchanged. Each stage's time is
@@ -15,9 +16,10 @@ itself costs about 2 x 0.3 us per wrapped call; the "timer overhead" line estima
 
 The CAN receive thread (python-can Notifier: TPDO / heartbeat decode) is a separate thread
 of the service process and is not in the table; the whole process's CPU per cycle is printed
-below it (with the simulator in this process; bench_service.py --split-sim has it apart).
+below it.
 
     .venv/bin/python benchmarks/bench_cycle.py [--rate 200] [--seconds 10] [--cprofile 25]
+        [--virtual]
 
 --cprofile N: also run cProfile inside the loop thread and print its top N functions
 (by own time), to find the hot spots behind a stage.
@@ -182,11 +184,12 @@ def timer_overhead(n: int = 20000) -> float:
     return ((t2 - t1) - (t1 - t0)) / n
 
 
-def run(rate: float, seconds: float, top: int) -> dict[str, Any]:
+def run(rate: float, seconds: float, top: int, virtual: bool) -> dict[str, Any]:
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.client import PpfClient
     from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
     from ppf_driver.service.zenoh_config import loopback_config
+    from sim_backend.process import SimProcess
     from sim_backend.sim import SimUndercarriage
 
     channel = f"bench-cycle-{uuid.uuid4().hex[:8]}"
@@ -195,11 +198,17 @@ def run(rate: float, seconds: float, top: int) -> dict[str, Any]:
     doc["drives"].update(BENCH_SUPERVISION)
     doc["service"]["rate_hz"] = float(rate)
     config = config_from_document(doc, "bench", DEFAULT_CONFIG.parent)
-    sim = SimUndercarriage(
-        config.hw, can.Bus(interface="virtual", channel=channel), own_bus=True
-    ).start()
+    sim: Any
+    if virtual:
+        sim = SimUndercarriage(
+            config.hw, can.Bus(interface="virtual", channel=channel), own_bus=True
+        ).start()
+        bus = None
+    else:
+        sim = SimProcess(doc).start()
+        bus = sim.bus
     port = _free_port()
-    service = DriverService(config, zenoh_config=loopback_config(listen_port=port))
+    service = DriverService(config, bus=bus, zenoh_config=loopback_config(listen_port=port))
     timer = StageTimer()
     instrument(service, timer)
     profiler = cProfile.Profile() if top else None
@@ -260,6 +269,7 @@ def run(rate: float, seconds: float, top: int) -> dict[str, Any]:
         hot = buf.getvalue()
     return {
         "rate_hz": rate,
+        "sim": "in process, virtual bus" if virtual else "own process, socket-pair bus",
         "cycles": len(timer.cycles),
         "stages_us": {
             k: {
@@ -308,7 +318,7 @@ def report(r: dict[str, Any]) -> str:
     )
     lines.append("")
     lines.append(
-        f"process CPU per cycle (simulator in process): {r['process_cpu_ms_per_cycle']:.3f} ms"
+        f"process CPU per cycle (simulator {r['sim']}): {r['process_cpu_ms_per_cycle']:.3f} ms"
     )
     if r["faults"]:
         lines.append(f"faults: {r['faults']}")
@@ -319,10 +329,15 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rate", type=float, default=200.0, help="loop rate (Hz)")
     parser.add_argument("--seconds", type=float, default=10.0, help="measured seconds")
+    parser.add_argument(
+        "--virtual",
+        action="store_true",
+        help="simulator in this process on a python-can virtual bus (default: its own process)",
+    )
     parser.add_argument("--cprofile", type=int, default=0, metavar="N", help="top N functions")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    r = run(args.rate, args.seconds, args.cprofile)
+    r = run(args.rate, args.seconds, args.cprofile, args.virtual)
     print(report(r))
     if r["cprofile"]:
         print("\ncProfile of the loop thread (own time):\n" + r["cprofile"])

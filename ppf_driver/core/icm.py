@@ -11,12 +11,14 @@ Arrays: a twist or icm is shape (..., 3); functions broadcast over leading axes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ppf_driver.core.angles import wrap_angle
 from ppf_driver.core.undercarriage import Undercarriage
-from ppf_driver.core.validation import FloatArray, as_positive_float
+from ppf_driver.core.validation import FloatArray, all_finite, as_positive_float
 
 
 def _as_triples(value: ArrayLike, name: str) -> FloatArray:
@@ -26,7 +28,7 @@ def _as_triples(value: ArrayLike, name: str) -> FloatArray:
         raise ValueError(f"{name}: expected numbers of shape (..., 3), got {value!r}") from err
     if arr.ndim == 0 or arr.shape[-1] != 3:
         raise ValueError(f"{name}: expected shape (..., 3), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
 
@@ -38,13 +40,40 @@ def _as_pairs(value: ArrayLike, name: str) -> FloatArray:
         raise ValueError(f"{name}: expected numbers of shape (..., 2), got {value!r}") from err
     if arr.ndim == 0 or arr.shape[-1] != 2:
         raise ValueError(f"{name}: expected shape (..., 2), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
 
 
+# ----------------------------------------------------------------------------- one-ICM fast path
+# The control loop calls these with one (3,) float64 array a few times per cycle, where numpy's
+# per-call overhead is most of the cost: for exactly that input the same formulas run on Python
+# floats (math), the same up to rounding (tests/unit/test_core_icm.py checks 1e-12). Anything
+# else (other shapes, lists, non-finite values, which then raise) takes the numpy path.
+_TWO_PI = 2.0 * math.pi
+
+
+def _finite_floats(value: ArrayLike, size: int) -> list[float] | None:
+    if type(value) is np.ndarray and value.shape == (size,) and value.dtype == np.float64:
+        out: list[float] = value.tolist()
+        if all(math.isfinite(x) for x in out):
+            return out
+    return None
+
+
+def _wrap(a: float) -> float:
+    w = (a + math.pi) % _TWO_PI - math.pi
+    return w + _TWO_PI if w <= -math.pi else w
+
+
 def icm_from_twist(twist: ArrayLike, d_max: float) -> FloatArray:
     """(vx, vy, wz) -> (rho, phi, theta) with rho >= 0. A zero twist gives (0, 0, 0)."""
+    one = _finite_floats(twist, 3)
+    if one is not None:
+        d = as_positive_float(d_max, "d_max")
+        vx, vy, wz = one[0], one[1], one[2] * d
+        v_lin = math.hypot(vx, vy)
+        return np.array([math.hypot(v_lin, wz), _wrap(math.atan2(vy, vx)), math.atan2(wz, v_lin)])
     t = _as_triples(twist, "twist")
     d = as_positive_float(d_max, "d_max")
     vx, vy, wz = t[..., 0], t[..., 1], t[..., 2] * d
@@ -57,6 +86,12 @@ def icm_from_twist(twist: ArrayLike, d_max: float) -> FloatArray:
 
 def twist_from_icm(icm: ArrayLike, d_max: float) -> FloatArray:
     """(rho, phi, theta) -> (vx, vy, wz); rho may be negative (the antipode, same twist)."""
+    one = _finite_floats(icm, 3)
+    if one is not None:
+        d = as_positive_float(d_max, "d_max")
+        r, ph, th = one
+        c = math.cos(th)
+        return np.array([r * c * math.cos(ph), r * c * math.sin(ph), r * math.sin(th) / d])
     s = _as_triples(icm, "icm")
     d = as_positive_float(d_max, "d_max")
     rho, phi, theta = s[..., 0], s[..., 1], s[..., 2]
@@ -84,6 +119,14 @@ def nearer_antipode(icm_target: ArrayLike, phi_theta_now: ArrayLike) -> FloatArr
     With this choice a reversal of the commanded direction moves no wheel: the ICM stays where it
     is and rho changes sign. A zero-rho target keeps the current (phi, theta) (stop in place).
     """
+    one, now1 = _finite_floats(icm_target, 3), _finite_floats(phi_theta_now, 2)
+    if one is not None and now1 is not None:
+        r, ph, th = one
+        n0, n1 = now1
+        o_ph = _wrap(ph + math.pi)
+        if math.hypot(_wrap(o_ph - n0), -th - n1) < math.hypot(_wrap(ph - n0), th - n1):
+            r, ph, th = -r, o_ph, -th
+        return np.array([0.0, n0, n1] if abs(r) == 0.0 else [r, ph, th])
     target = _as_triples(icm_target, "icm_target")
     now = _as_pairs(phi_theta_now, "phi_theta_now")
     other = antipode(target)

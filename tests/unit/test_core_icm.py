@@ -204,3 +204,38 @@ def test_tiny_and_huge_twists_keep_their_length(scale: float) -> None:
     assert rho == pytest.approx(5.0 * scale, rel=1e-12)
     assert phi == pytest.approx(math.atan2(-4.0, 3.0)) and theta == 0.0
     np.testing.assert_allclose(twist_from_icm([rho, phi, theta], D_MAX), twist, rtol=1e-12)
+
+
+def test_one_icm_fast_path_agrees_with_numpy_path() -> None:
+    """The (3,)-array fast path of icm_from_twist, twist_from_icm and nearer_antipode gives
+    what the broadcasting numpy path gives (to 1e-12; phi compared modulo 2 pi)."""
+    import numpy as np
+
+    from ppf_driver.core.icm import icm_from_twist, nearer_antipode, twist_from_icm
+
+    rng = np.random.default_rng(7)
+    d = 0.45
+
+    def close(a: np.ndarray, b: np.ndarray, angle: tuple[int, ...] = ()) -> None:
+        diff = a - b
+        for i in angle:
+            diff[i] = (diff[i] + np.pi) % (2 * np.pi) - np.pi
+        assert np.max(np.abs(diff)) < 1e-12, (a, b)
+
+    samples = list(rng.normal(scale=0.5, size=(400, 3)))
+    samples += [np.zeros(3), np.array([0.0, 0.0, 0.3]), np.array([-0.2, 0.0, 0.0])]
+    samples += [np.array([-1.0, -1e-17, 0.0]), np.array([1e-300, 0.0, 0.0])]
+    for t in samples:
+        fast = icm_from_twist(t, d)
+        slow = icm_from_twist(t[None, :], d)[0]
+        assert fast.dtype == np.float64 and fast.shape == (3,)
+        close(fast, slow, (1,))
+        close(twist_from_icm(fast, d), twist_from_icm(fast[None, :], d)[0])
+        for now in [rng.uniform(-np.pi, np.pi, 2), np.zeros(2), np.array([np.pi, 0.0])]:
+            for target in (fast, np.array([0.0, fast[1], fast[2]])):
+                close(nearer_antipode(target, now), nearer_antipode(target[None, :], now)[0], (1,))
+    # bad input still raises on the fast path's fallback
+    with pytest.raises(ValueError, match="twist: must be finite"):
+        icm_from_twist(np.array([np.nan, 0.0, 0.0]), d)
+    with pytest.raises(ValueError, match="d_max"):
+        icm_from_twist(np.zeros(3), 0.0)
