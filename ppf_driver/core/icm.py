@@ -71,9 +71,9 @@ def icm_from_twist(twist: ArrayLike, d_max: float) -> FloatArray:
     one = _finite_floats(twist, 3)
     if one is not None:
         d = as_positive_float(d_max, "d_max")
-        vx, vy, wz = one[0], one[1], one[2] * d
-        v_lin = math.hypot(vx, vy)
-        return np.array([math.hypot(v_lin, wz), _wrap(math.atan2(vy, vx)), math.atan2(wz, v_lin)])
+        x, y, z = one[0], one[1], one[2] * d
+        lin = math.hypot(x, y)
+        return np.array([math.hypot(lin, z), _wrap(math.atan2(y, x)), math.atan2(z, lin)])
     t = _as_triples(twist, "twist")
     d = as_positive_float(d_max, "d_max")
     vx, vy, wz = t[..., 0], t[..., 1], t[..., 2] * d
@@ -90,8 +90,8 @@ def twist_from_icm(icm: ArrayLike, d_max: float) -> FloatArray:
     if one is not None:
         d = as_positive_float(d_max, "d_max")
         r, ph, th = one
-        c = math.cos(th)
-        return np.array([r * c * math.cos(ph), r * c * math.sin(ph), r * math.sin(th) / d])
+        ct = math.cos(th)
+        return np.array([r * ct * math.cos(ph), r * ct * math.sin(ph), r * math.sin(th) / d])
     s = _as_triples(icm, "icm")
     d = as_positive_float(d_max, "d_max")
     rho, phi, theta = s[..., 0], s[..., 1], s[..., 2]
