@@ -116,8 +116,15 @@ def twist_from_wheel_states(
     across = np.stack([-sn, c, sn * y + c * x], axis=-1)
     a = np.concatenate([along, across], axis=0)
     b = np.concatenate([w * undercarriage.wheel_radius, np.zeros(m)])
-    solution, *_ = np.linalg.lstsq(a, b, rcond=None)
-    return np.asarray(solution, dtype=np.float64)
+    # The least-squares solution by the normal equations (a 3x3 solve, a fraction of lstsq's
+    # SVD cost): a has full column rank whenever two wheels' contact points are apart (their
+    # velocities fix the twist), so its 3x3 normal matrix is well conditioned; lstsq is the
+    # fallback for a singular one.
+    try:
+        return np.asarray(np.linalg.solve(a.T @ a, a.T @ b), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        solution, *_ = np.linalg.lstsq(a, b, rcond=None)
+        return np.asarray(solution, dtype=np.float64)
 
 
 def steer_rate_jacobian(

@@ -281,3 +281,25 @@ def test_axis_velocities_broadcast() -> None:
     x, y = COB3.steer_axes.T
     vx, vy, wz = batch[2]
     np.testing.assert_allclose(v[2], np.stack([vx - wz * y, vy + wz * x], -1))
+
+
+def test_odometry_normal_equations_agree_with_lstsq() -> None:
+    """twist_from_wheel_states solves the normal equations; the SVD least squares of the same
+    8x3 system gives the same twist to 1e-10 for any steering angles and rolling rates."""
+    rng = np.random.default_rng(3)
+    uc = COB3
+    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
+    for _ in range(500):
+        steer = rng.uniform(-2 * np.pi, 2 * np.pi, uc.num_wheels)
+        rolling = rng.normal(scale=5.0, size=uc.num_wheels)
+        c, s = np.cos(steer), np.sin(steer)
+        a = np.concatenate(
+            [
+                np.stack([c, s, -c * y + s * x + uc.wheel_offset], -1),
+                np.stack([-s, c, s * y + c * x], -1),
+            ]
+        )
+        b = np.concatenate([rolling * uc.wheel_radius, np.zeros(uc.num_wheels)])
+        want, *_ = np.linalg.lstsq(a, b, rcond=None)
+        got = twist_from_wheel_states(uc, steer, rolling)
+        assert np.max(np.abs(got - want)) < 1e-10
