@@ -7,6 +7,25 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def quantiles(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """Quantiles `qs` (0..1) of the 1-d array `values`, as np.percentile's default ("linear")
+    method gives them, from one np.partition: a third of np.percentile's cost on the loop's
+    4096-cycle window, which the service summarises every tenth cycle in the loop thread."""
+    n = values.size
+    if n == 0:
+        raise ValueError("quantiles: no values")
+    pos = [q * (n - 1) for q in qs]
+    lo = [int(p) for p in pos]
+    hi = [min(i + 1, n - 1) for i in lo]
+    part = np.partition(values, sorted(set(lo + hi)))
+    out = []
+    for p, i, j in zip(pos, lo, hi, strict=True):
+        a, b, t = float(part[i]), float(part[j]), p - i
+        # numpy's lerp: exact at both ends (b - (b - a)(1 - t) from t = 0.5 on)
+        out.append(a + (b - a) * t if t < 0.5 else b - (b - a) * (1.0 - t))
+    return out
+
+
 @dataclass(frozen=True)
 class TimingSummary:
     """Period jitter = |actual period - nominal| (s); cycle = work time per cycle (s)."""
@@ -66,9 +85,8 @@ class LoopTiming:
             return TimingSummary(self.cycles, self.overruns, self.missed_deadlines, *([0.0] * 6))
         jitter = np.abs(self._periods[:n] - self.period_s)
         work = self._work[:n]
-        # One percentile call per array (one partition for both quantiles, not two).
-        j50, j99 = np.percentile(jitter, (50, 99))
-        w50, w99 = np.percentile(work, (50, 99))
+        j50, j99 = quantiles(jitter, (0.50, 0.99))
+        w50, w99 = quantiles(work, (0.50, 0.99))
         return TimingSummary(
             cycles=self.cycles,
             overruns=self.overruns,

@@ -148,3 +148,19 @@ def test_state_message_checks_wheel_shapes() -> None:
         state_message(
             t=0.0, cycle=bad, command=command, steer_meas=np.zeros(4), drive_rate_meas=np.zeros(4)
         )
+
+
+def test_loop_quantiles_match_numpy_percentile() -> None:
+    """timing.quantiles (one partition) gives np.percentile's linear-method values."""
+    import numpy as np
+
+    from ppf_driver.service.timing import quantiles
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 10, 101, 4096):
+        for values in (rng.random(n), rng.exponential(1e-3, n), np.round(rng.random(n), 2)):
+            want = np.percentile(values, (50, 99))
+            got = quantiles(values.copy(), (0.50, 0.99))
+            assert np.allclose(got, want, rtol=1e-15, atol=0.0), (n, got, want)
+    with pytest.raises(ValueError, match="no values"):
+        quantiles(np.zeros(0), (0.5,))
