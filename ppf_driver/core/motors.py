@@ -9,7 +9,7 @@ their homing ends at encoder 0 with the wheels at the neutral heading, see docs/
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, cast
 
 import numpy as np
@@ -28,6 +28,8 @@ class MotorScaling:
     steer_gear: FloatArray
     drive_gear: FloatArray
     steer_zero: FloatArray | None = None
+    _steer_scale: FloatArray = field(init=False, repr=False)
+    _drive_scale: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         m = np.asarray(self.steer_sign).shape[0] if np.ndim(self.steer_sign) == 1 else -1
@@ -43,6 +45,9 @@ class MotorScaling:
                 raise ValueError(f"{name}: every gear ratio must be > 0, got {arr.tolist()}")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        # sign * gear once, not in every conversion of every cycle (same values, same rounding)
+        object.__setattr__(self, "_steer_scale", self.steer_sign * self.steer_gear)
+        object.__setattr__(self, "_drive_scale", self.drive_sign * self.drive_gear)
 
     @classmethod
     def care_o_bot_3(cls) -> MotorScaling:
@@ -62,23 +67,24 @@ class MotorScaling:
         """Wheel-level (steer, drive) angles or rates -> motor-level (steer, drive)."""
         s = as_finite_array(steer, "steer", (self.num_wheels,))
         d = as_finite_array(drive, "drive", (self.num_wheels,))
-        return s * self.steer_sign * self.steer_gear, d * self.drive_sign * self.drive_gear
+        # (the sign is +1 or -1, so s * (sign * gear) rounds as (s * sign) * gear)
+        return s * self._steer_scale, d * self._drive_scale
 
     def wheel_from_motor(self, steer: ArrayLike, drive: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Motor-level (steer, drive) angles or rates -> wheel-level (steer, drive)."""
         s = as_finite_array(steer, "steer_motor", (self.num_wheels,))
         d = as_finite_array(drive, "drive_motor", (self.num_wheels,))
-        return s / (self.steer_sign * self.steer_gear), d / (self.drive_sign * self.drive_gear)
+        return s / self._steer_scale, d / self._drive_scale
 
     def heading_from_motor(self, steer_motor_angle: ArrayLike) -> FloatArray:
         """(M,) steering motor angles (rad, encoder frame) -> wheel headings (rad)."""
         s = as_finite_array(steer_motor_angle, "steer_motor", (self.num_wheels,))
-        return self._zero + s / (self.steer_sign * self.steer_gear)
+        return self._zero + s / self._steer_scale
 
     def motor_from_heading(self, heading: ArrayLike) -> FloatArray:
         """(M,) wheel headings (rad) -> steering motor angles (rad, encoder frame)."""
         h = as_finite_array(heading, "heading", (self.num_wheels,))
-        return (h - self._zero) * self.steer_sign * self.steer_gear
+        return (h - self._zero) * self._steer_scale
 
     @property
     def _zero(self) -> FloatArray:

@@ -35,6 +35,7 @@ def all_finite(arr: FloatArray) -> bool:
     The control loop checks a few dozen small arrays per cycle: one sum (a single ufunc
     reduce) answers for all of them unless it is not finite, which a NaN or inf element makes
     it; only then (or when finite elements overflow the sum) are the elements looked at.
+    (Those two cases, inf - inf or an overflow in the sum, make numpy emit a RuntimeWarning.)
     """
     total = arr.sum()
     if total - total == 0.0:

@@ -138,6 +138,8 @@ def test_bad_argument_raises_value_error_naming_it(name: str, call: Callable[[],
     ), message
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 def test_all_finite_fast_path_is_exact() -> None:
     """The one-sum check: NaN / inf anywhere is caught, and finite values whose sum
     overflows (or cancels to a NaN through inf - inf) are still finite."""
