@@ -88,6 +88,19 @@ BENCHMARKS: tuple[Bench, ...] = (
         markdown_arg="--markdown",
     ),
     Bench(
+        "bench_cycle.py",
+        "one control cycle's CPU by stage (loop thread, simulator in its own process)",
+        short=("--seconds", "3"),
+        full=("--seconds", "15"),
+    ),
+    Bench(
+        "bench_rates.py",
+        "service CPU per cycle, jitter, missed deadlines at 50/200/500 Hz, simulator apart",
+        short=("--seconds", "5"),
+        full=("--seconds", "30"),
+        json_arg="--json",
+    ),
+    Bench(
         "bench_dashboard.py",
         "dashboard impact: loop jitter with 0 and N dashboard clients",
         short=("--clients", "ws", "-n", "2", "--phase", "5", "--rounds", "1"),

@@ -25,9 +25,10 @@ log = logging.getLogger("ppf_driver.demo")
 
 DEMO_ZENOH_PORT = 7447
 
-#: The demo's simulated drives share this process (and its GIL) with the service and the
-#: dashboard, so on a busy laptop their answers can be late by tens of milliseconds. These
-#: supervision times are loosened for the demo only; `run` uses the configured ones.
+#: The demo's simulated drives run in their own process, but on a busy laptop that process
+#: may be starved and their answers late by tens of milliseconds (measured at load 4 to 6 on
+#: 2 cores: the packaged pdo_max_missed = 2 trips at 200 Hz). These supervision times are
+#: loosened for the demo only; `run` uses the configured ones.
 DEMO_DRIVE_SUPERVISION = {
     "pdo_max_missed": 10,
     "steer_heartbeat_timeout_ms": 1500,
