@@ -14,11 +14,12 @@ only sleeps):
   loop's own LoopTiming over the whole window); drive faults.
 
     .venv/bin/python benchmarks/bench_rates.py [--seconds 20] [--rates 50 200 500]
-        [--json benchmarks/results/rates.json]
+        [--loose] [--json benchmarks/results/rates.json]
 
 Figures depend on the machine and its load (2 cores shared with other jobs here): the load
 average is printed with each run. The drive supervision is the packaged configuration's,
-unchanged, so a fault here is a real one.
+unchanged, so a fault here is a real one (a starved simulator process missing two answers);
+--loose loosens it so that the whole window runs in operation.
 """
 
 from __future__ import annotations
@@ -72,7 +73,18 @@ def _thread_cpu(native_id: int | None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run_once(rate: float, seconds: float) -> dict[str, Any]:
+#: --loose: as bench_service.py's, so that a starved simulator process does not put the chain
+#: into FAULT (where the cycle stops commanding motion) and the whole window is measured
+#: in operation; the timing is measured as is.
+LOOSE_SUPERVISION = {
+    "pdo_max_missed": 1000,
+    "steer_heartbeat_timeout_ms": 10000,
+    "drive_heartbeat_timeout_ms": 10000,
+    "host_heartbeat_timeout_ms": 10000,
+}
+
+
+def run_once(rate: float, seconds: float, loose: bool = False) -> dict[str, Any]:
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
     from ppf_driver.service.timing import LoopTiming
@@ -81,6 +93,8 @@ def run_once(rate: float, seconds: float) -> dict[str, Any]:
 
     doc = tomllib.loads(DEFAULT_CONFIG.read_text(encoding="utf-8"))
     doc["service"]["rate_hz"] = float(rate)
+    if loose:
+        doc["drives"].update(LOOSE_SUPERVISION)
     config = config_from_document(doc, "bench", DEFAULT_CONFIG.parent)
     sim = SimProcess(doc).start()
     port = _free_port()
@@ -101,7 +115,9 @@ def run_once(rate: float, seconds: float) -> dict[str, Any]:
         cpu, loop_cpu = time.process_time() - cpu0, _thread_cpu(tid) - loop0
         wall = time.monotonic() - wall0
         timing = service.loop.summary()
-        faults = [str(f) for f in service.driver.fault_log()]
+        log = service.driver.fault_log()
+        faults = [str(f) for f in log]
+        first_fault = min((f.time for f in log), default=math.nan) - wall0
     finally:
         if pub is not None and pub.poll() is None:
             pub.wait(10)
@@ -126,6 +142,8 @@ def run_once(rate: float, seconds: float) -> dict[str, Any]:
         "missed_deadlines": timing.missed_deadlines,
         "faults": faults[:5],
         "fault_count": len(faults),
+        "first_fault_s": first_fault,
+        "supervision": "loose" if loose else "packaged",
     }
 
 
@@ -151,6 +169,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="measured s per rate")
     parser.add_argument("--rates", type=float, nargs="+", default=[50.0, 200.0, 500.0])
+    parser.add_argument(
+        "--loose", action="store_true", help="loose drive supervision (no fault from a stall)"
+    )
     parser.add_argument("--json", type=Path, default=RESULTS)
     parser.add_argument("--publisher", nargs=2, metavar=("PORT", "S"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -161,11 +182,14 @@ def main() -> int:
     runs = []
     for rate in args.rates:
         print(f"running {rate:g} Hz, {args.seconds:g} s ...", file=sys.stderr, flush=True)
-        runs.append(run_once(rate, args.seconds))
+        runs.append(run_once(rate, args.seconds, args.loose))
     print(table(runs))
     for r in runs:
         if r["faults"]:
-            print(f"{r['rate_hz']:g} Hz faults: {r['faults']}")
+            print(
+                f"{r['rate_hz']:g} Hz: FAULT {r['first_fault_s']:.1f} s into the window "
+                f"(the rest ran faulted, holding zero speed): {r['faults'][:2]}"
+            )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(
         json.dumps({"benchmark": "bench_rates", "argv": sys.argv[1:], "runs": runs}, indent=2)
