@@ -302,8 +302,10 @@ class DriverService:
             commanded = command.twist if operational else np.zeros(3)
             self._request_reset(request, now, moving_speed(self.undercarriage, meas, commanded))
 
-        if self._cycle_count % self.config.service.telemetry_divisor == 0:
+        telemetry = self._cycle_count % self.config.service.telemetry_divisor == 0
+        if telemetry and self.zenoh.wanted("odom"):
             self.zenoh.publish_odom(odom_message(now, pose, measured_twist))
+        if telemetry and self.zenoh.wanted("state"):  # no dict building for nobody
             self.zenoh.publish_state(
                 state_message(
                     t=now,

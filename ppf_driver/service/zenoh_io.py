@@ -361,6 +361,7 @@ class ZenohIO:
         self._reset_rejected = 0
         self._queries = 0
         self._direct_published = {"odom": 0, "state": 0}
+        self._unread = {"odom": 0, "state": 0}  # telemetry not built: no subscriber (wanted)
 
     # -------------------------------------------------------------------------- lifecycle
 
@@ -579,6 +580,7 @@ class ZenohIO:
             out["telemetry_replaced"] = dict(self._pub_thread.replaced)
         else:
             out["published"] = dict(self._direct_published)
+        out["telemetry_unread"] = dict(self._unread)
         out["keys"] = self.keys.as_dict()
         if self._session is not None:
             out["zid"] = str(self._session.zid())
@@ -625,6 +627,23 @@ class ZenohIO:
     def publish_odom(self, message: Mapping[str, Any]) -> None:
         """Publish a ``{prefix}/odom`` message (see telemetry.odom_message). Never blocks long."""
         self._publish("odom", message)
+
+    def wanted(self, name: str) -> bool:
+        """Whether any subscriber (of any session: dashboard, bridge, client) matches the
+        ``odom`` / ``state`` publisher now, so that the loop builds a message only for a
+        reader (0.6 us per ask). Counted in stats()["telemetry_unread"] when not; True when
+        unknown (before open, a Zenoh error), so that such a publish still raises."""
+        publisher = self._publishers.get(name)
+        if publisher is None:
+            return True
+        try:
+            status = publisher.matching_status  # a MatchingStatus (the stubs say bool)
+            matching = bool(getattr(status, "matching", status))
+        except zenoh.ZError:
+            return True
+        if not matching:
+            self._unread[name] += 1
+        return matching
 
     def publish_state(self, message: Mapping[str, Any]) -> None:
         """Publish a ``{prefix}/state`` message (see telemetry.state_message)."""
