@@ -36,6 +36,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -362,6 +363,7 @@ class ZenohIO:
         self._queries = 0
         self._direct_published = {"odom": 0, "state": 0}
         self._unread = {"odom": 0, "state": 0}  # telemetry not built: no subscriber (wanted)
+        self._matching: dict[str, bool] = {}  # per publisher: a subscriber matches (listener)
 
     # -------------------------------------------------------------------------- lifecycle
 
@@ -395,6 +397,15 @@ class ZenohIO:
                     k.state, encoding="application/json", congestion_control=drop
                 ),
             }
+            # Who reads the telemetry, kept by Zenoh's matching listeners (asking the
+            # publisher's matching_status costs tens of us in the loop): listener first, then
+            # the current status, so no change between the two is lost.
+            for name, pub in self._publishers.items():
+                self._declared.append(
+                    pub.declare_matching_listener(partial(self._on_matching, name))
+                )
+                status = pub.matching_status  # a MatchingStatus (the stubs say bool)
+                self._matching[name] = bool(getattr(status, "matching", status))
             if self._background:
                 self._pub_thread = _Publisher(self._publishers)
                 self._pub_thread.start()
@@ -631,19 +642,17 @@ class ZenohIO:
     def wanted(self, name: str) -> bool:
         """Whether any subscriber (of any session: dashboard, bridge, client) matches the
         ``odom`` / ``state`` publisher now, so that the loop builds a message only for a
-        reader (0.6 us per ask). Counted in stats()["telemetry_unread"] when not; True when
-        unknown (before open, a Zenoh error), so that such a publish still raises."""
-        publisher = self._publishers.get(name)
-        if publisher is None:
-            return True
-        try:
-            status = publisher.matching_status  # a MatchingStatus (the stubs say bool)
-            matching = bool(getattr(status, "matching", status))
-        except zenoh.ZError:
+        reader. Counted in stats()["telemetry_unread"] when not; True when unknown (before
+        open), so that such a publish still raises."""
+        matching = self._matching.get(name) if self._publishers else None
+        if matching is None:
             return True
         if not matching:
             self._unread[name] += 1
         return matching
+
+    def _on_matching(self, name: str, status: Any) -> None:
+        self._matching[name] = bool(getattr(status, "matching", status))
 
     def publish_state(self, message: Mapping[str, Any]) -> None:
         """Publish a ``{prefix}/state`` message (see telemetry.state_message)."""
