@@ -140,12 +140,23 @@ def instrument(service: Any, timer: StageTimer) -> None:
         ("drive_rates_from_rolling", "kinematics"),
         ("desaturation_scale", "kinematics"),
         ("steer_servo_step", "servo"),
+        ("steer_rate_jacobian", "kinematics"),
+        ("rolling_for_headings", "kinematics"),
+        ("lateral_slip", "kinematics"),
+        ("icm_velocity_bounds", "limits"),
+        ("curvature_speed_cap", "limits"),
+        ("project_velocity", "limits"),
+        ("rho_rate_limit", "limits"),
+        ("icm_fit", "controller: ICM agreement"),
+        ("icm_disagreement", "controller: ICM agreement"),
     ]:
         if hasattr(bc, fn):
             patch_attr(timer, bc, fn, f"{stage}: {fn}")
     for fn in ("rolling_from_drive_rates", "twist_from_wheel_states"):
         patch_attr(timer, app, fn, f"odometry: {fn}")
     patch_attr(timer, service.odometry, "step", "odometry: integration")
+    if hasattr(service, "agreement"):  # the wheel-agreement monitor (issue 13)
+        patch_attr(timer, service.agreement, "update", "supervision: wheel agreement")
     for fn in ("state_message", "odom_message"):
         patch_attr(timer, app, fn, "telemetry: shaping")
     patch_attr(timer, z, "publish_state", "telemetry: publish (hand-off)")
