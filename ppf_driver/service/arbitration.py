@@ -8,7 +8,8 @@ of source names (JSON ``source`` field, or rmw_zenoh GIDs as 32 hex digits). Eac
 priority and a timeout (s). A *source* is one sender on an input: its JSON ``source`` name,
 its rmw_zenoh publisher GID, or the input's one anonymous source, named after the encoding
 (``cdr-bridge``: the bridge's CDR carries no identity; ``json``: a JSON command without
-``source``; ``cdr-rmw``: an rmw sample without a readable attachment).
+``source``; ``cdr-rmw``: an rmw command offered without a GID, which the service never does:
+its rmw screening drops samples without a readable attachment, ros_io.RosEdge).
 
 Rules (`Arbiter.offer`), for a command from `source` on input `i` at time `now`:
 

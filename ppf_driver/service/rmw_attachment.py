@@ -4,8 +4,9 @@ rmw_zenoh (Jazzy and later) serialises it with Zenoh's serializer (zenoh-ext): t
 number (int64, little endian), the source timestamp (int64 ns, little endian) and the
 publisher's GID (16 bytes), the GID as a sequence: its length as LEB128 (one byte, 0x10)
 before the bytes; 33 bytes in all. A 32-byte form without the length byte (a fixed array) is
-read too. Anything else (Humble's key/value map, garbage) is not an identity: the service then
-takes the sample as coming from the rmw input's anonymous source.
+read too. Anything else (Humble's key/value map, garbage) is not an identity. (The service's
+rmw cmd_vel screening, ros_io.RosEdge with ros_messages.attachment_from_bytes, accepts only
+the 33-byte form rmw_zenoh's own deserialiser reads, and drops every other sample first.)
 """
 
 from __future__ import annotations
