@@ -1,8 +1,10 @@
 """`ppf-driver demo`: simulated undercarriage + driver service + dashboard, nothing to configure.
 
-Everything runs in this process on a private in-process CAN bus (python-can `virtual`); the
-Zenoh session listens on tcp/127.0.0.1 only (port 7450, or the next free one up to 7499; never
-rmw_zenohd's 7447), prints the endpoint and writes it to an endpoint file (see
+The simulated drives run in a process of their own (`sim_backend.process.SimProcess`),
+joined to the service by a CAN bus over a Unix socket pair (`hw.socket_bus`: no network, no
+address), so the service's CPU figures are its own; the dashboard has its own process too.
+The Zenoh session listens on tcp/127.0.0.1 only (port 7450, or the next free one up to 7499;
+never rmw_zenohd's 7447), prints the endpoint and writes it to an endpoint file (see
 ppf_driver.service.endpoints), where clients on this machine find it with nothing configured:
 
     ppf-driver teleop --keyboard
@@ -26,9 +28,10 @@ HELP = "simulated undercarriage + service + dashboard in one command, nothing to
 log = logging.getLogger("ppf_driver.demo")
 
 
-#: The demo's simulated drives share this process (and its GIL) with the service and the
-#: dashboard, so on a busy laptop their answers can be late by tens of milliseconds. These
-#: supervision times are loosened for the demo only; `run` uses the configured ones.
+#: The demo's simulated drives run in their own process, but on a busy laptop that process
+#: may be starved and their answers late by tens of milliseconds (measured at load 4 to 6 on
+#: 2 cores: the packaged pdo_max_missed = 2 trips at 200 Hz). These supervision times are
+#: loosened for the demo only; `run` uses the configured ones.
 DEMO_DRIVE_SUPERVISION = {
     "pdo_max_missed": 10,
     "steer_heartbeat_timeout_ms": 1500,
@@ -107,7 +110,7 @@ def dashboard_zenoh(zenoh_file: str, config: object) -> dict[str, Any] | str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ppf_driver.commands.run import serve, start_sim
+    from ppf_driver.commands.run import serve
     from ppf_driver.errors import PpfError
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.config import (
@@ -118,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
     from ppf_driver.service.endpoints import ROUTER_PORT, EndpointFile, free_demo_port
     from ppf_driver.service.zenoh_config import load_config as load_zenoh_config
     from ppf_driver.service.zenoh_config import loopback_config, loopback_settings
+    from sim_backend.process import SimProcess
 
     try:
         config = load_config(args.config)
@@ -125,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         document["drives"] = {**document["drives"], **DEMO_DRIVE_SUPERVISION}
         config = config_from_document(document, config.source + " (demo supervision)")
         config = dataclasses.replace(
-            config, hw=config.hw.with_bus(f"virtual:ppf-demo-{os.getpid()}")
+            config, hw=config.hw.with_bus(f"socketpair:ppf-demo-sim-{os.getpid()}")
         )
         if args.controller:
             table = {**config.document.get("service", {}), "controller": args.controller}
@@ -149,7 +153,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"ppf-driver demo: {err}", file=sys.stderr)
         return 2
 
-    sim = start_sim(config.hw)
+    try:
+        sim = SimProcess(document).start()
+    except PpfError as err:
+        print(f"ppf-driver demo: {err}", file=sys.stderr)
+        return 1
     dashboard = None
     # A TLS-only service (ppf-driver certs) has no plain endpoint to advertise: its clients
     # connect with their zenoh-NAME.json5.
@@ -183,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         return serve(
-            DriverService(config, zenoh_config=zenoh_config),
+            DriverService(config, bus=sim.bus, zenoh_config=zenoh_config),
             args.duration,
             on_started=start_dashboard,
         )

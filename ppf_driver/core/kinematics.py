@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 
 from ppf_driver.core.angles import wrap_angle
 from ppf_driver.core.undercarriage import Undercarriage
-from ppf_driver.core.validation import FloatArray, as_finite_array, as_finite_float
+from ppf_driver.core.validation import FloatArray, all_finite, as_finite_array, as_finite_float
 
 #: Below this speed (m/s) a steering axis counts as at rest: its angle is held.
 AXIS_AT_REST_SPEED = 1e-9
@@ -30,7 +30,7 @@ def _finite_last_axis(value: ArrayLike, name: str, size: int) -> FloatArray:
         raise ValueError(f"{name}: expected numbers of shape (..., {size}), got {value!r}") from err
     if arr.ndim == 0 or arr.shape[-1] != size:
         raise ValueError(f"{name}: expected shape (..., {size}), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
 
@@ -40,7 +40,7 @@ def _finite_any_shape(value: ArrayLike, name: str) -> FloatArray:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name}: expected numbers, got {value!r}") from err
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ValueError(f"{name}: must be finite, got {arr.tolist()!r}")
     return arr
 
@@ -116,8 +116,15 @@ def twist_from_wheel_states(
     across = np.stack([-sn, c, sn * y + c * x], axis=-1)
     a = np.concatenate([along, across], axis=0)
     b = np.concatenate([w * undercarriage.wheel_radius, np.zeros(m)])
-    solution, *_ = np.linalg.lstsq(a, b, rcond=None)
-    return np.asarray(solution, dtype=np.float64)
+    # The least-squares solution by the normal equations (a 3x3 solve, a fraction of lstsq's
+    # SVD cost): a has full column rank whenever two wheels' contact points are apart (their
+    # velocities fix the twist), so its 3x3 normal matrix is well conditioned; lstsq is the
+    # fallback for a singular one.
+    try:
+        return np.asarray(np.linalg.solve(a.T @ a, a.T @ b), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        solution, *_ = np.linalg.lstsq(a, b, rcond=None)
+        return np.asarray(solution, dtype=np.float64)
 
 
 def steer_rate_jacobian(
