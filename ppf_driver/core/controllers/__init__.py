@@ -1,4 +1,4 @@
-"""The ICM controllers PF, MPC and PPF (pure numpy): forces on (phi, theta) per step.
+"""The ICM controllers PF (today's and the classic), MPC and PPF (pure numpy): forces on (phi, theta) per step.
 
 `make_controller(kind, zones, params)` builds one; `BaseController`
 (`ppf_driver.core.base_controller`) chains it with the rho law and the kinematics.
@@ -13,13 +13,15 @@ from ppf_driver.core.controllers.horizon import (
 )
 from ppf_driver.core.controllers.mpc import MpcController, mpc_cost, mpc_gradient
 from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
-from ppf_driver.core.controllers.pf import PfController
+from ppf_driver.core.controllers.descent import DescentMonitor, DescentState
+from ppf_driver.core.controllers.pf import ClassicPfController, PfController
 from ppf_driver.core.controllers.ppf import PpfController, ppf_direction
 from ppf_driver.core.controllers.rho import RhoLaw
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 
 _CLASSES: dict[ControllerKind, type[IcmController]] = {
     ControllerKind.PF: PfController,
+    ControllerKind.PF_CLASSIC: ClassicPfController,
     ControllerKind.MPC: MpcController,
     ControllerKind.PPF: PpfController,
 }
@@ -35,6 +37,9 @@ def make_controller(
 
 
 __all__ = [
+    "ClassicPfController",
+    "DescentMonitor",
+    "DescentState",
     "ControllerKind",
     "ControllerParams",
     "HorizonController",

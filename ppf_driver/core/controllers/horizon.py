@@ -16,18 +16,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ppf_driver.core.angles import wrap_angle
+
+from ppf_driver.core.controllers.descent import DescentMonitor, DescentState
 from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
-from ppf_driver.core.controllers.zones import ZoneField
+from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 from ppf_driver.core.validation import FloatArray
 
 
 @dataclass(frozen=True)
 class IcmStep:
     """What one controller step decided: the force u (2,) for this step and the predicted
-    (phi, theta) p[1..N] of the final iterate, shape (N, 2) ((0, 2) for PF)."""
+    (phi, theta) p[1..N] of the final iterate, shape (N, 2) ((0, 2) for PF); state: how the
+    descent went (`DescentState`; not OK: the force is the fallback, see `descent`)."""
 
     force: FloatArray
     predicted: FloatArray
+    state: DescentState = DescentState.OK
 
 
 def forward_pass(
@@ -78,6 +83,8 @@ class IcmController(abc.ABC):
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         self.zones = zones
         self.params = params
+        #: Stall and divergence events of the descent (`descent.DescentMonitor`).
+        self.monitor = DescentMonitor(params.v_max)
 
     def reset(self) -> None:  # noqa: B027 - optional hook, PF has no state
         """Forget any warm start."""
@@ -88,12 +95,22 @@ class IcmController(abc.ABC):
 
 
 class HorizonController(IcmController):
-    """Receding-horizon gradient descent on u (N, 2) with warm start (MPC and PPF)."""
+    """Receding-horizon preconditioned descent on u (N, 2) with warm start (MPC and PPF).
+
+    Each iteration: u <- u - alpha*c*P^-1 g, with P^-1 from `preconditioner` and c the
+    `curvature` scale (see `descent`); then the monitor judges the result and, on a stall or
+    divergence, the PF law replaces the force and the warm start is cleared.
+    """
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         super().__init__(zones, params)
-        self._u = np.zeros((params.horizon, 2))
-        self._model = prediction_matrix(params.horizon, params.h, params.m)
+        n = params.horizon
+        self._u = np.zeros((n, 2))
+        self._model = prediction_matrix(n, params.h, params.m)
+        #: u-blocks of the prediction, rows 1..N: p[1:] = pu @ u + ..., v[1:] = vu @ u + ...
+        self._pu = np.ascontiguousarray(self._model[1 : n + 1, :n])
+        self._vu = np.ascontiguousarray(self._model[n + 2 :, :n])
+        self._precond = self.preconditioner()
 
     @property
     def alpha(self) -> float:
@@ -106,6 +123,15 @@ class HorizonController(IcmController):
 
     def reset(self) -> None:
         self._u = np.zeros((self.params.horizon, 2))
+        self.monitor.reset()
+
+    @abc.abstractmethod
+    def preconditioner(self) -> FloatArray:
+        """P^-1 (N, N) of the nominal model (constant; `descent`)."""
+
+    def curvature(self, p: FloatArray, p_cmd: FloatArray) -> float:
+        """Step scale in (0, 1] from the local curvature along the predicted p (N+1, 2)."""
+        return 1.0
 
     @abc.abstractmethod
     def gradient(
@@ -125,9 +151,44 @@ class HorizonController(IcmController):
         u = x[:n]
         for _ in range(int(self.params.iterations)):  # iterations, not the horizon
             pv = model @ x
-            u -= alpha * self.gradient(pv[: n + 1], pv[n + 1 :], u, p_cmd)
+            g = self.gradient(pv[: n + 1], pv[n + 1 :], u, p_cmd)
+            u -= (alpha * self.curvature(pv[: n + 1], p_cmd)) * (self._precond @ g)
         pv = model @ x
-        # Receding horizon: apply u[0]; the next step starts from the shifted sequence.
-        self._u[:-1] = u[1:]
-        self._u[-1] = u[-1]
-        return IcmStep(force=u[0].copy(), predicted=pv[1 : n + 1])
+        return self.finish(p, v, p_cmd, u, pv[1 : n + 1], pv[n + 2 :])
+
+    def finish(
+        self,
+        p: FloatArray,
+        v: FloatArray,
+        p_cmd: FloatArray,
+        u: FloatArray,
+        predicted: FloatArray,
+        v_pred: FloatArray,
+    ) -> IcmStep:
+        """Judge the final iterate u (N, 2) (plan p[1..N], v[1..N]); shift or fall back."""
+        prm = self.params
+        diverged = self.monitor.diverged(u[0], v_pred)
+        v_bar = clipped_equilibrium_velocity(
+            self.zones.force(p[None, :], p_cmd, prm.k_p), prm.k_v, prm.v_max
+        )[0]
+        err = wrap_angle(p_cmd[0] - p[0]), p_cmd[1] - p[1]
+        nxt = v + (prm.h / prm.m) * u[0] if not diverged else v
+        state = self.monitor.judge(
+            diverged=diverged,
+            speed=float(np.hypot(v[0], v[1])),
+            speed_next=float(np.hypot(nxt[0], nxt[1])),
+            field_speed=float(np.hypot(v_bar[0], v_bar[1])),
+            distance=float(np.hypot(*err)),
+        )
+        if state is DescentState.OK:
+            # Receding horizon: apply u[0]; the next step starts from the shifted sequence.
+            self._u[:-1] = u[1:]
+            self._u[-1] = u[-1]
+            return IcmStep(force=u[0].copy(), predicted=predicted, state=state)
+        # Fallback: the PF law (bounded); a fresh descent next step.
+        self._u = np.zeros_like(self._u)
+        force = prm.k_v * (v_bar - v)
+        if not np.all(np.isfinite(force)):
+            force = np.zeros(2)
+        plan = np.repeat(p[None, :], u.shape[0], axis=0)
+        return IcmStep(force=force, predicted=plan, state=state)

@@ -10,9 +10,17 @@ costate recurrences are reversed cumulative sums (no Python loop over the horizo
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from ppf_driver.core.controllers.horizon import HorizonController, forward_pass, reversed_cumsum
+from ppf_driver.core.controllers.descent import mpc_preconditioner
+from ppf_driver.core.controllers.horizon import (
+    HorizonController,
+    IcmStep,
+    forward_pass,
+    reversed_cumsum,
+)
 from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField
 from ppf_driver.core.validation import FloatArray
@@ -81,8 +89,14 @@ def mpc_gradient(
     return weight * u + (h / prm.m) * lam_v[1:]
 
 
+#: Armijo constant and the most halvings of the line search per iteration.
+ARMIJO = 1e-4
+MAX_HALVINGS = 12
+
+
 class MpcController(HorizonController):
-    """Classical predictive control: descend the true gradient of the MPC cost."""
+    """Classical predictive control: Gauss-Newton-preconditioned descent of the MPC cost with
+    a backtracking (Armijo) line search on the true cost, so every iteration lowers J."""
 
     kind = ControllerKind.MPC
 
@@ -90,7 +104,35 @@ class MpcController(HorizonController):
     def alpha(self) -> float:
         return self.params.mpc_alpha
 
+    def preconditioner(self) -> FloatArray:
+        prm = self.params
+        return mpc_preconditioner(prm.horizon, prm.k_p, prm.k_v, prm.mpc_r, self._pu, self._vu)
+
     def gradient(
         self, p: FloatArray, v: FloatArray, u: FloatArray, p_cmd: FloatArray
     ) -> FloatArray:
         return mpc_gradient(self.zones, self.params, p, v, u, p_cmd)
+
+    def step(self, p: FloatArray, v: FloatArray, p_cmd: FloatArray) -> IcmStep:
+        prm, zones = self.params, self.zones
+        u = self._u.copy()
+        cost = mpc_cost(zones, prm, p, v, u, p_cmd)
+        for _ in range(int(prm.iterations)):
+            pp, vv = forward_pass(p, v, u, prm.h, prm.m)
+            g = mpc_gradient(zones, prm, pp, vv, u, p_cmd)
+            d = self._precond @ g
+            slope = float(np.sum(g * d))
+            if not (math.isfinite(slope) and slope > 0.0):
+                break
+            t = self.alpha
+            for _ in range(MAX_HALVINGS):
+                trial = u - t * d
+                new = mpc_cost(zones, prm, p, v, trial, p_cmd)
+                if new <= cost - ARMIJO * t * slope:
+                    u, cost = trial, new
+                    break
+                t *= 0.5
+            else:
+                break  # no decrease along d: converged as far as floats tell
+        pp, vv = forward_pass(p, v, u, prm.h, prm.m)
+        return self.finish(p, v, p_cmd, u, pp[1:], vv[1:])

@@ -18,6 +18,7 @@ class ControllerKind(enum.Enum):
     """Which ICM controller drives (phi, theta)."""
 
     PF = "pf"
+    PF_CLASSIC = "pf-classic"
     MPC = "mpc"
     PPF = "ppf"
 
@@ -49,9 +50,9 @@ class ControllerParams:
     horizon: int = 32
     iterations: int = 4
     h: float = 0.02
-    alpha: float = 0.06
+    alpha: float = 1.0
     r: float = 0.3
-    mpc_alpha: float = 0.1
+    mpc_alpha: float = 1.0
     mpc_r: float = 1.0
     k_v_star: float = 0.0
     rho_stiffness: float = 16.0

@@ -1,6 +1,13 @@
-"""PF: the earlier potential-field controller with clipped equilibrium velocity (spec 3.1).
+"""PF: the earlier potential-field controllers (spec 3.1 and the paper's eqs. 26-27).
 
-v_eq = F(p)/k_v;  v_bar = min(1, v_max/|v_eq|)*v_eq;  u = k_v*(v_bar - v)
+PF (`pf`, spec 3.1): attraction and repulsion clipped together,
+
+    v_eq = F(p)/k_v;  v_bar = min(1, v_max/|v_eq|)*v_eq;  u = k_v*(v_bar - v)
+
+Classic PF (`pf-classic`, the paper's eqs. 26-27, Khatib's scheme): only the attraction is
+clipped, the repulsion adds on top unclipped (clipping both is the paper's own contribution),
+
+    v_a = k_p*dp/k_v;  v_bar = min(1, v_max/|v_a|)*v_a - grad U(p)/k_v;  u = k_v*(v_bar - v)
 """
 
 from __future__ import annotations
@@ -24,4 +31,17 @@ class PfController(IcmController):
         prm = self.params
         force = self.zones.force(p[None, :], p_cmd, prm.k_p)
         v_bar = clipped_equilibrium_velocity(force, prm.k_v, prm.v_max)[0]
+        return IcmStep(force=prm.k_v * (v_bar - v), predicted=_NO_PREDICTION.copy())
+
+
+class ClassicPfController(IcmController):
+    """The paper's classic PF (eqs. 26-27): attraction clipped to v_max, repulsion not."""
+
+    kind = ControllerKind.PF_CLASSIC
+
+    def step(self, p: FloatArray, v: FloatArray, p_cmd: FloatArray) -> IcmStep:
+        prm = self.params
+        dp, grad = self.zones.terms(p[None, :].copy(), p_cmd)
+        v_att = clipped_equilibrium_velocity(prm.k_p * dp, prm.k_v, prm.v_max)[0]
+        v_bar = v_att - grad[0] / prm.k_v
         return IcmStep(force=prm.k_v * (v_bar - v), predicted=_NO_PREDICTION.copy())

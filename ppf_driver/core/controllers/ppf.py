@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ppf_driver.core.controllers.descent import curvature_scale, ppf_preconditioner
 from ppf_driver.core.controllers.horizon import (
     HorizonController,
     IcmStep,
@@ -52,22 +53,9 @@ def _tracking_matrix(n: int, h: float, m: float, k_p: float) -> FloatArray:
     return b
 
 
-def _costate_matrices(
-    n: int, h: float, m: float, k_v: float, gain: float
-) -> tuple[FloatArray, FloatArray]:
-    """S (N, N+1) with S @ src = gain*lam_v[1:] where lam_v[k] = sum_{j>=k} src[j] (the
-    reversed cumulative sum as one product), and V = k_v*S @ (velocity rows of the prediction)
-    (N, N+3), so that gain*lam_v[1:] = V @ x - S @ (k_v*v_bar) for x = [u; z0; w0; zc]."""
-    k = np.arange(n)[:, None]
-    j = np.arange(n + 1)[None, :]
-    s = gain * (j >= k + 1).astype(np.float64)
-    v_rows = np.zeros((n + 1, n + 3))
-    v_rows[:, : n + 2] = prediction_matrix(n, h, m)[n + 1 :]
-    return s, k_v * (s @ v_rows)
-
-
 class PpfController(HorizonController):
-    """The paper's method: the descent of `HorizonController` with the enforced costates."""
+    """The paper's method: the preconditioned descent of `HorizonController` with the
+    enforced costates."""
 
     kind = ControllerKind.PPF
 
@@ -75,11 +63,40 @@ class PpfController(HorizonController):
         super().__init__(zones, params)
         n, h, m = params.horizon, params.h, params.m
         self._tracking = _tracking_matrix(n, h, m, params.k_p)
-        self._sum, self._velocity = _costate_matrices(n, h, m, params.k_v, self.alpha * h / m)
+        # g = r*u + (h/m)*S @ (k_v*v - k_v*v_bar) = G1 @ x - G2 @ (k_v*v_bar), x = [u; z0; w0; zc]
+        k = np.arange(n)[:, None]
+        j = np.arange(n + 1)[None, :]
+        g2 = (h / m) * (j >= k + 1).astype(np.float64)
+        v_rows = np.zeros((n + 1, n + 3))
+        v_rows[:, : n + 2] = self._model[n + 1 :]
+        g1 = params.k_v * (g2 @ v_rows)
+        g1[:, :n] += params.r * np.eye(n)
+        self._g1, self._g2 = g1, g2
+        # the step alpha*P^-1 @ g as two products: P1 @ x - P2 @ (k_v*v_bar)
+        self._p1 = self.alpha * self._precond @ g1
+        self._p2 = self.alpha * self._precond @ g2
+        self._v_rows = v_rows[1:]
         period = np.full(2 * (n + 1), zones.s_period)
         period[n + 1 :] *= params.k_p  # the attraction rows carry k_p
         self._period = period
         self._inv_period = 1.0 / period
+
+    def preconditioner(self) -> FloatArray:
+        prm = self.params
+        return ppf_preconditioner(
+            prm.horizon, prm.h, prm.m, prm.k_p, prm.k_v, prm.r, self._pu, self._vu
+        )
+
+    def curvature(self, p: FloatArray, p_cmd: FloatArray) -> float:
+        prm = self.params
+        force = self.zones.force(p, p_cmd, prm.k_p)
+        return curvature_scale(
+            prm.k_p + self.zones.stiffness(p),
+            np.sqrt(np.einsum("kc,kc->k", force, force)),
+            prm.k_p,
+            prm.k_v,
+            prm.v_max,
+        )
 
     def gradient(
         self, p: FloatArray, v: FloatArray, u: FloatArray, p_cmd: FloatArray
@@ -90,15 +107,14 @@ class PpfController(HorizonController):
         """The fused form of `HorizonController.step` with `ppf_direction` (same result).
 
         Scaled coordinates z = p*(1/a, 1/b) (the zones are circles there); per iteration one
-        product gives the prediction and the attraction, one the zone coefficients, two the
-        costates: about 30 array operations, none of them over k.
+        product gives the prediction and the attraction, one the zone coefficients and
+        stiffness, two the preconditioned step: about 40 array operations, none of them over k.
         """
         prm, zones = self.params, self.zones
         n = prm.horizon
         n1 = n + 1
         inv_ab = zones.s_inv_ab
         limit = prm.v_max * prm.k_v
-        keep = 1.0 - self.alpha * prm.r
         x = np.empty((n + 3, 2))
         np.multiply(self._u, inv_ab, out=x[:n])
         x[n] = p * inv_ab
@@ -111,17 +127,17 @@ class PpfController(HorizonController):
             # scaled units of each row; three ufuncs instead of its five)
             phi = out[:, 0]
             phi -= self._period * np.rint(phi * self._inv_period)
-            force = zones.scaled_repulsion(out[:n1])
+            force, stiff = zones.scaled_repulsion_and_stiffness(out[:n1])
             force += out[n1:]  # F*(1/a, 1/b)
             norm = np.sqrt((force * force) @ zones.s_ab2)  # |F| in rad units
             force *= (limit / np.maximum(norm, limit))[:, None]  # k_v*v_bar, scaled
-            step = self._velocity @ x  # the k_v*v part of gain*lam_v[k+1] (from the old u)
-            if keep != 1.0:
-                u *= keep  # the r*u part
+            scale = curvature_scale(stiff + prm.k_p, norm, prm.k_p, prm.k_v, prm.v_max)
+            step = self._p1 @ x
+            step -= self._p2 @ force
+            if scale != 1.0:
+                step *= scale
             u -= step
-            u += self._sum @ force  # minus the k_v*v_bar part
         z = self._tracking[1:n1] @ x
+        w = self._v_rows @ x
         u *= zones.s_ab
-        self._u[:-1] = u[1:]
-        self._u[-1] = u[-1]
-        return IcmStep(force=u[0].copy(), predicted=z * zones.s_ab)
+        return self.finish(p, v, p_cmd, u, z * zones.s_ab, w * zones.s_ab)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.controllers.descent import ppf_preconditioner
 from ppf_driver.core.controllers.params import ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 from ppf_driver.core.validation import FloatArray
@@ -83,13 +84,40 @@ def loop_mpc_gradient(
     return g
 
 
+def loop_curvature_scale(
+    zones: ZoneField, params: ControllerParams, p: FloatArray, p_cmd: FloatArray
+) -> float:
+    """`descent.curvature_scale` of the points p (N+1, 2), one point at a time."""
+    prm = params
+    limit = prm.k_v * prm.v_max
+    peak = prm.k_p
+    for k in range(p.shape[0]):
+        force = zones.force(p[k : k + 1], p_cmd, prm.k_p)[0]
+        norm = float(np.hypot(force[0], force[1]))
+        stiff = prm.k_p + float(zones.stiffness(p[k : k + 1])[0])
+        peak = max(peak, stiff * limit / max(norm, limit))
+    return prm.k_p / peak
+
+
 class LoopPpfController:
-    """PPF step with loops over the horizon (same warm start and receding horizon)."""
+    """PPF step with loops over the horizon (same warm start, preconditioned step and
+    receding horizon; no stall/divergence monitor)."""
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         self.zones = zones
         self.params = params
         self._u = np.zeros((params.horizon, 2))
+        n = params.horizon
+        pu = np.empty((n, n))
+        vu = np.empty((n, n))
+        for i in range(n):  # the response of p[1..N], v[1..N] to a unit u[i]
+            unit = np.zeros((n, 2))
+            unit[i, 0] = 1.0
+            pp, vv = loop_forward_pass(np.zeros(2), np.zeros(2), unit, params.h, params.m)
+            pu[:, i], vu[:, i] = pp[1:, 0], vv[1:, 0]
+        self._precond = ppf_preconditioner(
+            n, params.h, params.m, params.k_p, params.k_v, params.r, pu, vu
+        )
 
     def step(
         self, p: FloatArray, v: FloatArray, p_cmd: FloatArray
@@ -99,8 +127,13 @@ class LoopPpfController:
         for _ in range(int(prm.iterations)):
             pp, vv = loop_forward_pass(p, v, u, prm.h, prm.m)
             g = loop_ppf_direction(self.zones, prm, pp, vv, u, p_cmd)
+            width = prm.alpha * loop_curvature_scale(self.zones, prm, pp, p_cmd)
+            d = np.zeros_like(g)
             for k in range(u.shape[0]):
-                u[k] = u[k] - prm.alpha * g[k]
+                for j in range(u.shape[0]):
+                    d[k] += self._precond[k, j] * g[j]
+            for k in range(u.shape[0]):
+                u[k] = u[k] - width * d[k]
         pp, _ = loop_forward_pass(p, v, u, prm.h, prm.m)
         shifted = np.empty_like(u)
         for k in range(u.shape[0] - 1):
