@@ -21,7 +21,7 @@ SCENARIO_NAMES = ("fig5", "reversal-seam")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=SCENARIO_NAMES, default="fig5")
-    parser.add_argument("--controller", choices=["pf", "mpc", "ppf"], default="ppf")
+    parser.add_argument("--controller", choices=["pf", "pf-classic", "mpc", "ppf"], default="ppf")
     parser.add_argument("--trace", type=Path, help="write the trace CSV here")
     parser.add_argument("--plot", type=Path, help="write a PNG of the run here (matplotlib)")
     parser.add_argument(
@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="TOML file with optional [undercarriage] and [controller] tables",
     )
     parser.add_argument("--hold", type=float, help="fig5: seconds each target is held (3)")
+    parser.add_argument(
+        "--rate",
+        type=float,
+        help="loop rate of the closed loop (Hz, 25..500; default 50); the prediction step h "
+        "follows it (h = 1/rate)",
+    )
     parser.add_argument(
         "--compare",
         action="store_true",
@@ -61,10 +67,18 @@ def _load(path: Path | None) -> tuple[Undercarriage, ControllerParams]:
     return uc, params
 
 
+def _sets_h(path: Path | None) -> bool:
+    if path is None:
+        return False
+    table = tomllib.loads(path.read_text(encoding="utf-8")).get("controller", {})
+    return isinstance(table, dict) and "h" in table
+
+
 def run(args: argparse.Namespace) -> int:
     from ppf_driver.core.controllers import ControllerKind, ZoneField
     from ppf_driver.sim.closed_loop import simulate, trace_header, trace_rows
     from ppf_driver.sim.metrics import section_metrics, total_metrics
+    from ppf_driver.sim.plant import PlantParams
     from ppf_driver.sim.scenarios import fig5, scenario_by_name
 
     try:
@@ -75,12 +89,25 @@ def run(args: argparse.Namespace) -> int:
     if args.hold is not None and not (args.hold > 0):
         print(f"ppf-driver simulate: --hold must be > 0, got {args.hold}")
         return 2
+    rate = 50.0 if args.rate is None else args.rate
+    if not (25.0 <= rate <= 500.0):
+        print(f"ppf-driver simulate: --rate must be in [25, 500] Hz, got {rate}")
+        return 2
+    dt = 1.0 / rate
+    if abs(params.h - dt) > 1e-9 * dt and _sets_h(args.config):
+        print(
+            f"ppf-driver simulate: {args.config}: controller.h = {params.h!r} differs from "
+            f"the control period {dt:g} s (--rate {rate:g}); omit h, it follows the rate"
+        )
+        return 2
+    params = params.replace(h=dt)  # the prediction step follows the rate; in range
+    plant = PlantParams.for_period(dt)
     if args.scenario == "fig5" and args.hold is not None:
         scenario = fig5(hold=args.hold)
     else:
         scenario = scenario_by_name(args.scenario, uc.d_max)
     kind = ControllerKind(args.controller)
-    trace = simulate(scenario, kind, params, uc)
+    trace = simulate(scenario, kind, params, uc, plant, dt)
     if args.trace is not None:
         with args.trace.open("w", newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
@@ -103,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
 
         traces = {kind.value: trace}
         if args.compare:
-            traces = {k.value: simulate(scenario, k, params, uc) for k in ControllerKind}
+            traces = {k.value: simulate(scenario, k, params, uc, plant, dt) for k in ControllerKind}
         plot_traces(
             traces,
             zones,

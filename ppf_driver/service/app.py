@@ -402,6 +402,12 @@ class DriverService:
             ],
             "emcy": [str(e) for e in self.driver.emcy_log()[-20:]],
             "commands": self.filter.counters(),
+            # descent events since start: stalls, divergences (by magnitude), current state;
+            # guard_restarts: non-finite results caught after the controller (should stay 0)
+            "controller": {
+                **self.controller.controller.monitor.counters(),
+                "guard_restarts": self.controller.divergences,
+            },
             "configuration": self.config.summary(),
         }
 

@@ -23,6 +23,7 @@ from typing import Any
 
 from ppf_driver.config_tables import check_known_keys
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
+from ppf_driver.core.controllers.params import STUDY_ONLY
 from ppf_driver.core.stability import unstable_laws
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.command_filter import FilterConfig
@@ -148,8 +149,14 @@ def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSet
             ControllerKind(kind) if not isinstance(kind, ControllerKind) else kind
         )
     except ValueError as err:
-        choices = [k.value for k in ControllerKind]
+        choices = [k.value for k in ControllerKind if k not in STUDY_ONLY]
         raise ConfigError(f"{where}.controller: expected one of {choices}, got {kind!r}") from err
+    if values["controller"] in STUDY_ONLY:
+        raise ConfigError(
+            f"{where}.controller = {values['controller'].value!r}: a study baseline only "
+            "(ppf-driver simulate, benchmarks/), the service refuses it: it is not safe on "
+            "arbitrary commands (docs/controllers.md); use 'ppf' or 'pf'"
+        )
     for key in ("telemetry_divisor", "shutdown_zero_cycles"):
         v = values.get(key, getattr(ServiceSettings, key))
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -193,6 +200,29 @@ def _zenoh_from(table: dict[str, Any], where: str, base: Path | None) -> ZenohSe
     return ZenohSettings(**values)
 
 
+def _prediction_step(
+    controller: ControllerParams,
+    table: dict[str, Any],
+    service: ServiceSettings,
+    source: str,
+) -> ControllerParams:
+    """The prediction step follows the loop rate: h = 1/rate_hz when [controller] omits h;
+    an explicit h must equal the period (the receding horizon shifts by one period)."""
+    period = service.period_s
+    if "h" in table and abs(controller.h - period) > 1e-9 * period:
+        raise ConfigError(
+            f"{source}: controller.h = {controller.h!r} differs from the control period "
+            f"{period:g} s (service.rate_hz = {service.rate_hz:g}); omit h, it follows the rate"
+        )
+    try:
+        return controller.replace(h=period)
+    except ValueError as err:
+        raise ConfigError(
+            f"{source}: service.rate_hz = {service.rate_hz:g}: the prediction step h follows "
+            f"the rate and {err}"
+        ) from err
+
+
 def config_from_document(
     doc: dict[str, Any], source: str = "<config>", base: Path | None = None
 ) -> DriverConfig:
@@ -207,9 +237,10 @@ def config_from_document(
             f"{source}: unknown section(s) {unknown}; known: {sorted(_KNOWN_SECTIONS)}"
         )
     hw = hw_config_from_dict(doc, source)
+    controller_table = _table(doc, "controller", source)
     try:
         controller = ControllerParams.from_toml_table(
-            _table(doc, "controller", source), where=f"{source}: controller"
+            controller_table, where=f"{source}: controller"
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err
@@ -241,6 +272,7 @@ def config_from_document(
             + "; ".join(str(law) for law in unstable)
             + " (raise rate_hz, or soften the gains)"
         )
+    controller = _prediction_step(controller, controller_table, service, source)
     zenoh_settings = _zenoh_from(_table(doc, "zenoh", source), f"{source}: zenoh", base)
     return DriverConfig(
         source=source,

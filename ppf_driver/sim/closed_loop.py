@@ -7,6 +7,7 @@ Control period dt (20 ms); the commands of step k are computed from the measurem
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,8 +59,10 @@ def simulate(
     plant_params: PlantParams | None = None,
     dt: float = CONTROL_PERIOD,
     keep_predictions: bool = False,
+    on_finish: Callable[[BaseController], None] | None = None,
 ) -> Trace:
-    """Run `scenario` in closed loop and return the trace."""
+    """Run `scenario` in closed loop and return the trace (on_finish: called with the
+    controller after the run, e.g. to read its descent counters)."""
     uc = undercarriage or Undercarriage.care_o_bot_3()
     prm = params or ControllerParams()
     plant = WheelModulePlant(uc, plant_params, np.full(uc.num_wheels, scenario.start_steer))
@@ -102,6 +105,8 @@ def simulate(
             plant.advance(cmd.steer_rate_cmd, cmd.drive_rate_cmd, dt)
             step_index += 1
             t = step_index * dt
+    if on_finish is not None:
+        on_finish(ctl)
     arrays = {k: np.array(v) for k, v in rows.items()}
     arrays["section"] = arrays["section"].astype(int)
     return Trace(

@@ -46,6 +46,16 @@ class PlantParams:
                 f"delay: must be a multiple of substep {self.substep!r}, got {self.delay!r}"
             )
 
+    @classmethod
+    def for_period(cls, dt: float) -> PlantParams:
+        """The defaults with a substep that divides the control period dt (s): the largest
+        dt/k <= 5 ms; the 10 ms delay rounded to a whole number of those substeps."""
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: must be a finite number > 0, got {dt!r}")
+        base = cls()
+        substep = dt / math.ceil(dt / base.substep - 1e-9)
+        return cls(substep=substep, delay=round(base.delay / substep) * substep)
+
 
 @dataclass(frozen=True)
 class WheelMeasurement:

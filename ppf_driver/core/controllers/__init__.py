@@ -4,6 +4,7 @@
 (`ppf_driver.core.base_controller`) chains it with the rho law and the kinematics.
 """
 
+from ppf_driver.core.controllers.descent import DescentMonitor, DescentState
 from ppf_driver.core.controllers.horizon import (
     HorizonController,
     IcmController,
@@ -13,7 +14,6 @@ from ppf_driver.core.controllers.horizon import (
 )
 from ppf_driver.core.controllers.mpc import MpcController, mpc_cost, mpc_gradient
 from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
-from ppf_driver.core.controllers.descent import DescentMonitor, DescentState
 from ppf_driver.core.controllers.pf import ClassicPfController, PfController
 from ppf_driver.core.controllers.ppf import PpfController, ppf_direction
 from ppf_driver.core.controllers.rho import RhoLaw
@@ -38,10 +38,10 @@ def make_controller(
 
 __all__ = [
     "ClassicPfController",
-    "DescentMonitor",
-    "DescentState",
     "ControllerKind",
     "ControllerParams",
+    "DescentMonitor",
+    "DescentState",
     "HorizonController",
     "IcmController",
     "IcmStep",

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ppf_driver.core.angles import wrap_angle
-
 from ppf_driver.core.controllers.descent import DescentMonitor, DescentState
 from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity

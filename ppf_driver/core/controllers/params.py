@@ -26,6 +26,27 @@ class ControllerKind(enum.Enum):
 _INT_KEYS = frozenset({"horizon", "iterations"})
 _NONNEGATIVE_KEYS = frozenset({"r", "mpc_r", "k_v_star", "eta"})
 
+#: Closed ranges the tests cover (tests/unit/test_convergence.py runs fig5 at their corners:
+#: horizon 4..128, iterations 1..64, loop rates 25..500 Hz with h = the control period);
+#: alpha and mpc_alpha are fractions of the nominal Newton step (`descent`), (0, 1].
+RANGES: dict[str, tuple[float, float]] = {
+    "horizon": (4, 128),
+    "iterations": (1, 64),
+    "h": (0.002, 0.04),
+    "alpha": (0.0, 1.0),
+    "mpc_alpha": (0.0, 1.0),
+    "r": (0.0, 10.0),
+    "mpc_r": (0.0, 10.0),
+    "k_v_star": (0.0, 1000.0),
+    "v_max": (0.0, 2.0 * math.pi),
+}
+
+#: Controllers that are study baselines only: `ppf-driver run` refuses them (simulate and
+#: the benchmarks run them). MPC: its cost has no bound on the steering rate an arbitrary
+#: command sequence demands (docs/controllers.md); classic PF: its unclipped repulsion is
+#: the failure the paper shows.
+STUDY_ONLY = frozenset({ControllerKind.MPC, ControllerKind.PF_CLASSIC})
+
 
 @dataclass(frozen=True)
 class ControllerParams:
@@ -63,8 +84,15 @@ class ControllerParams:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in _INT_KEYS:
-                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                    raise ValueError(f"{f.name}: must be an integer >= 1, got {value!r}")
+                lo, hi = RANGES[f.name]
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(
+                        f"{f.name}: must be an integer in [{lo:g}, {hi:g}], got {value!r}"
+                    )
+                if not lo <= value <= hi:
+                    raise ValueError(
+                        f"{f.name} = {value!r}: outside the tested range [{lo:g}, {hi:g}]"
+                    )
                 continue
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ValueError(f"{f.name}: must be a number, got {value!r}")
@@ -75,6 +103,14 @@ class ControllerParams:
                     raise ValueError(f"{f.name}: must be >= 0, got {value!r}")
             elif value <= 0:
                 raise ValueError(f"{f.name}: must be > 0, got {value!r}")
+            if f.name in RANGES:
+                lo, hi = RANGES[f.name]
+                if value > hi or value < lo:
+                    raise ValueError(
+                        f"{f.name} = {value!r}: outside the tested range "
+                        f"{'(' if lo == 0 and f.name not in _NONNEGATIVE_KEYS else '['}"
+                        f"{lo:g}, {hi:g}]"
+                    )
             object.__setattr__(self, f.name, float(value))
 
     def replace(self, **changes: Any) -> ControllerParams:
