@@ -10,7 +10,7 @@ import pytest
 
 from ppf_driver.core import Undercarriage, twist_from_icm, wheel_states_from_twist
 from ppf_driver.core.base_controller import BaseController, CycleCommand, icm_from_steer_angles
-from ppf_driver.core.controllers import ControllerKind, ControllerParams
+from ppf_driver.core.controllers import ControllerKind, ControllerParams, IcmStep, PpfController
 
 UC = Undercarriage.care_o_bot_3()
 DT = 0.02
@@ -44,7 +44,7 @@ def test_command_shapes(ctl: BaseController) -> None:
         assert getattr(cmd, name).shape == (3,)
     for name in ("steer_target", "steer_rate_demand", "steer_rate_cmd", "rolling_cmd"):
         assert getattr(cmd, name).shape == (4,)
-    n = 0 if ctl.kind is ControllerKind.PF else ctl.params.horizon
+    n = 0 if ctl.kind in (ControllerKind.PF, ControllerKind.PF_CLASSIC) else ctl.params.horizon
     assert cmd.predicted.shape == (n, 2)
     assert np.all(np.abs(cmd.predicted[:, 0]) <= math.pi)
     np.testing.assert_allclose(
@@ -145,8 +145,22 @@ def test_desaturation_scales_the_whole_motion_without_wind_up() -> None:
     assert sum(c.desaturation < 1.0 for c in recover) <= 2
 
 
+class _NanPpf(PpfController):
+    """A PPF whose descent yields NaN every 7th step (what a broken step would do)."""
+
+    calls = 0
+
+    def step(self, p: np.ndarray, v: np.ndarray, p_cmd: np.ndarray) -> IcmStep:
+        self.calls += 1
+        out = super().step(p, v, p_cmd)
+        if self.calls % 7 == 0:
+            return IcmStep(np.full(2, np.nan), np.full_like(out.predicted, np.nan))
+        return out
+
+
 def test_diverging_descent_never_reaches_the_wheels() -> None:
-    ctl = BaseController(UC, ControllerParams(alpha=5.0), ControllerKind.PPF)
+    ctl = BaseController(UC, ControllerParams(), ControllerKind.PPF)
+    ctl.controller = _NanPpf(ctl.zones, ctl.params)
     ctl.reset(np.zeros(4))
     cmds = drive(ctl, (0.0, 0.3, 0.5), 2.0)
     assert ctl.divergences > 0

@@ -1,0 +1,141 @@
+"""The tuning/evaluation protocol of the controller comparison (issue 14).
+
+Sequences: seeded random sequences of held (phi, theta) targets, each outside every zone
+(elliptic distance >= r_0 from every singular point, so every controller can reach it exactly),
+steered directly in the ICM space from (0, 0) as fig5 is. Training sequences and held-out
+sequences come from different seeds; fig5 is held out too.
+
+Score of a run (lower is better): for every move, its settle time, or the hold if it does not
+settle within 0.05 rad before the hold ends, or the hold if any wheel's steering-rate demand
+exceeds the limit during it (a move that violates the limit counts as failed).
+
+Measured slip: per step, the RMS over the wheels of the contact velocity (m/s) that no rigid
+body motion explains: the least-squares twist fitted to every wheel's measured heading and
+rolling rate (2M equations: along the heading, R*rolling = the axis velocity's component plus
+wz*offset; across it, zero), and the residual. Zero while the wheels agree on one ICM.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ppf_driver.core import Undercarriage
+from ppf_driver.core.controllers import ControllerParams, ZoneField
+from ppf_driver.core.validation import FloatArray
+from ppf_driver.core.wheel_modules import rolling_from_drive_rates
+from ppf_driver.sim.closed_loop import Trace
+from ppf_driver.sim.metrics import section_metrics
+from ppf_driver.sim.scenarios import FIG5_HOLD, FIG5_RHO, Scenario, Section, TargetKind
+
+THETA_RANGE = 1.4
+
+
+def random_sequence(
+    rng: np.random.Generator,
+    zones: ZoneField,
+    name: str,
+    targets: int = 4,
+    hold: float = FIG5_HOLD,
+) -> Scenario:
+    """`targets` random (phi, theta) targets outside the zones, each held `hold` s."""
+    sections = [Section("start", hold, (FIG5_RHO, 0.0, 0.0))]
+    while len(sections) <= targets:
+        phi = float(rng.uniform(-math.pi, math.pi))
+        theta = float(rng.uniform(-THETA_RANGE, THETA_RANGE))
+        if float(np.min(zones.distances(np.array([[phi, theta]])))) < zones.r_0:
+            continue
+        sections.append(Section(f"t{len(sections)}", hold, (FIG5_RHO, phi, theta)))
+    return Scenario(
+        name=name,
+        kind=TargetKind.ICM,
+        sections=tuple(sections),
+        choose_antipode=False,
+        description=f"{targets} random targets outside the zones",
+    )
+
+
+def sequences(seed: int, count: int, undercarriage: Undercarriage) -> list[Scenario]:
+    """`count` sequences from one seed (names '<seed>-<i>')."""
+    zones = ZoneField.for_undercarriage(undercarriage, ControllerParams())
+    rng = np.random.default_rng(seed)
+    return [random_sequence(rng, zones, f"seq{seed}-{i}") for i in range(count)]
+
+
+def measured_slip(undercarriage: Undercarriage, trace: Trace) -> FloatArray:
+    """Per step: RMS contact velocity no rigid twist explains (m/s), shape (T,)."""
+    uc = undercarriage
+    s = trace.steer_meas
+    steer_rate = np.gradient(s, trace.t, axis=0) if len(trace.t) > 1 else np.zeros_like(s)
+    rolling = np.array(
+        [
+            rolling_from_drive_rates(uc, d, sr)
+            for d, sr in zip(trace.drive_rate_meas, steer_rate, strict=True)
+        ]
+    )
+    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
+    c, sn = np.cos(s), np.sin(s)
+    m = uc.num_wheels
+    out = np.empty(len(trace.t))
+    for k in range(len(trace.t)):
+        # along the heading: c*vx + sn*vy + wz*(-y*c + x*sn + offset) = R*rolling
+        a_h = np.stack([c[k], sn[k], -y * c[k] + x * sn[k] + uc.wheel_offset], axis=1)
+        # across it: -sn*vx + c*vy + wz*(y*sn + x*c) = 0
+        a_n = np.stack([-sn[k], c[k], y * sn[k] + x * c[k]], axis=1)
+        a = np.concatenate([a_h, a_n])
+        b = np.concatenate([uc.wheel_radius * rolling[k], np.zeros(m)])
+        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+        res = a @ sol - b
+        out[k] = math.sqrt(float(res @ res) / m)
+    return out
+
+
+@dataclass(frozen=True)
+class RunFigures:
+    """One run's figures over its moves (every section after the first)."""
+
+    moves: int
+    unsettled: int
+    violating: int
+    score: float
+    settle_sum: float
+    peak_demand: float
+    reversals: int
+    slip_mean: float
+    slip_peak: float
+    finite: bool
+
+
+def run_figures(trace: Trace, undercarriage: Undercarriage, params: ControllerParams) -> RunFigures:
+    """The protocol's figures of one closed-loop run."""
+    uc = undercarriage
+    zones = ZoneField.for_undercarriage(uc, params)
+    finite = bool(np.all(np.isfinite(trace.icm)) and np.all(np.isfinite(trace.steer_rate_demand)))
+    metrics = section_metrics(trace, zones, uc.max_steer_rate)[1:]
+    hold = float(trace.t[1] - trace.t[0]) * int(np.sum(trace.section == 1))
+    unsettled = violating = reversals = 0
+    score = settle_sum = peak = 0.0
+    for m in metrics:
+        bad_settle = not math.isfinite(m.settle_time)
+        over = m.over_limit_share > 0 or not math.isfinite(m.peak_steer_rate)
+        unsettled += bad_settle
+        violating += over
+        score += hold if (bad_settle or over) else m.settle_time
+        settle_sum += hold if bad_settle else m.settle_time
+        peak = max(peak, m.peak_steer_rate if math.isfinite(m.peak_steer_rate) else math.inf)
+        reversals += m.reversals
+    slip = measured_slip(uc, trace) if finite else np.array([math.inf])
+    return RunFigures(
+        moves=len(metrics),
+        unsettled=unsettled,
+        violating=violating,
+        score=score if finite else math.inf,
+        settle_sum=settle_sum,
+        peak_demand=peak,
+        reversals=reversals,
+        slip_mean=float(np.mean(slip)),
+        slip_peak=float(np.max(slip)),
+        finite=finite,
+    )
