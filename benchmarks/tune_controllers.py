@@ -82,10 +82,7 @@ def evaluate(job: tuple[str, dict[str, float], str, int]) -> dict[str, Any]:
     logging.getLogger("ppf_driver").setLevel(logging.ERROR)
     uc = Undercarriage.care_o_bot_3()
     params = ControllerParams().replace(**changes)
-    if seq_name == "fig5":
-        scenario = fig5()
-    else:
-        scenario = sequences(int(seq_name), index + 1, uc)[index]
+    scenario = fig5() if seq_name == "fig5" else sequences(int(seq_name), index + 1, uc)[index]
     trace = simulate(scenario, ControllerKind(kind_name), params, uc)
     fig = run_figures(trace, uc, params)
     return {

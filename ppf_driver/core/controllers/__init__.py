@@ -1,4 +1,5 @@
-"""The ICM controllers PF (today's and the classic), MPC and PPF (pure numpy): forces on (phi, theta) per step.
+"""The ICM controllers PF (today's and the classic), MPC and PPF (pure numpy): forces on
+(phi, theta) per step.
 
 `make_controller(kind, zones, params)` builds one; `BaseController`
 (`ppf_driver.core.base_controller`) chains it with the rho law and the kinematics.
