@@ -78,6 +78,21 @@ def mpc_preconditioner(
     return np.asarray(np.linalg.inv(hess), dtype=np.float64)
 
 
+#: Stiffness levels of the PPF preconditioners: k_p * 2**i, i = 0 .. CURVATURE_LEVELS-1.
+CURVATURE_LEVELS = 12
+
+
+def curvature_level(
+    stiffness: FloatArray, force_norm: FloatArray, k_p: float, k_v: float, v_max: float
+) -> int:
+    """The preconditioner level for the local curvature: the smallest i with
+    k_p*2**i >= max_k kappa_eff[k] (`curvature_scale`), at most CURVATURE_LEVELS-1."""
+    scale = curvature_scale(stiffness, force_norm, k_p, k_v, v_max)
+    if scale >= 1.0:
+        return 0
+    return min(CURVATURE_LEVELS - 1, math.ceil(math.log2(1.0 / scale) - 1e-12))
+
+
 def curvature_scale(
     stiffness: FloatArray, force_norm: FloatArray, k_p: float, k_v: float, v_max: float
 ) -> float:

@@ -96,9 +96,10 @@ class IcmController(abc.ABC):
 class HorizonController(IcmController):
     """Receding-horizon preconditioned descent on u (N, 2) with warm start (MPC and PPF).
 
-    Each iteration: u <- u - alpha*c*P^-1 g, with P^-1 from `preconditioner` and c the
-    `curvature` scale (see `descent`); then the monitor judges the result and, on a stall or
-    divergence, the PF law replaces the force and the warm start is cleared.
+    Each iteration: u <- u - alpha*P^-1 g, with P^-1 from `step_matrix` (the nominal
+    `preconditioner`, or for PPF one for the local curvature, see `descent`); then the
+    monitor judges the result and, on a stall or divergence, the PF law replaces the force
+    and the warm start is cleared.
     """
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
@@ -128,9 +129,9 @@ class HorizonController(IcmController):
     def preconditioner(self) -> FloatArray:
         """P^-1 (N, N) of the nominal model (constant; `descent`)."""
 
-    def curvature(self, p: FloatArray, p_cmd: FloatArray) -> float:
-        """Step scale in (0, 1] from the local curvature along the predicted p (N+1, 2)."""
-        return 1.0
+    def step_matrix(self, p: FloatArray, p_cmd: FloatArray) -> FloatArray:
+        """P^-1 (N, N) for the local curvature along the predicted p (N+1, 2)."""
+        return self._precond
 
     @abc.abstractmethod
     def gradient(
@@ -151,7 +152,7 @@ class HorizonController(IcmController):
         for _ in range(int(self.params.iterations)):  # iterations, not the horizon
             pv = model @ x
             g = self.gradient(pv[: n + 1], pv[n + 1 :], u, p_cmd)
-            u -= (alpha * self.curvature(pv[: n + 1], p_cmd)) * (self._precond @ g)
+            u -= alpha * (self.step_matrix(pv[: n + 1], p_cmd) @ g)
         pv = model @ x
         return self.finish(p, v, p_cmd, u, pv[1 : n + 1], pv[n + 2 :])
 

@@ -15,7 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ppf_driver.core.controllers.descent import curvature_scale, ppf_preconditioner
+from ppf_driver.core.controllers.descent import (
+    CURVATURE_LEVELS,
+    curvature_level,
+    ppf_preconditioner,
+)
 from ppf_driver.core.controllers.horizon import (
     HorizonController,
     IcmStep,
@@ -72,9 +76,16 @@ class PpfController(HorizonController):
         g1 = params.k_v * (g2 @ v_rows)
         g1[:, :n] += params.r * np.eye(n)
         self._g1, self._g2 = g1, g2
-        # the step alpha*P^-1 @ g as two products: P1 @ x - P2 @ (k_v*v_bar)
-        self._p1 = self.alpha * self._precond @ g1
-        self._p2 = self.alpha * self._precond @ g2
+        # the step alpha*P^-1 @ g as two products: P1 @ x - P2 @ (k_v*v_bar), one pair per
+        # curvature level (P built with the stiffness k_p*2**i in place of k_p)
+        self._levels = [
+            ppf_preconditioner(
+                n, h, m, params.k_p * 2.0**i, params.k_v, params.r, self._pu, self._vu
+            )
+            for i in range(CURVATURE_LEVELS)
+        ]
+        self._p1 = [self.alpha * pre @ g1 for pre in self._levels]
+        self._p2 = [self.alpha * pre @ g2 for pre in self._levels]
         self._v_rows = v_rows[1:]
         period = np.full(2 * (n + 1), zones.s_period)
         period[n + 1 :] *= params.k_p  # the attraction rows carry k_p
@@ -87,16 +98,17 @@ class PpfController(HorizonController):
             prm.horizon, prm.h, prm.m, prm.k_p, prm.k_v, prm.r, self._pu, self._vu
         )
 
-    def curvature(self, p: FloatArray, p_cmd: FloatArray) -> float:
+    def step_matrix(self, p: FloatArray, p_cmd: FloatArray) -> FloatArray:
         prm = self.params
         force = self.zones.force(p, p_cmd, prm.k_p)
-        return curvature_scale(
+        level = curvature_level(
             prm.k_p + self.zones.stiffness(p),
             np.sqrt(np.einsum("kc,kc->k", force, force)),
             prm.k_p,
             prm.k_v,
             prm.v_max,
         )
+        return self._levels[level]
 
     def gradient(
         self, p: FloatArray, v: FloatArray, u: FloatArray, p_cmd: FloatArray
@@ -131,11 +143,9 @@ class PpfController(HorizonController):
             force += out[n1:]  # F*(1/a, 1/b)
             norm = np.sqrt((force * force) @ zones.s_ab2)  # |F| in rad units
             force *= (limit / np.maximum(norm, limit))[:, None]  # k_v*v_bar, scaled
-            scale = curvature_scale(stiff + prm.k_p, norm, prm.k_p, prm.k_v, prm.v_max)
-            step = self._p1 @ x
-            step -= self._p2 @ force
-            if scale != 1.0:
-                step *= scale
+            level = curvature_level(stiff + prm.k_p, norm, prm.k_p, prm.k_v, prm.v_max)
+            step = self._p1[level] @ x
+            step -= self._p2[level] @ force
             u -= step
         z = self._tracking[1:n1] @ x
         w = self._v_rows @ x

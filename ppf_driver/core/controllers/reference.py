@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ppf_driver.core.angles import wrap_angle
-from ppf_driver.core.controllers.descent import ppf_preconditioner
+from ppf_driver.core.controllers.descent import CURVATURE_LEVELS, ppf_preconditioner
 from ppf_driver.core.controllers.params import ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 from ppf_driver.core.validation import FloatArray
@@ -115,9 +115,12 @@ class LoopPpfController:
             unit[i, 0] = 1.0
             pp, vv = loop_forward_pass(np.zeros(2), np.zeros(2), unit, params.h, params.m)
             pu[:, i], vu[:, i] = pp[1:, 0], vv[1:, 0]
-        self._precond = ppf_preconditioner(
-            n, params.h, params.m, params.k_p, params.k_v, params.r, pu, vu
-        )
+        self._levels = [
+            ppf_preconditioner(
+                n, params.h, params.m, params.k_p * 2.0**i, params.k_v, params.r, pu, vu
+            )
+            for i in range(CURVATURE_LEVELS)
+        ]
 
     def step(
         self, p: FloatArray, v: FloatArray, p_cmd: FloatArray
@@ -127,11 +130,16 @@ class LoopPpfController:
         for _ in range(int(prm.iterations)):
             pp, vv = loop_forward_pass(p, v, u, prm.h, prm.m)
             g = loop_ppf_direction(self.zones, prm, pp, vv, u, p_cmd)
-            width = prm.alpha * loop_curvature_scale(self.zones, prm, pp, p_cmd)
+            scale = loop_curvature_scale(self.zones, prm, pp, p_cmd)
+            level = 0
+            while level < CURVATURE_LEVELS - 1 and 2.0**level * scale < 1.0 - 1e-12:
+                level += 1
+            pre = self._levels[level]
+            width = prm.alpha
             d = np.zeros_like(g)
             for k in range(u.shape[0]):
                 for j in range(u.shape[0]):
-                    d[k] += self._precond[k, j] * g[j]
+                    d[k] += pre[k, j] * g[j]
             for k in range(u.shape[0]):
                 u[k] = u[k] - width * d[k]
         pp, _ = loop_forward_pass(p, v, u, prm.h, prm.m)
