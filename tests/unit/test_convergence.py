@@ -3,7 +3,8 @@
 fig5 (3 s holds, closed loop with the wheel-module plant, 10 ms measurement delay) settles every
 target within 0.05 rad before its hold ends, theta stays within +-pi/2 and nothing is ever
 non-finite, for horizon 4..128, iterations 1..64 and loop rates 25..500 Hz (one knob changed at
-a time from the defaults; the prediction step follows the rate), and no stall.
+a time from the defaults; the prediction step follows the rate), without a stall or
+divergence (the monitor's fallback is never needed).
 `benchmarks/bench_convergence.py` prints the same matrix as a table.
 """
 
@@ -35,9 +36,7 @@ def test_fig5_settles_every_target(case: ConvergenceCase) -> None:
     for arr in (trace.icm, trace.icm_rate, trace.steer_rate_demand, trace.steer_rate_servo):
         assert np.all(np.isfinite(arr)), case.name
     assert np.all(np.abs(trace.icm[:, 2]) <= math.pi / 2), case.name
-    # A divergence by magnitude is caught and the PF fallback takes that step (at 25 Hz the
-    # benchmark shows a few); the run must still settle, which is asserted above.
-    assert result.counters["stalls"] == 0, result.counters
+    assert result.counters["divergences"] == 0 and result.counters["stalls"] == 0, result.counters
 
 
 def test_the_matrix_is_the_issues() -> None:

@@ -252,3 +252,29 @@ def test_simulate_runs_the_classic_pf(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["simulate", "--controller", "pf-classic", "--hold", "1"]) == 0
     assert "fig5 / pf-classic" in capsys.readouterr().out
     assert ControllerKind("pf-classic") is ControllerKind.PF_CLASSIC
+
+
+def test_trust_rule_keeps_the_plan_from_speeding_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fast start (8 rad/s, above the trust bound 2*v_max) with a long horizon: the full
+    nominal step would plan faster still; the line search by magnitude halves it."""
+    import ppf_driver.core.controllers.ppf as ppf_module
+    from ppf_driver.core.controllers.descent import TRUST_SPEED_FACTOR
+
+    prm = ControllerParams(horizon=128, r=0.0)
+    zones = ZoneField.for_undercarriage(UC, prm)
+    p, v = np.array([2.40069737, 0.34052888]), np.array([-7.66036032, 2.31567745])
+    pc = np.array([1.73080637, 0.15976894])
+
+    def plan(trust_factor: float) -> tuple[DescentState, float]:
+        monkeypatch.setattr(ppf_module, "TRUST_SPEED_FACTOR", trust_factor)
+        ctl = PpfController(zones, prm)
+        res = ctl.step(p, v, pc)  # from a zero warm start: the plan before the step is v
+        u = np.vstack([res.force[None, :], ctl.warm_start[:-1]])  # the plan's inputs
+        return res.state, float(np.max(np.hypot(*forward_pass(p, v, u, prm.h, prm.m)[1].T)))
+
+    start = float(np.hypot(*v))
+    state, _ = plan(math.inf)  # no trust bound
+    assert state is DescentState.DIVERGED  # the full step plans beyond 4*v_max
+    state, peak = plan(TRUST_SPEED_FACTOR)
+    assert state is DescentState.OK
+    assert peak <= max(start, TRUST_SPEED_FACTOR * prm.v_max) + 1e-9

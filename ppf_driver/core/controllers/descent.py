@@ -1,5 +1,5 @@
 """What makes the receding-horizon descent converge for any horizon, loop rate and iteration
-count: a step normalised by the horizon and the local curvature, and a monitor that detects
+count: a step normalised by the horizon, a line search by magnitude, and a monitor that detects
 stall and divergence by magnitude.
 
 Step width. The plain descent `u <- u - alpha*g` has a stable alpha that shrinks roughly as
@@ -13,11 +13,18 @@ only), which is constant for a given (N, h, m) and precomputed:
 
 (Vu, Pu: the u-blocks of the prediction matrix, rows 1..N). alpha is then dimensionless:
 alpha = 1 is the Newton step of the nominal model (which solves it in one iteration). The
-local curvature enters as a scalar `curvature_scale` <= 1: the nominal stiffness k_p over the
-largest local stiffness of the clipped equilibrium velocity along the predicted path (the zones'
-second derivative, reduced by the v_max clip where the force saturates). The fixed point of the
-iteration (the controller's decision once converged) is the paper's: any invertible P has the
-same zeros of g.
+fixed point of the iteration (the controller's decision once converged) is the paper's: any
+invertible P has the same zeros of g.
+
+Local curvature. The zones' curvature is far larger than k_p near a singular point, but the
+v_max clip bounds the derivative of the equilibrium velocity there (|dv_bar/dp| <=
+v_max*|dF/dp|/|F|), so the nominal step stays stable. What remains is handled per
+iteration by a line search by magnitude: a step that would take the plan's peak speed above
+TRUST_SPEED_FACTOR*v_max, and above where it was, is halved (at most TRUST_HALVINGS times).
+MPC instead searches along its step for an Armijo decrease of its true cost. (A step scaled
+by the zones' local stiffness, and a preconditioner rebuilt with it, were both tried and
+measured worse: the first froze the descent next to a singular point and let the ICM run
+through it, the second amplified the plan's high frequencies; docs/controllers.md.)
 
 Monitor (`DescentMonitor`). Divergence: a non-finite value, or a predicted ICM speed above
 `DIVERGENCE_SPEED_FACTOR * v_max` (the equilibrium velocity is clipped to v_max, so a plan far
@@ -38,6 +45,12 @@ import numpy as np
 
 from ppf_driver.core.validation import FloatArray
 
+#: Trust rule of each iteration (a line search by magnitude): a step that takes the plan's
+#: peak speed above TRUST_SPEED_FACTOR*v_max, and higher than before the step, is halved,
+#: at most TRUST_HALVINGS times (the nominal Newton step knows nothing of a zone the new plan
+#: runs into).
+TRUST_SPEED_FACTOR = 2.0
+TRUST_HALVINGS = 8
 #: A predicted ICM speed above this many v_max counts as a divergence.
 DIVERGENCE_SPEED_FACTOR = 4.0
 #: The commanded ICM counts as at rest below this share of v_max ...
@@ -78,32 +91,11 @@ def mpc_preconditioner(
     return np.asarray(np.linalg.inv(hess), dtype=np.float64)
 
 
-#: Stiffness levels of the PPF preconditioners: k_p * 2**i, i = 0 .. CURVATURE_LEVELS-1.
-CURVATURE_LEVELS = 12
-
-
-def curvature_level(
-    stiffness: FloatArray, force_norm: FloatArray, k_p: float, k_v: float, v_max: float
-) -> int:
-    """The preconditioner level for the local curvature: the smallest i with
-    k_p*2**i >= max_k kappa_eff[k] (`curvature_scale`), at most CURVATURE_LEVELS-1."""
-    scale = curvature_scale(stiffness, force_norm, k_p, k_v, v_max)
-    if scale >= 1.0:
-        return 0
-    return min(CURVATURE_LEVELS - 1, math.ceil(math.log2(1.0 / scale) - 1e-12))
-
-
-def curvature_scale(
-    stiffness: FloatArray, force_norm: FloatArray, k_p: float, k_v: float, v_max: float
-) -> float:
-    """min(1, k_p / max_k kappa_eff[k]): kappa_eff = stiffness*min(1, k_v*v_max/|F|) per
-    predicted point (the clip removes the radial part of the stiffness where F saturates)."""
-    limit = k_v * v_max
-    eff = stiffness * (limit / np.maximum(force_norm, limit))
-    peak = float(np.max(eff)) if eff.size else k_p
-    if not math.isfinite(peak) or peak <= k_p:
-        return 1.0
-    return k_p / peak
+def peak_speed(v: FloatArray, weights: FloatArray | None = None) -> float:
+    """max_k |v[k]| of velocities (K, 2); weights (2,): squared scales of scaled velocities."""
+    sq = v * v
+    total = sq @ weights if weights is not None else sq.sum(axis=1)
+    return math.sqrt(float(np.max(total, initial=0.0)))
 
 
 class DescentMonitor:

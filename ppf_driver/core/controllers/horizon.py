@@ -17,7 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ppf_driver.core.angles import wrap_angle
-from ppf_driver.core.controllers.descent import DescentMonitor, DescentState
+from ppf_driver.core.controllers.descent import (
+    TRUST_HALVINGS,
+    TRUST_SPEED_FACTOR,
+    DescentMonitor,
+    DescentState,
+    peak_speed,
+)
 from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 from ppf_driver.core.validation import FloatArray
@@ -96,10 +102,10 @@ class IcmController(abc.ABC):
 class HorizonController(IcmController):
     """Receding-horizon preconditioned descent on u (N, 2) with warm start (MPC and PPF).
 
-    Each iteration: u <- u - alpha*P^-1 g, with P^-1 from `step_matrix` (the nominal
-    `preconditioner`, or for PPF one for the local curvature, see `descent`); then the
-    monitor judges the result and, on a stall or divergence, the PF law replaces the force
-    and the warm start is cleared.
+    Each iteration: u <- u - alpha*P^-1 g with P^-1 from `preconditioner` (the nominal
+    model's, see `descent`), halved while it would make the plan's peak speed exceed the
+    trust bound; then the monitor judges the result and, on a stall or divergence, the PF law
+    replaces the force and the warm start is cleared.
     """
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
@@ -129,10 +135,6 @@ class HorizonController(IcmController):
     def preconditioner(self) -> FloatArray:
         """P^-1 (N, N) of the nominal model (constant; `descent`)."""
 
-    def step_matrix(self, p: FloatArray, p_cmd: FloatArray) -> FloatArray:
-        """P^-1 (N, N) for the local curvature along the predicted p (N+1, 2)."""
-        return self._precond
-
     @abc.abstractmethod
     def gradient(
         self, p: FloatArray, v: FloatArray, u: FloatArray, p_cmd: FloatArray
@@ -149,10 +151,22 @@ class HorizonController(IcmController):
         x[n] = p
         x[n + 1] = v
         u = x[:n]
+        trust = TRUST_SPEED_FACTOR * self.params.v_max
         for _ in range(int(self.params.iterations)):  # iterations, not the horizon
             pv = model @ x
             g = self.gradient(pv[: n + 1], pv[n + 1 :], u, p_cmd)
-            u -= alpha * (self.step_matrix(pv[: n + 1], p_cmd) @ g)
+            before = peak_speed(pv[n + 1 :])
+            step = alpha * (self._precond @ g)
+            u -= step
+            for tries in range(TRUST_HALVINGS + 1):
+                top = peak_speed(model[n + 1 :] @ x)
+                if top <= trust or top <= before:
+                    break
+                if tries == TRUST_HALVINGS:
+                    u += step  # no step passes: keep the iterate
+                else:
+                    step *= 0.5
+                    u += step
         pv = model @ x
         return self.finish(p, v, p_cmd, u, pv[1 : n + 1], pv[n + 2 :])
 

@@ -16,8 +16,9 @@ from __future__ import annotations
 import numpy as np
 
 from ppf_driver.core.controllers.descent import (
-    CURVATURE_LEVELS,
-    curvature_level,
+    TRUST_HALVINGS,
+    TRUST_SPEED_FACTOR,
+    peak_speed,
     ppf_preconditioner,
 )
 from ppf_driver.core.controllers.horizon import (
@@ -76,17 +77,11 @@ class PpfController(HorizonController):
         g1 = params.k_v * (g2 @ v_rows)
         g1[:, :n] += params.r * np.eye(n)
         self._g1, self._g2 = g1, g2
-        # the step alpha*P^-1 @ g as two products: P1 @ x - P2 @ (k_v*v_bar), one pair per
-        # curvature level (P built with the stiffness k_p*2**i in place of k_p)
-        self._levels = [
-            ppf_preconditioner(
-                n, h, m, params.k_p * 2.0**i, params.k_v, params.r, self._pu, self._vu
-            )
-            for i in range(CURVATURE_LEVELS)
-        ]
-        self._p1 = [self.alpha * pre @ g1 for pre in self._levels]
-        self._p2 = [self.alpha * pre @ g2 for pre in self._levels]
+        # the step alpha*P^-1 @ g as two products: P1 @ x - P2 @ (k_v*v_bar)
+        self._p1 = self.alpha * self._precond @ g1
+        self._p2 = self.alpha * self._precond @ g2
         self._v_rows = v_rows[1:]
+        self._v_all = v_rows
         period = np.full(2 * (n + 1), zones.s_period)
         period[n + 1 :] *= params.k_p  # the attraction rows carry k_p
         self._period = period
@@ -98,18 +93,6 @@ class PpfController(HorizonController):
             prm.horizon, prm.h, prm.m, prm.k_p, prm.k_v, prm.r, self._pu, self._vu
         )
 
-    def step_matrix(self, p: FloatArray, p_cmd: FloatArray) -> FloatArray:
-        prm = self.params
-        force = self.zones.force(p, p_cmd, prm.k_p)
-        level = curvature_level(
-            prm.k_p + self.zones.stiffness(p),
-            np.sqrt(np.einsum("kc,kc->k", force, force)),
-            prm.k_p,
-            prm.k_v,
-            prm.v_max,
-        )
-        return self._levels[level]
-
     def gradient(
         self, p: FloatArray, v: FloatArray, u: FloatArray, p_cmd: FloatArray
     ) -> FloatArray:
@@ -119,8 +102,8 @@ class PpfController(HorizonController):
         """The fused form of `HorizonController.step` with `ppf_direction` (same result).
 
         Scaled coordinates z = p*(1/a, 1/b) (the zones are circles there); per iteration one
-        product gives the prediction and the attraction, one the zone coefficients and
-        stiffness, two the preconditioned step: about 40 array operations, none of them over k.
+        product gives the prediction and the attraction, one the zone coefficients, two
+        the preconditioned step, one the trust check: about 35 array operations, none over k.
         """
         prm, zones = self.params, self.zones
         n = prm.horizon
@@ -133,20 +116,32 @@ class PpfController(HorizonController):
         x[n + 1] = v * inv_ab
         x[n + 2] = p_cmd * inv_ab
         u = x[:n]
+        trust = TRUST_SPEED_FACTOR * prm.v_max
+        ab2 = zones.s_ab2
+        v_all = self._v_all
         for _ in range(int(prm.iterations)):  # iterations, not the horizon
+            before = peak_speed(v_all @ x, ab2)
             out = self._tracking @ x
             # phi of z and of k_p*(zc - z): wrap both at once (wrap_angle's job, in the
             # scaled units of each row; three ufuncs instead of its five)
             phi = out[:, 0]
             phi -= self._period * np.rint(phi * self._inv_period)
-            force, stiff = zones.scaled_repulsion_and_stiffness(out[:n1])
+            force = zones.scaled_repulsion(out[:n1])
             force += out[n1:]  # F*(1/a, 1/b)
             norm = np.sqrt((force * force) @ zones.s_ab2)  # |F| in rad units
             force *= (limit / np.maximum(norm, limit))[:, None]  # k_v*v_bar, scaled
-            level = curvature_level(stiff + prm.k_p, norm, prm.k_p, prm.k_v, prm.v_max)
-            step = self._p1[level] @ x
-            step -= self._p2[level] @ force
+            step = self._p1 @ x
+            step -= self._p2 @ force
             u -= step
+            for tries in range(TRUST_HALVINGS + 1):
+                top = peak_speed(v_all @ x, ab2)
+                if top <= trust or top <= before:
+                    break
+                if tries == TRUST_HALVINGS:
+                    u += step  # no step passes: keep the iterate
+                else:
+                    step *= 0.5
+                    u += step
         z = self._tracking[1:n1] @ x
         w = self._v_rows @ x
         u *= zones.s_ab

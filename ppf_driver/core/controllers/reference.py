@@ -10,7 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 from ppf_driver.core.angles import wrap_angle
-from ppf_driver.core.controllers.descent import CURVATURE_LEVELS, ppf_preconditioner
+from ppf_driver.core.controllers.descent import (
+    TRUST_HALVINGS,
+    TRUST_SPEED_FACTOR,
+    ppf_preconditioner,
+)
 from ppf_driver.core.controllers.params import ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 from ppf_driver.core.validation import FloatArray
@@ -84,21 +88,6 @@ def loop_mpc_gradient(
     return g
 
 
-def loop_curvature_scale(
-    zones: ZoneField, params: ControllerParams, p: FloatArray, p_cmd: FloatArray
-) -> float:
-    """`descent.curvature_scale` of the points p (N+1, 2), one point at a time."""
-    prm = params
-    limit = prm.k_v * prm.v_max
-    peak = prm.k_p
-    for k in range(p.shape[0]):
-        force = zones.force(p[k : k + 1], p_cmd, prm.k_p)[0]
-        norm = float(np.hypot(force[0], force[1]))
-        stiff = prm.k_p + float(zones.stiffness(p[k : k + 1])[0])
-        peak = max(peak, stiff * limit / max(norm, limit))
-    return prm.k_p / peak
-
-
 class LoopPpfController:
     """PPF step with loops over the horizon (same warm start, preconditioned step and
     receding horizon; no stall/divergence monitor)."""
@@ -115,12 +104,9 @@ class LoopPpfController:
             unit[i, 0] = 1.0
             pp, vv = loop_forward_pass(np.zeros(2), np.zeros(2), unit, params.h, params.m)
             pu[:, i], vu[:, i] = pp[1:, 0], vv[1:, 0]
-        self._levels = [
-            ppf_preconditioner(
-                n, params.h, params.m, params.k_p * 2.0**i, params.k_v, params.r, pu, vu
-            )
-            for i in range(CURVATURE_LEVELS)
-        ]
+        self._precond = ppf_preconditioner(
+            n, params.h, params.m, params.k_p, params.k_v, params.r, pu, vu
+        )
 
     def step(
         self, p: FloatArray, v: FloatArray, p_cmd: FloatArray
@@ -130,18 +116,25 @@ class LoopPpfController:
         for _ in range(int(prm.iterations)):
             pp, vv = loop_forward_pass(p, v, u, prm.h, prm.m)
             g = loop_ppf_direction(self.zones, prm, pp, vv, u, p_cmd)
-            scale = loop_curvature_scale(self.zones, prm, pp, p_cmd)
-            level = 0
-            while level < CURVATURE_LEVELS - 1 and 2.0**level * scale < 1.0 - 1e-12:
-                level += 1
-            pre = self._levels[level]
+            pre = self._precond
             width = prm.alpha
             d = np.zeros_like(g)
             for k in range(u.shape[0]):
                 for j in range(u.shape[0]):
                     d[k] += pre[k, j] * g[j]
+            before = max(float(np.hypot(*vv[k])) for k in range(vv.shape[0]))
+            trial = u.copy()
             for k in range(u.shape[0]):
-                u[k] = u[k] - width * d[k]
+                trial[k] = u[k] - width * d[k]
+            for tries in range(TRUST_HALVINGS + 1):
+                _, vt = loop_forward_pass(p, v, trial, prm.h, prm.m)
+                top = max(float(np.hypot(*vt[k])) for k in range(vt.shape[0]))
+                if top <= TRUST_SPEED_FACTOR * prm.v_max or top <= before:
+                    break
+                width = 0.0 if tries == TRUST_HALVINGS else 0.5 * width
+                for k in range(u.shape[0]):
+                    trial[k] = u[k] - width * d[k]
+            u = trial
         pp, _ = loop_forward_pass(p, v, u, prm.h, prm.m)
         shifted = np.empty_like(u)
         for k in range(u.shape[0] - 1):

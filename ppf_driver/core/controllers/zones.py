@@ -120,17 +120,6 @@ class ZoneField:
         excess = np.maximum(1.0 / r - 1.0 / self.r_0, 0.0)
         return np.asarray(self.eta * np.sum(excess**2, axis=1), dtype=np.float64)
 
-    def stiffness(self, p: ArrayLike) -> FloatArray:
-        """An upper bound of |Hessian of sum_j U_j| at points p (K, 2) (1/rad^2 units): the sum
-        over zones of d^2U/dr^2 = 2*eta/r^4 + 4*eta*(1/r - 1/r_0)/r^3 (r < r_0), divided by
-        min(a, b)^2 (the elliptic scaling): shape (K,)."""
-        r = np.maximum(self.distances(p), MIN_DISTANCE)
-        inside = r < self.r_0
-        d2 = np.where(
-            inside, 2.0 * self.eta / r**4 + 4.0 * self.eta * (1.0 / r - 1.0 / self.r_0) / r**3, 0.0
-        )
-        return np.asarray(np.sum(d2, axis=1) / min(self.a, self.b) ** 2, dtype=np.float64)
-
     # ------------------------------------------------------------------ hot path
     def zone_coefficients(self, z: FloatArray) -> FloatArray:
         """max(0, 1/r - 1/r_0)/r^3 against every image, (K, 3J), for scaled points z (K, 2)
@@ -145,27 +134,6 @@ class ZoneField:
         inv3 *= inv
         coef *= inv3
         return coef
-
-    def scaled_repulsion_and_stiffness(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """`scaled_repulsion` and `stiffness` of the same scaled, wrapped points z (K, 2) from
-        one distance product: shapes (K, 2) and (K,)."""
-        q = z @ self.s_images_m2t
-        q += self.s_images_sq
-        q += np.einsum("kc,kc->k", z, z)[:, None]
-        inv = 1.0 / np.sqrt(np.maximum(q, MIN_DISTANCE**2))
-        excess = inv - 1.0 / self.r_0
-        np.maximum(excess, 0.0, out=excess)
-        inv3 = inv * inv
-        inv3 *= inv
-        coef = excess * inv3
-        # d^2U/dr^2 = 2 eta/r^4 + 4 eta (1/r - 1/r_0)/r^3 inside r_0 (excess > 0 there)
-        d2 = (excess > 0.0) * (inv3 * inv) * 2.0 + 4.0 * coef
-        stiff = d2.sum(axis=1) * (self.eta / min(self.a, self.b) ** 2)
-        sums = coef @ self.s_images_one
-        rep = z * sums[:, 2:]
-        rep -= sums[:, :2]
-        rep *= self.s_force_scale
-        return rep, stiff
 
     def scaled_repulsion(self, z: FloatArray) -> FloatArray:
         """-grad U in scaled coordinates, times (1/a^2, 1/b^2): the repulsive part of the scaled
