@@ -54,9 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--controller",
-        choices=["ppf", "mpc", "pf"],
+        choices=["ppf", "pf"],
         default=None,
-        help="override [service].controller",
+        help="override [service].controller (mpc and pf-classic are study baselines: simulate)",
     )
     parser.add_argument(
         "--teleop", action="store_true", help="enable the dashboard's browser teleop pad"

@@ -71,11 +71,11 @@ class ControllerParams:
     horizon: int = 32
     iterations: int = 4
     h: float = 0.02
-    alpha: float = 1.0
-    r: float = 0.3
-    mpc_alpha: float = 1.0
-    mpc_r: float = 1.0
-    k_v_star: float = 0.0
+    alpha: float = 0.6868
+    r: float = 0.0173
+    mpc_alpha: float = 0.3311
+    mpc_r: float = 0.0195
+    k_v_star: float = 419.8444
     rho_stiffness: float = 16.0
     rho_damping: float = 4.0
     rho_mass: float = 0.2
