@@ -64,5 +64,18 @@ def test_config_rejects_a_rate_too_low_for_the_gains() -> None:
     servo.update(virtual_mass=servo["virtual_mass"] * s**2, damping=servo["damping"] * s)
     doc["undercarriage"] = {**doc["undercarriage"], "steer_servo": servo}
     doc["controller"] = {"rho_mass": 0.2 * s**2, "rho_damping": 4.0 * s}
+    # ... the stability check passes; what refuses 10 Hz now is the controller's tested range
+    # (its prediction step follows the rate; fig5 converges from 25 Hz up).
+    with pytest.raises(ConfigError, match=r"rate_hz = 10: the prediction step h.*h = 0.1"):
+        config_from_document(doc, "scaled.toml")
+    doc["service"]["rate_hz"] = 25.0
+    s = 2.0
+    doc["undercarriage"]["steer_servo"] = {
+        **servo,
+        "virtual_mass": servo["virtual_mass"] / 25.0 * s**2,
+        "damping": servo["damping"] / 5.0 * s,
+    }
+    doc["controller"] = {"rho_mass": 0.2 * s**2, "rho_damping": 4.0 * s}
     config = config_from_document(doc, "scaled.toml")
-    assert np.isclose(config.service.rate_hz, 10.0)
+    assert np.isclose(config.service.rate_hz, 25.0)
+    assert np.isclose(config.controller.h, 0.04)

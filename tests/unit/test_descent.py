@@ -260,7 +260,7 @@ def test_trust_rule_keeps_the_plan_from_speeding_up(monkeypatch: pytest.MonkeyPa
     import ppf_driver.core.controllers.ppf as ppf_module
     from ppf_driver.core.controllers.descent import TRUST_SPEED_FACTOR
 
-    prm = ControllerParams(horizon=128, r=0.0)
+    prm = ControllerParams(horizon=128, r=0.0, alpha=1.0)
     zones = ZoneField.for_undercarriage(UC, prm)
     p, v = np.array([2.40069737, 0.34052888]), np.array([-7.66036032, 2.31567745])
     pc = np.array([1.73080637, 0.15976894])

@@ -213,7 +213,7 @@ def test_simulate_command_reports_bad_config(
 def test_bench_command_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--json", "--samples", "20", "--horizons", "16"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-    assert {x["controller"] for x in lines} == {"pf", "mpc", "ppf"}
+    assert {x["controller"] for x in lines} == {"pf", "pf-classic", "mpc", "ppf"}
     for x in lines:
         assert x["horizon"] == 16 and x["iterations"] == 4
         assert 0 < x["median_us"] <= x["p99_us"]
