@@ -17,7 +17,7 @@ import numpy as np
 from ppf_driver.core.controllers import ZoneField
 from ppf_driver.sim.closed_loop import Trace
 
-_COLOURS = {"pf": "tab:red", "mpc": "tab:blue", "ppf": "tab:green"}
+_COLOURS = {"pf": "tab:red", "pf-classic": "tab:purple", "mpc": "tab:blue", "ppf": "tab:green"}
 
 
 def _split_at_seam(phi: np.ndarray, theta: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
