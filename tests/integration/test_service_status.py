@@ -52,6 +52,13 @@ def test_status_answers_configuration_health_and_drives(rig: Rig) -> None:
     assert all(d["state"] == "enabled" for d in drives), drives
     assert all(0 <= d["heartbeat_age"] < 5 and 0 <= d["feedback_age"] < 5 for d in drives)
     assert set(status["commands"]) >= {"accepted", "rejected_malformed", "rejected_non_finite"}
+    # the descent monitor's counters (issue 14): nothing stalled or diverged at rest
+    assert status["controller"] == {
+        "stalls": 0,
+        "divergences": 0,
+        "state": "ok",
+        "guard_restarts": 0,
+    }
     assert status["zenoh"]["keys"]["cmd_vel"] == "ppf/cmd_vel"
 
     # The snapshot follows the loop: a command shows in the counters and the cycle count grows.
