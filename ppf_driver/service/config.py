@@ -52,7 +52,8 @@ _KNOWN_SECTIONS = {
 class ServiceSettings:
     """[service]: the control loop and what it publishes.
 
-    rate_hz: loop rate (Hz, 1..1000). controller: "ppf" | "mpc" | "pf".
+    rate_hz: loop rate (Hz, 1..1000; the controller's h = 1/rate must lie in 2..40 ms).
+    controller: "ppf" | "pf" (the STUDY_ONLY kinds are refused).
     telemetry_divisor: publish ppf/state and ppf/odom every n-th cycle.
     start_timeout_s: bring-up time allowed for the drives.
     shutdown_zero_cycles: cycles of zero command on SIGTERM before quick stop and disable
