@@ -63,6 +63,15 @@ BENCHMARKS: tuple[Bench, ...] = (
         short=("--samples", "500", "--blocks", "4"),
     ),
     Bench(
+        "bench_convergence.py",
+        "PPF convergence matrix: fig5 over horizon, iterations and loop rate",
+    ),
+    Bench(
+        "tune_controllers.py",
+        "the four controllers tuned with one budget, compared on held-out sequences",
+        short=("--budget", "2", "--train", "1", "--heldout", "1", "--quick"),
+    ),
+    Bench(
         "bench_zenoh.py",
         "Zenoh edge: decode, put, put -> callback latency",
         short=("--n", "300"),
