@@ -123,22 +123,31 @@ def test_runaway_plan_falls_back_to_the_pf_law(cls: type[PpfController]) -> None
     assert again.state is DescentState.OK and ctl.monitor.divergences == 1
 
 
-def test_stalled_descent_is_counted_and_gets_moving() -> None:
-    """MPC with a 4-step horizon: its velocity penalty outweighs the attraction, the optimum
-    is to stand still short of the target; the monitor counts it and the fallback moves."""
-    prm = PRM.replace(horizon=4, mpc_r=3.0, k_v_star=0.0)
-    ctl = MpcController(ZONES, prm)
-    p, v, pc = np.array([0.0, 0.0]), np.zeros(2), np.array([0.0, 0.06 + 0.02])
-    states = []
-    for _ in range(4 * STALL_STEPS):
-        out = ctl.step(p, v, pc)
-        states.append(out.state)
-        p, v = p + prm.h * v, v + prm.h / prm.m * out.force
-    if ctl.monitor.stalls == 0:  # it did move on its own: then it must have got closer
-        assert abs(p[1] - pc[1]) < 0.06
-    else:
-        assert DescentState.STALLED in states
-        assert float(np.hypot(*v)) > 0.0
+def test_stalled_descent_is_counted_and_gets_moving(monkeypatch: pytest.MonkeyPatch) -> None:
+    """MPC with a 4-step horizon (0.08 s): its velocity penalty outweighs the attraction and
+    its optimum barely moves from rest towards a target 0.3 rad away. The monitor calls it a
+    stall after STALL_STEPS steps, counts it, and the PF fallback gets the ICM moving."""
+    import ppf_driver.core.controllers.descent as descent
+
+    prm = PRM.replace(horizon=4, mpc_r=3.0)
+    pc = np.array([0.0, 0.3])
+
+    def run() -> tuple[MpcController, list[DescentState], np.ndarray]:
+        ctl = MpcController(ZONES, prm)
+        p, v, states = np.zeros(2), np.zeros(2), []
+        for _ in range(40):
+            out = ctl.step(p, v, pc)
+            states.append(out.state)
+            p, v = p + prm.h * v, v + prm.h / prm.m * out.force
+        return ctl, states, p
+
+    ctl, states, p = run()
+    assert states.index(DescentState.STALLED) == STALL_STEPS - 1
+    assert ctl.monitor.stalls >= 1
+    monkeypatch.setattr(descent, "STALL_STEPS", 10**9)  # the same run without the monitor
+    plain, plain_states, p_plain = run()
+    assert plain.monitor.stalls == 0 and DescentState.STALLED not in plain_states
+    assert p[1] > p_plain[1] + 0.05  # the fallback made progress the stalled descent did not
 
 
 # ---------------------------------------------------------------------- baselines
@@ -278,3 +287,27 @@ def test_trust_rule_keeps_the_plan_from_speeding_up(monkeypatch: pytest.MonkeyPa
     state, peak = plan(TRUST_SPEED_FACTOR)
     assert state is DescentState.OK
     assert peak <= max(start, TRUST_SPEED_FACTOR * prm.v_max) + 1e-9
+
+
+@pytest.mark.parametrize("horizon", [4, 32, 128])
+def test_one_full_step_solves_the_nominal_model(horizon: int) -> None:
+    """No zones (eta 0), no clip (a near target): the direction is linear in u and P is its
+    Jacobian, so one iteration with alpha = 1 lands on its zero, at any horizon."""
+    from ppf_driver.core.controllers import ppf_direction
+
+    prm = ControllerParams(horizon=horizon, iterations=1, alpha=1.0, eta=0.0, r=0.2)
+    zones = ZoneField.for_undercarriage(UC, prm)
+    ctl = PpfController(zones, prm)
+    p, v, pc = np.array([0.1, 0.2]), np.array([0.3, -0.1]), np.array([0.15, 0.25])
+    out = ctl.step(p, v, pc)
+    u = np.vstack([out.force[None, :], ctl.warm_start[:-1]])
+    pp, vv = forward_pass(p, v, u, prm.h, prm.m)
+    g = ppf_direction(zones, prm, pp, vv, u, pc)
+    assert np.max(np.abs(g)) < 1e-9 * max(1.0, float(np.max(np.abs(u))))
+    # while the plain step of the old descent is far from it after one iteration
+    u0 = np.zeros((horizon, 2))
+    p0, v0 = forward_pass(p, v, u0, prm.h, prm.m)
+    g0 = ppf_direction(zones, prm, p0, v0, u0, pc)
+    u1 = u0 - 0.06 * g0
+    p1, v1 = forward_pass(p, v, u1, prm.h, prm.m)
+    assert np.max(np.abs(ppf_direction(zones, prm, p1, v1, u1, pc))) > 1e-3
