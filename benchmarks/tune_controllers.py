@@ -8,7 +8,8 @@ Protocol (`ppf_driver/sim/protocol.py` defines the sequences, the score and the 
   sequence: the first is the controller's current default, the rest drawn by a seeded random
   search over the controller's own parameters (ranges below, log-uniform where marked);
 - choice: the setting with the smallest total training score (a move scores its settle time,
-  or the hold if it does not settle or if it violates the steering-rate limit);
+  or the hold if it does not settle, violates the steering-rate limit or comes closer than
+  0.5 to a singular point);
 - held out: HELDOUT_COUNT sequences of another seed (HELDOUT_SEED) and fig5, each controller
   at its chosen setting; the table is printed (markdown) and written to results/.
 
@@ -164,8 +165,9 @@ def heldout_table(rows: list[dict[str, Any]]) -> str:
     """Markdown: per controller, over all held-out runs and fig5 alone."""
     head = (
         "| controller | set | unsettled targets | settle time sum (s) | peak demand (rad/s) "
-        "| moves over limit | reversals | slip mean / peak (m/s) |\n"
-        "|---|---|---|---|---|---|---|---|"
+        "| moves over limit | moves with r_j < 0.5 | min r_j | reversals "
+        "| slip mean / peak (m/s) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [head]
     for kind in KINDS:
@@ -180,6 +182,8 @@ def heldout_table(rows: list[dict[str, Any]]) -> str:
                 f"| {sum(r['settle_sum'] for r in pick):.2f} "
                 f"| {max(r['peak_demand'] for r in pick):.1f} "
                 f"| {sum(r['violating'] for r in pick)} "
+                f"| {sum(r['too_close'] for r in pick)} "
+                f"| {min(r['min_zone_distance'] for r in pick):.2f} "
                 f"| {sum(r['reversals'] for r in pick)} "
                 f"| {np.mean([r['slip_mean'] for r in pick]):.3f} / "
                 f"{max(r['slip_peak'] for r in pick):.3f} |"

@@ -7,7 +7,9 @@ sequences come from different seeds; fig5 is held out too.
 
 Score of a run (lower is better): for every move, its settle time, or the hold if it does not
 settle within 0.05 rad before the hold ends, or the hold if any wheel's steering-rate demand
-exceeds the limit during it (a move that violates the limit counts as failed).
+exceeds the limit during it, or the hold if the ICM comes closer than MIN_ZONE_DISTANCE (0.5,
+elliptic) to a singular point (a move that violates the limit or the distance counts as failed;
+the fig5 criteria of tests/unit/test_sim.py).
 
 Measured slip: per step, the RMS over the wheels of the contact velocity (m/s) that no rigid
 body motion explains: the least-squares twist fitted to every wheel's measured heading and
@@ -31,6 +33,7 @@ from ppf_driver.sim.metrics import section_metrics
 from ppf_driver.sim.scenarios import FIG5_HOLD, FIG5_RHO, Scenario, Section, TargetKind
 
 THETA_RANGE = 1.4
+MIN_ZONE_DISTANCE = 0.5
 
 
 def random_sequence(
@@ -99,6 +102,8 @@ class RunFigures:
     moves: int
     unsettled: int
     violating: int
+    too_close: int
+    min_zone_distance: float
     score: float
     settle_sum: float
     peak_demand: float
@@ -115,14 +120,16 @@ def run_figures(trace: Trace, undercarriage: Undercarriage, params: ControllerPa
     finite = bool(np.all(np.isfinite(trace.icm)) and np.all(np.isfinite(trace.steer_rate_demand)))
     metrics = section_metrics(trace, zones, uc.max_steer_rate)[1:]
     hold = float(trace.t[1] - trace.t[0]) * int(np.sum(trace.section == 1))
-    unsettled = violating = reversals = 0
+    unsettled = violating = too_close = reversals = 0
     score = settle_sum = peak = 0.0
     for m in metrics:
         bad_settle = not math.isfinite(m.settle_time)
         over = m.over_limit_share > 0 or not math.isfinite(m.peak_steer_rate)
+        close = m.min_zone_distance < MIN_ZONE_DISTANCE
         unsettled += bad_settle
         violating += over
-        score += hold if (bad_settle or over) else m.settle_time
+        too_close += close
+        score += hold if (bad_settle or over or close) else m.settle_time
         settle_sum += hold if bad_settle else m.settle_time
         peak = max(peak, m.peak_steer_rate if math.isfinite(m.peak_steer_rate) else math.inf)
         reversals += m.reversals
@@ -131,6 +138,8 @@ def run_figures(trace: Trace, undercarriage: Undercarriage, params: ControllerPa
         moves=len(metrics),
         unsettled=unsettled,
         violating=violating,
+        too_close=too_close,
+        min_zone_distance=min((m.min_zone_distance for m in metrics), default=math.inf),
         score=score if finite else math.inf,
         settle_sum=settle_sum,
         peak_demand=peak,
