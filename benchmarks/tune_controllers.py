@@ -62,7 +62,7 @@ SPACES: dict[str, dict[str, tuple[float, float, bool]]] = {
 
 
 def settings(kind: str, budget: int, seed: int) -> list[dict[str, float]]:
-    """The default first, then budget-1 random draws (seeded per controller)."""
+    """The default first, then budget-1 distinct random draws (seeded per controller)."""
     space = SPACES[kind]
     default = ControllerParams().to_toml_table()
     out = [{k: float(default[k]) for k in space}]
@@ -72,7 +72,8 @@ def settings(kind: str, budget: int, seed: int) -> list[dict[str, float]]:
         for key, (lo, hi, log) in space.items():
             x = rng.uniform(math.log(lo), math.log(hi)) if log else rng.uniform(lo, hi)
             draw[key] = float(round(math.exp(x) if log else x, 4))
-        out.append(draw)
+        if draw not in out:  # the default may be an earlier run's draw: no setting twice
+            out.append(draw)
     return out
 
 

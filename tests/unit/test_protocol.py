@@ -55,3 +55,23 @@ def test_score_counts_unsettled_moves_as_the_hold() -> None:
     short = run_figures(simulate(fig5(hold=0.5), ControllerKind.PPF, prm), UC, prm)
     assert short.unsettled >= 2  # half a second is too short for b -> c and c -> d
     assert short.score >= 0.5 * short.unsettled
+
+
+def test_tuning_budget_is_equal_and_distinct_per_controller() -> None:
+    """Every controller gets the same number of distinct settings, its default first (the
+    default is usually an earlier run's draw: counted twice, its score would double)."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "tune_controllers.py"
+    spec = importlib.util.spec_from_file_location("tune_controllers", path)
+    assert spec is not None and spec.loader is not None
+    tune = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tune)
+    default = ControllerParams().to_toml_table()
+    for kind in tune.KINDS:
+        chosen = tune.settings(kind, tune.BUDGET, tune.TRAIN_SEED)
+        assert len(chosen) == tune.BUDGET
+        assert len({json.dumps(c, sort_keys=True) for c in chosen}) == tune.BUDGET
+        assert chosen[0] == {k: float(default[k]) for k in tune.SPACES[kind]}
