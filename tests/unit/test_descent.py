@@ -28,7 +28,7 @@ from ppf_driver.core.controllers import (
 )
 from ppf_driver.core.controllers.descent import (
     DIVERGENCE_SPEED_FACTOR,
-    STALL_STEPS,
+    STALL_SECONDS,
     mpc_preconditioner,
 )
 from ppf_driver.errors import ConfigError
@@ -82,26 +82,29 @@ def test_range_corners_are_accepted(changes: dict[str, float]) -> None:
 
 # ---------------------------------------------------------------------- monitor
 def test_monitor_counts_a_stall_once_per_episode() -> None:
-    mon = DescentMonitor(math.pi)
+    mon = DescentMonitor(math.pi, 0.02)
+    stall_steps = mon.stall_steps
+    assert stall_steps == 5  # 0.1 s at 50 Hz
+    assert DescentMonitor(math.pi, 0.002).stall_steps == 50  # the same time at 500 Hz
     still = {"diverged": False, "speed": 0.0, "speed_next": 0.0, "field_speed": 1.0}
-    states = [mon.judge(**still, distance=0.5) for _ in range(STALL_STEPS + 3)]
-    assert states[STALL_STEPS - 2] is DescentState.OK
-    assert states[STALL_STEPS - 1] is DescentState.STALLED
+    states = [mon.judge(**still, distance=0.5) for _ in range(stall_steps + 3)]
+    assert states[stall_steps - 2] is DescentState.OK
+    assert states[stall_steps - 1] is DescentState.STALLED
     assert mon.stalls == 1  # one episode, however long
     assert mon.judge(**{**still, "speed": 1.0}, distance=0.5) is DescentState.OK
-    for _ in range(STALL_STEPS):
+    for _ in range(stall_steps):
         mon.judge(**still, distance=0.5)
     assert mon.stalls == 2
     # At rest at the target, or where the field is at equilibrium: no stall.
-    calm = DescentMonitor(math.pi)
-    for _ in range(3 * STALL_STEPS):
+    calm = DescentMonitor(math.pi, 0.02)
+    for _ in range(3 * stall_steps):
         assert calm.judge(**still, distance=0.01) is DescentState.OK
         assert calm.judge(**{**still, "field_speed": 0.0}, distance=0.5) is DescentState.OK
     assert calm.stalls == 0
 
 
 def test_monitor_detects_divergence_by_magnitude_while_finite() -> None:
-    mon = DescentMonitor(math.pi)
+    mon = DescentMonitor(math.pi, 0.02)
     fast = np.array([[DIVERGENCE_SPEED_FACTOR * math.pi * 1.01, 0.0]])
     assert mon.diverged(np.zeros(2), fast)
     assert not mon.diverged(np.zeros(2), 0.99 * fast)
@@ -126,7 +129,7 @@ def test_runaway_plan_falls_back_to_the_pf_law(cls: type[PpfController]) -> None
 def test_stalled_descent_is_counted_and_gets_moving(monkeypatch: pytest.MonkeyPatch) -> None:
     """MPC with a 4-step horizon (0.08 s): its velocity penalty outweighs the attraction and
     its optimum barely moves from rest towards a target 0.3 rad away. The monitor calls it a
-    stall after STALL_STEPS steps, counts it, and the PF fallback gets the ICM moving."""
+    stall after STALL_SECONDS (5 steps), counts it, and the PF fallback gets the ICM moving."""
     import ppf_driver.core.controllers.descent as descent
 
     prm = PRM.replace(horizon=4, mpc_r=3.0)
@@ -142,9 +145,9 @@ def test_stalled_descent_is_counted_and_gets_moving(monkeypatch: pytest.MonkeyPa
         return ctl, states, p
 
     ctl, states, p = run()
-    assert states.index(DescentState.STALLED) == STALL_STEPS - 1
+    assert states.index(DescentState.STALLED) == round(STALL_SECONDS / prm.h) - 1
     assert ctl.monitor.stalls >= 1
-    monkeypatch.setattr(descent, "STALL_STEPS", 10**9)  # the same run without the monitor
+    monkeypatch.setattr(descent, "STALL_SECONDS", 1e9)  # the same run without the monitor
     plain, plain_states, p_plain = run()
     assert plain.monitor.stalls == 0 and DescentState.STALLED not in plain_states
     assert p[1] > p_plain[1] + 0.05  # the fallback made progress the stalled descent did not

@@ -31,7 +31,8 @@ Monitor (`DescentMonitor`). Divergence: a non-finite value, or a predicted ICM s
 faster has left the model's range long before floats overflow). Stall: the commanded ICM at
 rest (|v| < STALL_SPEED_FACTOR*v_max) and not accelerating, while the field at that point asks
 for motion (|v_bar| >= STALL_FIELD_FACTOR*v_max) and the target is farther than
-STALL_DISTANCE, for STALL_STEPS consecutive steps. Each is counted as one event when it
+STALL_DISTANCE, for STALL_SECONDS (in steps of the prediction period h, at least one). Each
+is counted as one event when it
 begins. Fallback for both: this step's force is the PF law u = k_v*(v_bar - v) (bounded, it
 decelerates to and then follows the clipped field), and the warm start is cleared.
 """
@@ -59,8 +60,8 @@ STALL_SPEED_FACTOR = 0.02
 STALL_FIELD_FACTOR = 0.1
 #: ... and the target is farther than this (rad, wrapped distance) ...
 STALL_DISTANCE = 0.05
-#: ... for this many consecutive steps.
-STALL_STEPS = 5
+#: ... for this long (s; counted in control steps of the period h).
+STALL_SECONDS = 0.1
 
 
 class DescentState(enum.Enum):
@@ -101,8 +102,10 @@ def peak_speed(v: FloatArray, weights: FloatArray | None = None) -> float:
 class DescentMonitor:
     """Counts stalls and divergences of one controller and says when to fall back."""
 
-    def __init__(self, v_max: float) -> None:
+    def __init__(self, v_max: float, period: float) -> None:
         self.v_max = v_max
+        #: Consecutive steps at rest that make a stall (STALL_SECONDS at this period).
+        self.stall_steps = max(1, math.ceil(STALL_SECONDS / period - 1e-9))
         self.stalls = 0
         self.divergences = 0
         self.state = DescentState.OK
@@ -141,7 +144,7 @@ class DescentMonitor:
             state = DescentState.DIVERGED
             if self.state is not DescentState.DIVERGED:
                 self.divergences += 1
-        elif self._rest_steps >= STALL_STEPS:
+        elif self._rest_steps >= self.stall_steps:
             state = DescentState.STALLED
             if self.state is not DescentState.STALLED:
                 self.stalls += 1

@@ -89,7 +89,7 @@ class IcmController(abc.ABC):
         self.zones = zones
         self.params = params
         #: Stall and divergence events of the descent (`descent.DescentMonitor`).
-        self.monitor = DescentMonitor(params.v_max)
+        self.monitor = DescentMonitor(params.v_max, params.h)
 
     def reset(self) -> None:  # noqa: B027 - optional hook, PF has no state
         """Forget any warm start."""
