@@ -1,12 +1,19 @@
 """The Zenoh edge of the driver service: command subscribers, telemetry, status, liveliness.
 
-Threads: Zenoh runs the subscriber and queryable callbacks on its own threads. They only decode
-and store the newest message in a lock-protected latest-value slot (never a queue); the control
-loop takes the slots once per cycle (`take_inputs`) and hands them to the pure CommandFilter.
+Threads: Zenoh runs the subscriber and queryable callbacks on its own threads. They only decode,
+arbitrate between senders (arbitration.py, under a lock, in arrival order; a rejected sender's
+command is dropped here) and store the newest message in a lock-protected latest-value slot
+(never a queue); the control loop takes the slots once per cycle (`take_inputs`) and hands
+them to the pure CommandFilter.
 Telemetry goes the other way through a latest-wins slot per key, drained by one background
 publisher thread (``ppf-zenoh-pub``) that encodes the JSON and calls put(), so the loop never
 waits on serialisation or the network. An exception in that thread or in a callback is stored
 and re-raised by `check()`; the loop calls it every cycle.
+
+Every input has a size cap checked on the sample before its bytes are copied or parsed
+(`INPUT_CAPS`); an oversize payload is counted (OVERSIZE), never logged whole. Decoders raise
+only CommandError, whatever the bytes; on the e-stop key anything that is no well-formed
+release engages the stop, whatever went wrong.
 
 Keys (prefix ``ppf`` by default, see ZenohKeys):
 
@@ -14,7 +21,8 @@ Keys (prefix ``ppf`` by default, see ZenohKeys):
     {topic}  (default cmd_vel)                        in  CDR twist, zenoh-bridge-ros2dds
     {domain}/{topic}/geometry_msgs::msg::dds_::Twist_/*   in  CDR twist, rmw_zenoh (domain
                                                       * = any ROS_DOMAIN_ID, * = any type hash)
-    {prefix}/estop                                    in  JSON {"stop": bool}
+    {prefix}/estop                                    in  JSON {"stop": bool}, fail safe
+    {prefix}/reset                                    in  JSON {"reset": true}
     {prefix}/odom, {prefix}/state                     out JSON telemetry
     {prefix}/status                                   queryable, JSON
     {prefix}/alive                                    liveliness token while the service runs
@@ -34,16 +42,25 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
+from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import (
+    ANONYMOUS_ESTOP,
+    CDR_TWIST_BYTES,
+    MAX_JSON_BYTES,
     CommandEncoding,
     EstopCommand,
+    ResetCommand,
     TwistCommand,
+    check_size,
     encode_json,
-    estop_from_json,
+    estop_from_payload,
+    log_safe,
+    reset_from_json,
     twist_from_cdr,
     twist_from_json,
 )
 from ppf_driver.service.command_filter import CommandFilter, InputBatch, RejectReason, reason_for
+from ppf_driver.service.rmw_attachment import attachment_from_bytes
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 
 _log = logging.getLogger(__name__)
@@ -53,6 +70,18 @@ T = TypeVar("T")
 ROS_TWIST_TYPE = "geometry_msgs::msg::dds_::Twist_"
 ROS_TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
 """rmw_zenoh's type hash of geometry_msgs/msg/Twist (Jazzy and later; used by the client)."""
+
+#: Size caps (bytes) per input, checked on the sample before its payload is copied.
+INPUT_CAPS = {
+    "cmd_vel": MAX_JSON_BYTES,
+    "cmd_vel bridge": CDR_TWIST_BYTES,
+    "cmd_vel rmw": CDR_TWIST_BYTES,
+    "estop": MAX_JSON_BYTES,
+    "reset": MAX_JSON_BYTES,
+    "status query": MAX_JSON_BYTES,
+}
+#: E-stop events kept per cycle (per source the newest engage and the newest release).
+_MAX_ESTOP_SOURCES = 32
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.~]+$")
 
@@ -113,6 +142,10 @@ class ZenohKeys:
         return f"{self.prefix}/estop"
 
     @property
+    def reset(self) -> str:
+        return f"{self.prefix}/reset"
+
+    @property
     def odom(self) -> str:
         return f"{self.prefix}/odom"
 
@@ -134,6 +167,7 @@ class ZenohKeys:
             "cmd_vel_bridge": self.cmd_vel_bridge,
             "cmd_vel_rmw": self.cmd_vel_rmw,
             "estop": self.estop,
+            "reset": self.reset,
             "odom": self.odom,
             "state": self.state,
             "status": self.status,
@@ -162,29 +196,31 @@ class LatestSlot(Generic[T]):
 
 
 class _EstopSlot:
-    """Latest e-stop state, but a stop that was released before the loop looked still counts."""
+    """E-stop events since the last take: per source its newest engage and newest release
+    (so a stop released before the loop looked still counts, and no source's stop hides
+    another's), at most _MAX_ESTOP_SOURCES sources; more engages count as anonymous ones."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._latest: tuple[EstopCommand, float] | None = None
-        self._stop: tuple[EstopCommand, float] | None = None
+        self._events: dict[tuple[str, bool], tuple[EstopCommand, float]] = {}
+        self.dropped_releases = 0
 
     def put(self, command: EstopCommand, at: float) -> None:
-        event = (command, at)
+        key = (command.source, command.stop)
         with self._lock:
-            self._latest = event
-            if command.stop:
-                self._stop = event
+            if key not in self._events and len(self._events) >= 2 * _MAX_ESTOP_SOURCES:
+                if not command.stop:
+                    self.dropped_releases += 1
+                    return
+                command = EstopCommand(True, ANONYMOUS_ESTOP, command.failsafe)
+                key = (ANONYMOUS_ESTOP, True)
+            self._events[key] = (command, at)
 
     def take(self) -> tuple[tuple[EstopCommand, float], ...]:
+        """The events, oldest first."""
         with self._lock:
-            latest, stop = self._latest, self._stop
-            self._latest = self._stop = None
-        if latest is None:
-            return ()
-        if stop is not None and stop is not latest:
-            return (stop, latest)
-        return (latest,)
+            events, self._events = self._events, {}
+        return tuple(sorted(events.values(), key=lambda e: e[1]))
 
 
 class _RejectTally:
@@ -249,6 +285,16 @@ class _Publisher(threading.Thread):
             _log.exception("telemetry publisher thread failed")
 
 
+def _rmw_sender(sample: zenoh.Sample) -> str | None:
+    """The publisher GID (hex) from an rmw_zenoh attachment; None if absent or unreadable."""
+    if sample.attachment is None:
+        return None
+    try:
+        return attachment_from_bytes(sample.attachment.to_bytes()).gid_hex
+    except CommandError:
+        return None
+
+
 StatusProvider = Callable[[], Mapping[str, Any]]
 #: Screens a decoded velocity command: (reason, log line) if it can never be driven, else None.
 TwistScreen = Callable[[TwistCommand], tuple[RejectReason, str] | None]
@@ -267,6 +313,9 @@ class ZenohIO:
     twist_screen: checks each decoded velocity command before it enters the latest-value slot
     (the service passes the command filter's screen_twist); a command it rejects is counted as
     a rejection and never displaces a valid one the loop has not taken yet.
+    arbiter: arbitration between senders (arbitration.py); a command it rejects never enters
+    the latest-value slot, so it never reaches the filter nor refreshes its stale timer.
+    None: no arbitration, the latest command wins whoever sent it.
 
     Use as a context manager, or open() ... close().
     """
@@ -280,6 +329,7 @@ class ZenohIO:
         clock: Callable[[], float] = time.monotonic,
         background_publish: bool = True,
         twist_screen: TwistScreen | None = None,
+        arbiter: Arbiter | None = None,
     ) -> None:
         self.keys = keys or ZenohKeys()
         self._config = load_config(config) if isinstance(config, str | Path) else config
@@ -287,18 +337,28 @@ class ZenohIO:
         self._clock = clock
         self._background = background_publish
         self._twist_screen = twist_screen
+        self._arbiter = arbiter
+        self._arb_lock = threading.Lock()  # offer + slot put in arrival order
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
         self._twist = LatestSlot[tuple[TwistCommand, float]]()
+        self._zero = LatestSlot[tuple[TwistCommand, float]]()
         self._estop = _EstopSlot()
+        self._reset = LatestSlot[tuple[ResetCommand, float]]()
         self._rejects = _RejectTally()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
         self._lock = threading.Lock()
-        self._received: dict[str, int] = {e.value: 0 for e in CommandEncoding} | {"estop": 0}
+        self._received: dict[str, int] = {e.value: 0 for e in CommandEncoding} | {
+            "estop": 0,
+            "reset": 0,
+        }
         self._decode_failures = 0
+        self._oversize: dict[str, int] = dict.fromkeys(INPUT_CAPS, 0)
+        self._estop_failsafe = 0
+        self._reset_rejected = 0
         self._queries = 0
         self._direct_published = {"odom": 0, "state": 0}
 
@@ -321,6 +381,7 @@ class ZenohIO:
                 session.declare_subscriber(k.cmd_vel_bridge, self._on_bridge_twist),
                 session.declare_subscriber(k.cmd_vel_rmw, self._on_rmw_twist),
                 session.declare_subscriber(k.estop, self._on_estop),
+                session.declare_subscriber(k.reset, self._on_reset),
                 session.declare_queryable(k.status, self._on_status_query),
             ]
             # DROP: a slow subscriber never backs up into the service (telemetry is latest-wins).
@@ -379,40 +440,72 @@ class ZenohIO:
 
     def take_inputs(self) -> InputBatch:
         """Everything received since the last call (newest twist, e-stop events, rejections)."""
-        return InputBatch(self._twist.take(), self._estop.take(), self._rejects.take())
+        zero = self._zero.take()
+        twist = self._twist.take()
+        return InputBatch(
+            twist, self._estop.take(), self._rejects.take(), None if zero is twist else zero
+        )
 
     def feed(self, command_filter: CommandFilter, now: float) -> None:
         """take_inputs() into `command_filter` (shorthand for the loop)."""
         command_filter.ingest(self.take_inputs(), now)
 
+    def take_reset(self) -> tuple[ResetCommand, float] | None:
+        """The newest valid reset request since the last call (and its arrival time), or None."""
+        return self._reset.take()
+
     def _guard(self, what: str, fn: Callable[[], None]) -> None:
         try:
             fn()
         except CommandError as err:
-            self._rejects.add(reason_for(err), str(err))
+            self._rejects.add(reason_for(err), log_safe(str(err), 200))
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
 
-    def _put_twist(self, command: TwistCommand) -> None:
+    def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
+        """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
+        size = len(sample.payload)
+        if size > INPUT_CAPS[what]:
+            with self._lock:
+                self._oversize[what] += 1
+        check_size(size, INPUT_CAPS[what], what)
+        return sample.payload.to_bytes()
+
+    def _put_twist(self, command: TwistCommand, sender: str | None = None) -> None:
+        """sender: the rmw GID (hex) if known; else the command's own source names it."""
         with self._lock:
             self._received[command.encoding.value] += 1
         rejection = self._twist_screen(command) if self._twist_screen is not None else None
         if rejection is not None:
             self._rejects.add(*rejection)
             return
-        self._twist.put((command, self._clock()))
+        if self._arbiter is None:
+            self._put_accepted((command, self._clock()))
+            return
+        with self._arb_lock:
+            now = self._clock()
+            source = sender if sender is not None else command.source
+            if self._arbiter.offer(command.encoding, source, now).accepted:
+                self._put_accepted((command, now))
+
+    def _put_accepted(self, event: tuple[TwistCommand, float]) -> None:
+        if not any(event[0].as_tuple()):
+            self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
+        self._twist.put(event)
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
-        self._guard("cmd_vel", lambda: self._put_twist(twist_from_json(sample.payload.to_bytes())))
+        self._guard(
+            "cmd_vel", lambda: self._put_twist(twist_from_json(self._payload(sample, "cmd_vel")))
+        )
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         self._guard(
             "cmd_vel bridge",
             lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_BRIDGE)
+                twist_from_cdr(self._payload(sample, "cmd_vel bridge"), CommandEncoding.CDR_BRIDGE)
             ),
         )
 
@@ -420,18 +513,52 @@ class ZenohIO:
         self._guard(
             "cmd_vel rmw",
             lambda: self._put_twist(
-                twist_from_cdr(sample.payload.to_bytes(), CommandEncoding.CDR_RMW)
+                twist_from_cdr(self._payload(sample, "cmd_vel rmw"), CommandEncoding.CDR_RMW),
+                _rmw_sender(sample),
             ),
         )
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
-        def handle() -> None:
-            command = estop_from_json(sample.payload.to_bytes())
-            self._estop.put(command, self._clock())
-            with self._lock:
-                self._received["estop"] += 1
+        """Fail safe: whatever arrives here and is no well-formed release engages the stop."""
+        at = self._clock()
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                command = EstopCommand(True, ANONYMOUS_ESTOP, "a delete on the e-stop key")
+            elif len(sample.payload) > INPUT_CAPS["estop"]:
+                with self._lock:
+                    self._oversize["estop"] += 1
+                size, cap = len(sample.payload), INPUT_CAPS["estop"]
+                command = EstopCommand(
+                    True, ANONYMOUS_ESTOP, f"payload of {size} bytes, longer than {cap}"
+                )
+            else:
+                command = estop_from_payload(sample.payload.to_bytes())
+        except Exception as err:  # still a stop, whatever failed
+            command = EstopCommand(True, ANONYMOUS_ESTOP, f"undecodable ({type(err).__name__})")
+        self._estop.put(command, at)
+        with self._lock:
+            self._received["estop"] += 1
+            if command.failsafe is not None:
+                self._estop_failsafe += 1
 
-        self._guard("estop", handle)
+    def _on_reset(self, sample: zenoh.Sample) -> None:
+        at = self._clock()
+        with self._lock:
+            self._received["reset"] += 1
+        try:
+            command = reset_from_json(self._payload(sample, "reset"))
+        except CommandError as err:
+            with self._lock:
+                self._reset_rejected += 1
+                n = self._reset_rejected
+            if n <= 3 or n % 100 == 0:  # never a log line per message of a flood
+                _log.warning("reset ignored (%d so far): %s", n, log_safe(str(err), 200))
+            return
+        except Exception as err:
+            _log.exception("zenoh callback reset failed")
+            self._callback_error = err
+            return
+        self._reset.put((command, at))
 
     # ---------------------------------------------------------------------------- status
 
@@ -442,6 +569,9 @@ class ZenohIO:
                 "received": dict(self._received),
                 "decode_failures": self._decode_failures,
                 "status_queries": self._queries,
+                "oversize": dict(self._oversize),
+                "estop_failsafe": self._estop_failsafe,
+                "reset_rejected": self._reset_rejected,
             }
         out["twist_replaced"] = self._twist.replaced
         if self._pub_thread is not None:
@@ -454,12 +584,35 @@ class ZenohIO:
             out["zid"] = str(self._session.zid())
         return out
 
+    def arbitration(self) -> dict[str, Any]:
+        """The arbiter's state (JSON-ready): active input and source, counts per source."""
+        if self._arbiter is None:
+            return {"enabled": False}
+        with self._arb_lock:
+            return self._arbiter.snapshot(self._clock())
+
+    def arbitration_active(self) -> dict[str, str] | None:
+        """{"input", "source"} of the sender that drives now, None if none (or no arbiter)."""
+        if self._arbiter is None:
+            return None
+        with self._arb_lock:
+            active = self._arbiter.active(self._clock())
+        return None if active is None else {"input": active[0], "source": active[1]}
+
     def _on_status_query(self, query: zenoh.Query) -> None:
         with self._lock:
             self._queries += 1
+        payload_in = query.payload
+        if payload_in is not None and len(payload_in) > INPUT_CAPS["status query"]:
+            with self._lock:
+                self._oversize["status query"] += 1
+            cap = INPUT_CAPS["status query"]
+            query.reply_err(f"query payload of {len(payload_in)} bytes, longer than {cap}")
+            return
         try:
             status: dict[str, Any] = dict(self._status_provider() if self._status_provider else {})
             status["zenoh"] = self.stats()
+            status["arbitration"] = self.arbitration()
             payload = encode_json(status)
         except Exception as err:  # the provider's bug: answer with an error, keep serving
             _log.exception("status provider failed")
