@@ -11,10 +11,9 @@ exceeds the limit during it, or the hold if the ICM comes closer than MIN_ZONE_D
 elliptic) to a singular point (a move that violates the limit or the distance counts as failed;
 the fig5 criteria of tests/unit/test_sim.py).
 
-Measured slip: per step, the RMS over the wheels of the contact velocity (m/s) that no rigid
-body motion explains: the least-squares twist fitted to every wheel's measured heading and
-rolling rate (2M equations: along the heading, R*rolling = the axis velocity's component plus
-wz*offset; across it, zero), and the residual. Zero while the wheels agree on one ICM.
+Measured slip: per step, the trace's slip residual (`ppf_driver.core.slip.slip_fit` of the
+measured steering angles, steering rates and drive rates; m/s): the RMS residual of the 2M
+no-slip equations around their least-squares twist. Zero while the wheels agree on one ICM.
 """
 
 from __future__ import annotations
@@ -26,8 +25,7 @@ import numpy as np
 
 from ppf_driver.core import Undercarriage
 from ppf_driver.core.controllers import ControllerParams, ZoneField
-from ppf_driver.core.validation import FloatArray
-from ppf_driver.core.wheel_modules import rolling_from_drive_rates
+from ppf_driver.core.slip import slip_fit
 from ppf_driver.sim.closed_loop import Trace
 from ppf_driver.sim.metrics import section_metrics
 from ppf_driver.sim.scenarios import FIG5_HOLD, FIG5_RHO, Scenario, Section, TargetKind
@@ -65,34 +63,6 @@ def sequences(seed: int, count: int, undercarriage: Undercarriage) -> list[Scena
     zones = ZoneField.for_undercarriage(undercarriage, ControllerParams())
     rng = np.random.default_rng(seed)
     return [random_sequence(rng, zones, f"seq{seed}-{i}") for i in range(count)]
-
-
-def measured_slip(undercarriage: Undercarriage, trace: Trace) -> FloatArray:
-    """Per step: RMS contact velocity no rigid twist explains (m/s), shape (T,)."""
-    uc = undercarriage
-    s = trace.steer_meas
-    steer_rate = np.gradient(s, trace.t, axis=0) if len(trace.t) > 1 else np.zeros_like(s)
-    rolling = np.array(
-        [
-            rolling_from_drive_rates(uc, d, sr)
-            for d, sr in zip(trace.drive_rate_meas, steer_rate, strict=True)
-        ]
-    )
-    x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
-    c, sn = np.cos(s), np.sin(s)
-    m = uc.num_wheels
-    out = np.empty(len(trace.t))
-    for k in range(len(trace.t)):
-        # along the heading: c*vx + sn*vy + wz*(-y*c + x*sn + offset) = R*rolling
-        a_h = np.stack([c[k], sn[k], -y * c[k] + x * sn[k] + uc.wheel_offset], axis=1)
-        # across it: -sn*vx + c*vy + wz*(y*sn + x*c) = 0
-        a_n = np.stack([-sn[k], c[k], y * sn[k] + x * c[k]], axis=1)
-        a = np.concatenate([a_h, a_n])
-        b = np.concatenate([uc.wheel_radius * rolling[k], np.zeros(m)])
-        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-        res = a @ sol - b
-        out[k] = math.sqrt(float(res @ res) / m)
-    return out
 
 
 @dataclass(frozen=True)
@@ -133,7 +103,10 @@ def run_figures(trace: Trace, undercarriage: Undercarriage, params: ControllerPa
         settle_sum += hold if bad_settle else m.settle_time
         peak = max(peak, m.peak_steer_rate if math.isfinite(m.peak_steer_rate) else math.inf)
         reversals += m.reversals
-    slip = measured_slip(uc, trace) if finite else np.array([math.inf])
+    if finite:
+        _, slip = slip_fit(uc, trace.steer_meas, trace.steer_rate_meas, trace.drive_rate_meas)
+    else:
+        slip = np.array([math.inf])
     return RunFigures(
         moves=len(metrics),
         unsettled=unsettled,

@@ -9,8 +9,9 @@ import pytest
 
 from ppf_driver.core import Undercarriage, twist_from_icm, wheel_states_from_twist
 from ppf_driver.core.controllers import ControllerKind, ControllerParams, ZoneField
+from ppf_driver.core.slip import slip_fit
 from ppf_driver.sim.closed_loop import simulate
-from ppf_driver.sim.protocol import measured_slip, run_figures, sequences
+from ppf_driver.sim.protocol import run_figures, sequences
 from ppf_driver.sim.scenarios import fig5
 
 UC = Undercarriage.care_o_bot_3()
@@ -38,13 +39,16 @@ def test_slip_is_zero_for_wheels_on_one_icm_and_not_for_a_fighting_wheel() -> No
         trace,
         t=np.array([0.0, 0.02]),
         steer_meas=np.array([steer, steer]),
+        steer_rate_meas=np.zeros((2, UC.num_wheels)),
         drive_rate_meas=np.array([drive, drive]),
     )
-    assert np.max(measured_slip(UC, steady)) < 1e-9
+    assert np.max(steady.slip_residual) < 1e-9
     fight = drive.copy()
     fight[0] = -fight[0]
     fighting = dataclasses.replace(steady, drive_rate_meas=np.array([fight, fight]))
-    assert np.min(measured_slip(UC, fighting)) > 0.01
+    assert np.min(fighting.slip_residual) > 0.01
+    _, rms = slip_fit(UC, fighting.steer_meas, fighting.steer_rate_meas, fighting.drive_rate_meas)
+    assert np.array_equal(rms, fighting.slip_residual)
 
 
 def test_score_counts_unsettled_moves_as_the_hold() -> None:
