@@ -1,7 +1,9 @@
 """The viser dashboard app: Zenoh telemetry in, a web page out, e-stop and teleop back.
 
     from dashboard.app import DashboardApp
-    from dashboard.config import DashboardConfig
+    from dashboard.config import DashboardConfig, check_token
+from dashboard.estop_authority import ReleaseDecision, release_decision, release_quiet_s
+from dashboard.gate import GateCounters, GatePolicy, gated_viser_server
 
     app = DashboardApp(DashboardConfig(port=8080), zenoh_config)   # zenoh.Config or None
     app.start()          # returns at once; serves http://127.0.0.1:8080
@@ -29,6 +31,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import secrets
 import threading
 import time
 from collections.abc import Mapping
@@ -37,21 +41,46 @@ from typing import Any
 import viser
 import zenoh
 
-from dashboard.config import DashboardConfig
+from dashboard.config import DashboardConfig, check_token
+from dashboard.estop_authority import ReleaseDecision, release_decision, release_quiet_s
+from dashboard.gate import GateCounters, GatePolicy, gated_viser_server
 from dashboard.model import DashboardModel, Frame
 from dashboard.panels import Panels
 from dashboard.scene import DashboardScene
 from dashboard.shaping import BaseGeometry
 from dashboard.teleop_panel import TeleopPanel
-from ppf_driver.errors import CommandError, PpfError, ZenohError
+from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.codecs import decode_json, estop_to_json, twist_to_json
 from ppf_driver.service.loop import FixedRateLoop
 from ppf_driver.service.zenoh_io import LatestSlot
 
 _log = logging.getLogger(__name__)
 
-ESTOP_SOURCE = "dashboard"
+ESTOP_SOURCE = "dashboard"  # the default [dashboard] estop_source
+#: How long a permitted release is repeated, beyond the service's release_quiet_s (s).
+RELEASE_EXTRA_S = 1.5
+RELEASE_PERIOD = 0.1
 TELEOP_SOURCE = "dashboard-teleop"
+TOKEN_ENV = "PPF_DASHBOARD_TOKEN"
+
+
+def resolve_token(config: DashboardConfig) -> tuple[str | None, bool]:
+    """(the page token, made here) from config.token, config.token_file or $PPF_DASHBOARD_TOKEN;
+    a fresh random one when none is set and `config.token_required`; else (None, False)."""
+    if config.token:
+        return config.token, False
+    if config.token_file:
+        try:
+            text = open(config.token_file, encoding="utf-8").readline().strip()  # noqa: SIM115
+        except OSError as err:
+            raise ConfigError(f"dashboard.token_file {config.token_file!r}: {err}") from err
+        return check_token(text, f"dashboard.token_file {config.token_file!r}"), False
+    env = os.environ.get(TOKEN_ENV)
+    if env:
+        return check_token(env.strip(), f"${TOKEN_ENV}"), False
+    if config.token_required:
+        return secrets.token_urlsafe(24), True
+    return None, False
 
 
 def _configuration(status: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -122,11 +151,15 @@ class DashboardApp:
         self.frames_drawn = 0
         self.bad_messages = 0
         self.estops_sent = 0
+        self.releases_refused = 0
+        self.last_release = ""
         self.twists_sent = 0
         self.service_alive: bool | None = None
         self.last_state: dict[str, Any] | None = None
         self.last_odom: dict[str, Any] | None = None
         self.last_frame: Frame | None = None
+        self.token: str | None = None
+        self.gate = GateCounters()
         self._state_at = -1.0
         self._ticks = 0
         self._last_bad_log = -1e9
@@ -170,8 +203,18 @@ class DashboardApp:
         return self
 
     def _start_server(self) -> None:
-        server = viser.ViserServer(host=self.config.host, port=self.config.port, verbose=False)
+        token, made = resolve_token(self.config)
+        self.token = token
+        policy = GatePolicy.of(token, self.config.allowed_hosts)
+        server = gated_viser_server(
+            policy, self.gate, host=self.config.host, port=self.config.port, verbose=False
+        )
         self.server = server
+        if made:
+            why = "teleop is on" if self.config.teleop_enabled else "it binds beyond loopback"
+            _log.warning(
+                "dashboard: a token is required (%s) and none is set: open %s", why, self.url
+            )
         server.gui.configure_theme(
             show_share_button=False, show_logo=False, control_width="large", dark_mode=False
         )
@@ -253,7 +296,9 @@ class DashboardApp:
 
     @property
     def url(self) -> str:
-        return self.config.replace(port=self.port).url
+        """The page's address, with ``?token=`` when the page needs one."""
+        base = self.config.replace(port=self.port).url
+        return f"{base}/?token={self.token}" if self.token else base
 
     def check(self) -> None:
         """Re-raise an error that ended the update thread."""
@@ -268,10 +313,72 @@ class DashboardApp:
     # ------------------------------------------------------------------ commands out
 
     def estop(self, stop: bool = True) -> None:
-        """Engage (True) or release (False) the e-stop on ``{prefix}/estop``."""
-        self._estop_pub.put(estop_to_json(stop, source=ESTOP_SOURCE))
+        """Engage (True) the e-stop on ``{prefix}/estop``, or release it (False: `release`)."""
+        if not stop:
+            self.release()
+            return
+        self._estop_pub.put(estop_to_json(True, source=self.config.estop_source))
         self.estops_sent += 1
-        _log.warning("dashboard: e-stop %s", "ENGAGED" if stop else "released")
+        _log.warning("dashboard: e-stop ENGAGED (source %r)", self.config.estop_source)
+
+    def _query_status(self, timeout: float) -> dict[str, Any] | None:
+        session = self._session
+        if session is None:
+            return None
+        try:
+            for reply in session.get(self.keys.status, timeout=timeout):
+                if reply.ok is not None:
+                    return decode_json(reply.ok.payload.to_bytes())
+        except (zenoh.ZError, CommandError) as err:
+            _log.debug("dashboard: status query: %s", err)
+        return None
+
+    def release(self) -> ReleaseDecision:
+        """Release the e-stop as `estop_source`, under the service's authority rules
+        (dashboard/estop_authority.py): nothing is sent when the service's status says the
+        stop is held by others only; a permitted release is repeated (every RELEASE_PERIOD)
+        until the status shows it counted, at most release_quiet_s + RELEASE_EXTRA_S. Blocks
+        up to that long (the button runs it on a thread of its own)."""
+        source = self.config.estop_source
+        status = self._query_status(1.0)
+        decision = release_decision(status, source)
+        self.last_release = decision.reason
+        if not decision.allowed:
+            self.releases_refused += 1
+            _log.warning("dashboard: release not sent: %s", decision.reason)
+            self._release_note(f"release not sent: {decision.reason}")
+            return decision
+        payload = estop_to_json(False, source=source)
+        if not decision.known:
+            self._estop_pub.put(payload)
+            self.estops_sent += 1
+            self._release_note(decision.reason)
+            return decision
+        end = time.monotonic() + release_quiet_s(status) + RELEASE_EXTRA_S
+        while True:
+            self._estop_pub.put(payload)
+            self.estops_sent += 1
+            time.sleep(RELEASE_PERIOD)
+            now_status = self._query_status(0.5)
+            after = release_decision(now_status, source)
+            done = after.known and not (
+                after.holders and (source in after.holders or decision.frees_all)
+            )
+            if done:
+                note = "released" if not after.holders else f"{decision.reason}"
+                _log.warning("dashboard: e-stop release by %r: %s", source, note)
+                self._release_note(note)
+                return decision
+            if time.monotonic() > end:
+                self.releases_refused += 1
+                note = f"the service refused the release (still held by {after.holders})"
+                _log.warning("dashboard: %s", note)
+                self._release_note(note)
+                return ReleaseDecision(False, note, decision.frees_all, after.holders)
+
+    def _release_note(self, text: str) -> None:
+        if self.panels is not None:
+            self.panels.release_note.content = text
 
     def publish_twist(self, vx: float, vy: float, wz: float) -> None:
         """cmd_vel from the browser teleop (m/s, m/s, rad/s)."""

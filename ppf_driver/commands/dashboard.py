@@ -1,6 +1,7 @@
 """`ppf-driver dashboard`: the viser dashboard alone, fed from the service's Zenoh telemetry.
 
     ppf-driver dashboard [--config FILE] [--zenoh-config FILE] [--host H] [--port N] [--teleop]
+                         [--token-file FILE] [--allowed-host NAME]...
 
 FILE's ``[dashboard]`` table sets the defaults; the options override it. Bound to 127.0.0.1
 unless configured otherwise. Runs until Ctrl-C (or --duration S).
@@ -23,11 +24,28 @@ HELP = "the viser dashboard alone, fed from Zenoh"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="TOML file with a [dashboard] table")
     parser.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 configuration file")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="the service's Zenoh endpoint, e.g. tcp/robot.local:7448 (default: a demo running "
+        "on this host, else tcp/127.0.0.1:7448; never scouts the LAN)",
+    )
     parser.add_argument("--host", help="bind address (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="http port (default 8080)")
     parser.add_argument("--prefix", help="Zenoh key prefix of the service (default ppf)")
     parser.add_argument(
         "--teleop", action="store_true", help="enable the browser teleop panel (off by default)"
+    )
+    parser.add_argument(
+        "--token-file",
+        help="file whose first line is the page token (default: [dashboard] token_file, "
+        "$PPF_DASHBOARD_TOKEN, or one made at start when required)",
+    )
+    parser.add_argument(
+        "--allowed-host",
+        action="append",
+        default=None,
+        help="a DNS name the page may be opened by (besides IP addresses and localhost)",
     )
     parser.add_argument("--duration", type=float, help="stop after S seconds")
 
@@ -48,6 +66,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
         changes["prefix"] = args.prefix
     if args.teleop:
         changes["teleop_enabled"] = True
+    if getattr(args, "token_file", None):
+        changes["token_file"] = args.token_file
+    if getattr(args, "allowed_host", None):
+        changes["allowed_hosts"] = tuple(args.allowed_host)
     return config.replace(**changes) if changes else config
 
 
@@ -57,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         config = config_from_args(args)
-        zconf = client_config(None if args.zenoh_config is None else str(args.zenoh_config))
+        zconf = client_config(
+            None if args.zenoh_config is None else str(args.zenoh_config), args.connect
+        )
     except (ConfigError, ValueError) as err:
         print(f"ppf-driver dashboard: {err}", file=sys.stderr)
         return 2

@@ -1,11 +1,15 @@
 """`ppf-driver demo`: simulated undercarriage + driver service + dashboard, nothing to configure.
 
 Everything runs in this process on a private in-process CAN bus (python-can `virtual`); the
-Zenoh session listens on tcp/127.0.0.1 only (port 7447, or the next free one), so outside
-clients on this machine can drive the base:
+Zenoh session listens on tcp/127.0.0.1 only (port 7450, or the next free one up to 7499; never
+rmw_zenohd's 7447), prints the endpoint and writes it to an endpoint file (see
+ppf_driver.service.endpoints), where clients on this machine find it with nothing configured:
 
     ppf-driver teleop --keyboard
-    python -c "from ppf_driver.service.client import PpfClient; ..."
+    python -c "from ppf_driver.service.client import PpfClient; PpfClient().send_twist(...)"
+
+It also connects to a Zenoh router on this host (tcp/127.0.0.1:7447: rmw_zenohd), retried in
+the background while none runs, so ROS 2 nodes with rmw_zenoh see the demo's node.
 """
 
 from __future__ import annotations
@@ -14,14 +18,13 @@ import argparse
 import dataclasses
 import logging
 import os
-import socket
 import sys
+from typing import Any
 
 HELP = "simulated undercarriage + service + dashboard in one command, nothing to configure"
 
 log = logging.getLogger("ppf_driver.demo")
 
-DEMO_ZENOH_PORT = 7447
 
 #: The demo's simulated drives share this process (and its GIL) with the service and the
 #: dashboard, so on a busy laptop their answers can be late by tens of milliseconds. These
@@ -47,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--zenoh-config",
         default=None,
         help="Zenoh JSON5 file for the service (default: listen on "
-        "tcp/127.0.0.1:7447 or the next free port, scouting off)",
+        "tcp/127.0.0.1:7450 or the next free port, scouting off)",
     )
     parser.add_argument(
         "--config", default=None, help="TOML config (default: the packaged Care-O-bot 3 profile)"
@@ -63,21 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _free_loopback_port(preferred: int) -> int:
-    for port in [preferred, *range(preferred + 1, preferred + 50)]:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise OSError(f"no free TCP port on 127.0.0.1 in {preferred}..{preferred + 49}")
-
-
 def _loopback_endpoints(config: object) -> list[int | str]:
     """Where a client on this machine reaches a session with `config`: its tcp listen
-    endpoints, with a wildcard host replaced by 127.0.0.1."""
+    endpoints, with a wildcard host replaced by 127.0.0.1 (empty: none)."""
     import json
 
     try:
@@ -91,11 +82,28 @@ def _loopback_endpoints(config: object) -> list[int | str]:
         port = endpoint.rsplit(":", 1)[-1]
         if port.isdigit():
             out.append(f"tcp/127.0.0.1:{port}")
-    if not out:
-        from ppf_driver.errors import ConfigError
-
-        raise ConfigError("--zenoh-config: the demo needs a tcp listen endpoint for its dashboard")
     return out
+
+
+def dashboard_zenoh(zenoh_file: str, config: object) -> dict[str, Any] | str:
+    """The dashboard's Zenoh settings for a service on `zenoh_file`: its tcp endpoints on
+    loopback, or else (a TLS-only service, as `ppf-driver certs` writes) the client file
+    ``zenoh-dashboard.json5`` beside it."""
+    from pathlib import Path
+
+    from ppf_driver.errors import ConfigError
+    from ppf_driver.service.zenoh_config import loopback_settings
+
+    connect = _loopback_endpoints(config)
+    if connect:
+        return loopback_settings(connect=connect)
+    beside = Path(zenoh_file).resolve().parent / "zenoh-dashboard.json5"
+    if beside.is_file():
+        return str(beside)
+    raise ConfigError(
+        f"--zenoh-config {zenoh_file!r}: no tcp listen endpoint and no {str(beside)!r} for "
+        "the dashboard (ppf-driver certs writes one; or run with --headless)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         load_config,
         service_settings_from_table,
     )
+    from ppf_driver.service.endpoints import ROUTER_PORT, EndpointFile, free_demo_port
     from ppf_driver.service.zenoh_config import load_config as load_zenoh_config
     from ppf_driver.service.zenoh_config import loopback_config, loopback_settings
 
@@ -126,11 +135,15 @@ def run(args: argparse.Namespace) -> int:
         if args.zenoh_config:
             zenoh_config = load_zenoh_config(args.zenoh_config)
             connect = _loopback_endpoints(zenoh_config)
+            dash_zenoh: dict[str, Any] | str = (
+                {} if args.headless else dashboard_zenoh(args.zenoh_config, zenoh_config)
+            )
             endpoint_note = f"as configured in {args.zenoh_config}"
         else:
-            port = _free_loopback_port(DEMO_ZENOH_PORT)
-            zenoh_config = loopback_config(listen_port=port)
+            port = free_demo_port()
+            zenoh_config = loopback_config(listen_port=port, connect=[ROUTER_PORT])
             connect = [f"tcp/127.0.0.1:{port}"]
+            dash_zenoh = loopback_settings(connect=connect)
             endpoint_note = f"tcp/127.0.0.1:{port}"
     except (PpfError, OSError) as err:
         print(f"ppf-driver demo: {err}", file=sys.stderr)
@@ -138,10 +151,21 @@ def run(args: argparse.Namespace) -> int:
 
     sim = start_sim(config.hw)
     dashboard = None
+    # A TLS-only service (ppf-driver certs) has no plain endpoint to advertise: its clients
+    # connect with their zenoh-NAME.json5.
+    endpoint_file = EndpointFile(str(connect[0])) if connect else None
 
     def start_dashboard() -> None:
         nonlocal dashboard
         print(f"ppf-driver demo: service up; Zenoh {endpoint_note}", flush=True)
+        if endpoint_file is None:
+            where = "not written (no tcp endpoint): clients connect with their Zenoh file"
+        else:
+            try:
+                where = f"written to {endpoint_file.write()}: clients on this host find it"
+            except OSError as err:
+                where = f"not written ({err}): clients need --connect {connect[0]}"
+        print(f"ppf-driver demo: endpoint {where}", flush=True)
         if args.headless:
             return
         from dashboard.config import DashboardConfig
@@ -154,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
         dash_config = DashboardConfig.from_toml_table(table)
         # Its own process: the dashboard (viser's import, its server, its redraws) never
         # competes with the control loop and the simulated drives for this process's GIL.
-        dashboard = DashboardProcess(dash_config, loopback_settings(connect=connect)).start()
+        dashboard = DashboardProcess(dash_config, dash_zenoh).start()
         print(f"ppf-driver demo: dashboard at {dashboard.url}", flush=True)
 
     try:
@@ -164,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
             on_started=start_dashboard,
         )
     finally:
+        if endpoint_file is not None:
+            endpoint_file.remove()
         if dashboard is not None:
             dashboard.stop()
         sim.stop()

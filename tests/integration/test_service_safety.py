@@ -121,7 +121,9 @@ def _garbage(rig: Rig) -> list[tuple[str, bytes, str]]:
         ("ppf/cmd_vel", b"\xff\xfe\x00garbage", "malformed"),
         ("ppf/cmd_vel", b"", "malformed"),
         ("cmd_vel", cdr_ok[:40], "malformed"),
-        ("cmd_vel", cdr_ok + b"\x00\x00\x00\x00", "oversize"),  # over the 52-byte cap
+        # 56 bytes: neither a Twist (52) nor a valid TwistStamped
+        ("cmd_vel", cdr_ok + b"\x00\x00\x00\x00", "malformed"),
+        ("cmd_vel", cdr_ok + bytes(1000), "oversize"),  # over the 1024-byte cap (TwistStamped)
         (rmw, bad_header, "malformed"),
         (rmw, random_bytes, "malformed"),
     ]
@@ -143,7 +145,9 @@ def test_garbage_leaves_the_base_standing_and_is_counted(rig: Rig) -> None:
     for _ in range(3):
         for key, payload, reason in _garbage(rig):
             total = rejected()
-            rig.client.put(key, payload)
+            # rmw_zenoh samples carry an attachment (without one they are dropped unread).
+            att = rig.client.rmw_attachment() if key.startswith("0/") else None
+            rig.client.put(key, payload, attachment=att)
             sent[reason] = sent.get(reason, 0) + 1
             # One at a time: the edge keeps only the newest decoded twist per cycle (latest
             # wins), so an out-of-range twist replaced before the loop looked is not counted.
