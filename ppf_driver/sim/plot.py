@@ -22,7 +22,7 @@ from ppf_driver.sim.closed_loop import Trace
 
 #: The slip criterion drawn in the slip panel (mm/s).
 SLIP_LINE_MM_S = 10.0
-_COLOURS = {"pf": "tab:red", "mpc": "tab:blue", "ppf": "tab:green"}
+_COLOURS = {"pf": "tab:red", "pf-classic": "tab:purple", "mpc": "tab:blue", "ppf": "tab:green"}
 
 
 def _split_at_seam(phi: np.ndarray, theta: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

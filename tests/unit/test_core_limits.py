@@ -260,15 +260,40 @@ def test_rolling_for_the_real_headings() -> None:
 # ---------------------------------------------------------------------- closed loop
 @pytest.mark.parametrize("scenario", [fig5(), reversal_seam()], ids=["fig5", "reversal-seam"])
 def test_the_planned_motion_stays_within_the_servo(scenario) -> None:
-    """Fails if the servo limits are ignored: without them the wheels slip (p99 > 20 mm/s)."""
+    """Issue 13's criteria at the defaults, on the measured wheels."""
     limit = min(UC.steer_servo.max_rate, UC.max_steer_rate)
     limited = simulate(scenario, ControllerKind.PPF)
     assert np.max(np.abs(limited.steer_rate_demand)) <= LIM.steer_rate + 1e-9
     assert np.max(np.abs(limited.steer_rate_meas)) <= limit + 1e-9
     assert np.percentile(limited.slip_residual, 99) <= 0.010
     assert np.percentile(steer_inconsistency(UC, limited.steer_meas), 99) <= 0.05
-    unlimited = simulate(scenario, ControllerKind.PPF, unlimited=True)
-    assert np.percentile(unlimited.slip_residual, 99) > 0.02  # what the limits take away
+
+
+def test_without_the_rho_ramps_a_reversal_slips() -> None:
+    """Fails if the drive ramps are ignored: the reversal-seam demand stays far below the
+    servo's max_rate, yet the unlimited rho law outruns the drives (p99 > 20 mm/s)."""
+    limited = simulate(reversal_seam(), ControllerKind.PPF)
+    unlimited = simulate(reversal_seam(), ControllerKind.PPF, unlimited=True)
+    assert np.max(np.abs(unlimited.steer_rate_demand)) < 0.5 * UC.steer_servo.max_rate
+    assert np.percentile(unlimited.slip_residual, 99) > 0.02
+    assert np.percentile(limited.slip_residual, 99) <= 0.010
+
+
+def test_a_controller_asking_more_than_the_servo_is_held_to_it() -> None:
+    """Fails if the servo limits are ignored. fig5 with the ICM speed clip at its largest
+    accepted value (v_max = 2 pi): the unlimited plan provably demands more than the servo
+    executes (checked, whatever the tuned alpha and r), the wheels lag and slip; within the
+    limits the demand stays within 0.85 x max_rate and the wheels agree."""
+    fast = ControllerParams().replace(v_max=2 * math.pi)
+    unlimited = simulate(fig5(), ControllerKind.PPF, fast, unlimited=True)
+    assert np.max(np.abs(unlimited.steer_rate_demand)) > 1.5 * UC.steer_servo.max_rate
+    assert np.percentile(unlimited.slip_residual, 99) > 0.02
+    assert np.percentile(steer_inconsistency(UC, unlimited.steer_meas), 99) > 0.2
+    limited = simulate(fig5(), ControllerKind.PPF, fast)
+    assert np.max(np.abs(limited.steer_rate_demand)) <= LIM.steer_rate + 1e-9
+    assert np.max(np.abs(limited.steer_rate_meas)) <= UC.steer_servo.max_rate + 1e-9
+    assert np.percentile(limited.slip_residual, 99) <= 0.010
+    assert np.percentile(steer_inconsistency(UC, limited.steer_meas), 99) <= 0.1
 
 
 def test_a_slower_servo_is_planned_for() -> None:

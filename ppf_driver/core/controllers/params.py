@@ -18,12 +18,34 @@ class ControllerKind(enum.Enum):
     """Which ICM controller drives (phi, theta)."""
 
     PF = "pf"
+    PF_CLASSIC = "pf-classic"
     MPC = "mpc"
     PPF = "ppf"
 
 
 _INT_KEYS = frozenset({"horizon", "iterations"})
 _NONNEGATIVE_KEYS = frozenset({"r", "mpc_r", "k_v_star", "eta"})
+
+#: Closed ranges the tests cover (tests/unit/test_convergence.py runs fig5 at their corners:
+#: horizon 4..128, iterations 1..64, loop rates 25..500 Hz with h = the control period);
+#: alpha and mpc_alpha are fractions of the nominal Newton step (`descent`), (0, 1].
+RANGES: dict[str, tuple[float, float]] = {
+    "horizon": (4, 128),
+    "iterations": (1, 64),
+    "h": (0.002, 0.04),
+    "alpha": (0.0, 1.0),
+    "mpc_alpha": (0.0, 1.0),
+    "r": (0.0, 10.0),
+    "mpc_r": (0.0, 10.0),
+    "k_v_star": (0.0, 1000.0),
+    "v_max": (0.0, 2.0 * math.pi),
+}
+
+#: Controllers that are study baselines only: `ppf-driver run` refuses them (simulate and
+#: the benchmarks run them). MPC: its cost has no bound on the steering rate an arbitrary
+#: command sequence demands (docs/controllers.md); classic PF: its unclipped repulsion is
+#: the failure the paper shows.
+STUDY_ONLY = frozenset({ControllerKind.MPC, ControllerKind.PF_CLASSIC})
 
 
 @dataclass(frozen=True)
@@ -49,11 +71,11 @@ class ControllerParams:
     horizon: int = 32
     iterations: int = 4
     h: float = 0.02
-    alpha: float = 0.06
-    r: float = 0.3
-    mpc_alpha: float = 0.1
-    mpc_r: float = 1.0
-    k_v_star: float = 0.0
+    alpha: float = 0.6216
+    r: float = 0.636
+    mpc_alpha: float = 0.7122
+    mpc_r: float = 0.0398
+    k_v_star: float = 25.2704
     rho_stiffness: float = 16.0
     rho_damping: float = 4.0
     rho_mass: float = 0.2
@@ -62,8 +84,15 @@ class ControllerParams:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name in _INT_KEYS:
-                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                    raise ValueError(f"{f.name}: must be an integer >= 1, got {value!r}")
+                lo, hi = RANGES[f.name]
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ValueError(
+                        f"{f.name}: must be an integer in [{lo:g}, {hi:g}], got {value!r}"
+                    )
+                if not lo <= value <= hi:
+                    raise ValueError(
+                        f"{f.name} = {value!r}: outside the tested range [{lo:g}, {hi:g}]"
+                    )
                 continue
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ValueError(f"{f.name}: must be a number, got {value!r}")
@@ -74,6 +103,14 @@ class ControllerParams:
                     raise ValueError(f"{f.name}: must be >= 0, got {value!r}")
             elif value <= 0:
                 raise ValueError(f"{f.name}: must be > 0, got {value!r}")
+            if f.name in RANGES:
+                lo, hi = RANGES[f.name]
+                if value > hi or value < lo:
+                    raise ValueError(
+                        f"{f.name} = {value!r}: outside the tested range "
+                        f"{'(' if lo == 0 and f.name not in _NONNEGATIVE_KEYS else '['}"
+                        f"{lo:g}, {hi:g}]"
+                    )
             object.__setattr__(self, f.name, float(value))
 
     def replace(self, **changes: Any) -> ControllerParams:

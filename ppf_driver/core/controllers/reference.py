@@ -10,6 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.controllers.descent import (
+    TRUST_HALVINGS,
+    TRUST_SPEED_FACTOR,
+    ppf_preconditioner,
+)
 from ppf_driver.core.controllers.params import ControllerParams
 from ppf_driver.core.controllers.zones import ZoneField, clipped_equilibrium_velocity
 from ppf_driver.core.validation import FloatArray
@@ -84,12 +89,24 @@ def loop_mpc_gradient(
 
 
 class LoopPpfController:
-    """PPF step with loops over the horizon (same warm start and receding horizon)."""
+    """PPF step with loops over the horizon (same warm start, preconditioned step and
+    receding horizon; no stall/divergence monitor)."""
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         self.zones = zones
         self.params = params
         self._u = np.zeros((params.horizon, 2))
+        n = params.horizon
+        pu = np.empty((n, n))
+        vu = np.empty((n, n))
+        for i in range(n):  # the response of p[1..N], v[1..N] to a unit u[i]
+            unit = np.zeros((n, 2))
+            unit[i, 0] = 1.0
+            pp, vv = loop_forward_pass(np.zeros(2), np.zeros(2), unit, params.h, params.m)
+            pu[:, i], vu[:, i] = pp[1:, 0], vv[1:, 0]
+        self._precond = ppf_preconditioner(
+            n, params.h, params.m, params.k_p, params.k_v, params.r, pu, vu
+        )
 
     def step(
         self, p: FloatArray, v: FloatArray, p_cmd: FloatArray
@@ -99,8 +116,25 @@ class LoopPpfController:
         for _ in range(int(prm.iterations)):
             pp, vv = loop_forward_pass(p, v, u, prm.h, prm.m)
             g = loop_ppf_direction(self.zones, prm, pp, vv, u, p_cmd)
+            pre = self._precond
+            width = prm.alpha
+            d = np.zeros_like(g)
             for k in range(u.shape[0]):
-                u[k] = u[k] - prm.alpha * g[k]
+                for j in range(u.shape[0]):
+                    d[k] += pre[k, j] * g[j]
+            before = max(float(np.hypot(*vv[k])) for k in range(vv.shape[0]))
+            trial = u.copy()
+            for k in range(u.shape[0]):
+                trial[k] = u[k] - width * d[k]
+            for tries in range(TRUST_HALVINGS + 1):
+                _, vt = loop_forward_pass(p, v, trial, prm.h, prm.m)
+                top = max(float(np.hypot(*vt[k])) for k in range(vt.shape[0]))
+                if top <= TRUST_SPEED_FACTOR * prm.v_max or top <= before:
+                    break
+                width = 0.0 if tries == TRUST_HALVINGS else 0.5 * width
+                for k in range(u.shape[0]):
+                    trial[k] = u[k] - width * d[k]
+            u = trial
         pp, _ = loop_forward_pass(p, v, u, prm.h, prm.m)
         shifted = np.empty_like(u)
         for k in range(u.shape[0] - 1):
