@@ -26,7 +26,7 @@ from typing import Any
 
 from ppf_driver.config_tables import check_known_keys
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
-from ppf_driver.core.controllers.params import STUDY_ONLY
+from ppf_driver.core.controllers.params import RANGES, STUDY_ONLY
 from ppf_driver.core.stability import unstable_laws
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.arbitration import ArbitrationConfig
@@ -269,8 +269,26 @@ def _prediction_step(
     source: str,
 ) -> ControllerParams:
     """The prediction step follows the loop rate: h = 1/rate_hz when [controller] omits h;
-    an explicit h must equal the period (the receding horizon shifts by one period)."""
+    an explicit h must equal the period (the receding horizon shifts by one period).
+
+    Below the tested rates (a period longer than the tested h, e.g. the vcan tests at 2 Hz
+    under CPU emulation) h is held at the longest tested step and a warning says so: the
+    plan then looks less far ahead than one period, as the controller did before h followed
+    the rate. Faster than the tested rates is refused.
+    """
     period = service.period_s
+    h_max = RANGES["h"][1]
+    if period > h_max and "h" not in table:
+        log.warning(
+            "%s: service.rate_hz = %g is below the tested loop rates (%g Hz and up): the "
+            "prediction step h is held at %g s instead of the period %g s",
+            source,
+            service.rate_hz,
+            1.0 / h_max,
+            h_max,
+            period,
+        )
+        return controller.replace(h=h_max)
     if "h" in table and abs(controller.h - period) > 1e-9 * period:
         raise ConfigError(
             f"{source}: controller.h = {controller.h!r} differs from the control period "

@@ -64,10 +64,9 @@ def test_config_rejects_a_rate_too_low_for_the_gains() -> None:
     servo.update(virtual_mass=servo["virtual_mass"] * s**2, damping=servo["damping"] * s)
     doc["undercarriage"] = {**doc["undercarriage"], "steer_servo": servo}
     doc["controller"] = {"rho_mass": 0.2 * s**2, "rho_damping": 4.0 * s}
-    # ... the stability check passes; what refuses 10 Hz now is the controller's tested range
-    # (its prediction step follows the rate; fig5 converges from 25 Hz up).
-    with pytest.raises(ConfigError, match=r"rate_hz = 10: the prediction step h.*h = 0.1"):
-        config_from_document(doc, "scaled.toml")
+    # ... the stability check passes; below the tested rates (25 Hz and up) the prediction
+    # step is held at the longest tested one instead of the period.
+    assert config_from_document(doc, "scaled.toml").controller.h == pytest.approx(0.04)
     doc["service"]["rate_hz"] = 25.0
     s = 2.0
     doc["undercarriage"]["steer_servo"] = {

@@ -236,6 +236,31 @@ def test_prediction_step_follows_the_service_rate() -> None:
         config_from_document(doc)
 
 
+@pytest.mark.parametrize("rate", [2.0, 10.0])
+def test_below_the_tested_rates_h_is_held_at_the_longest_tested_step(
+    rate: float, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The vcan tests run the service at 1-5 Hz under CPU emulation: it must start there."""
+    doc = _doc()
+    doc["service"] = {**doc.get("service", {}), "rate_hz": rate}
+    k = 50.0 / rate  # time-scaled gains, as the vcan rig uses, keep the servo stable
+    servo = dict(doc["undercarriage"]["steer_servo"])
+    servo.update(virtual_mass=servo["virtual_mass"] * k**2, damping=servo["damping"] * k)
+    doc["undercarriage"] = {**doc["undercarriage"], "steer_servo": servo}
+    doc["controller"] = {
+        **doc.get("controller", {}),
+        "rho_mass": 0.2 * k**2,
+        "rho_damping": 4.0 * k,
+    }
+    with caplog.at_level("WARNING"):
+        config = config_from_document(doc)
+    assert config.controller.h == pytest.approx(0.04)
+    assert f"service.rate_hz = {rate:g} is below the tested loop rates" in caplog.text
+    doc["controller"] = {**doc.get("controller", {}), "h": 0.02}  # explicit: must match
+    with pytest.raises(ConfigError, match=r"controller.h = 0.02 differs"):
+        config_from_document(doc)
+
+
 @pytest.mark.parametrize("kind", ["mpc", "pf-classic"])
 def test_service_refuses_study_baselines(kind: str) -> None:
     doc = _doc()
