@@ -345,6 +345,7 @@ def config_from_document(
         uc,
         (controller.rho_stiffness, controller.rho_damping, controller.rho_mass),
         service.period_s,
+        icm_law=(controller.k_p, controller.k_v, controller.m),
     )
     if unstable:
         raise ConfigError(

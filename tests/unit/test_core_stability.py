@@ -64,6 +64,9 @@ def test_config_rejects_a_rate_too_low_for_the_gains() -> None:
     servo.update(virtual_mass=servo["virtual_mass"] * s**2, damping=servo["damping"] * s)
     doc["undercarriage"] = {**doc["undercarriage"], "steer_servo": servo}
     doc["controller"] = {"rho_mass": 0.2 * s**2, "rho_damping": 4.0 * s}
+    with pytest.raises(ConfigError, match=r"ICM law \(controller.k_p = 16.0, controller.k_v = 4.0"):
+        config_from_document(doc, "scaled.toml")  # the ICM law is not scaled yet
+    doc["controller"] |= {"m": 0.25 * s**2, "k_v": 4.0 * s}
     # ... the stability check passes; below the tested rates (25 Hz and up) the prediction
     # step is held at the longest tested one instead of the period.
     assert config_from_document(doc, "scaled.toml").controller.h == pytest.approx(0.04)
@@ -78,3 +81,37 @@ def test_config_rejects_a_rate_too_low_for_the_gains() -> None:
     config = config_from_document(doc, "scaled.toml")
     assert np.isclose(config.service.rate_hz, 25.0)
     assert np.isclose(config.controller.h, 0.04)
+
+
+def test_the_icm_law_needs_a_step_that_does_not_overshoot() -> None:
+    """The ICM law (k_p, k_v, m) is advanced by explicit Euler: refused once one step's
+    damping overshoots (dt*k_v/m > 1), even where its spectral radius is below 1."""
+    icm = (16.0, 4.0, 0.25)
+    slow_rho = (16.0, 4.0, 0.2 * 1e4)  # out of the way
+    stiff_uc = UC  # the servo is judged too; only the ICM law's verdict is read here
+    for hz, stable in ((50.0, True), (16.0, True), (15.0, False), (10.0, False), (2.0, False)):
+        names = [law.name for law in unstable_laws(stiff_uc, slow_rho, 1 / hz, icm)]
+        assert ("ICM law" not in names) == stable, (hz, names)
+    # at 10 Hz the radius is 0.2 (< 1) and yet the law is refused: it overshoots
+    assert spring_damper_spectral_radius(*icm, 0.1, explicit=True) < 0.25
+    # explicit Euler of a PD law from p = 1 at rest: at 2 Hz it grows without bound
+    p, v = 1.0, 0.0
+    for _ in range(50):
+        p, v = p + 0.5 * v, v + 0.5 * (-16.0 * p - 4.0 * v) / 0.25
+    assert abs(p) > 1e6
+    # time-scaled (m * s^2, k_v * s with s = 25) the 2 Hz step is stable again
+    s = 25.0
+    names = [law.name for law in unstable_laws(UC, slow_rho, 0.5, (16.0, 4.0 * s, 0.25 * s**2))]
+    assert "ICM law" not in names
+
+
+def test_config_names_the_icm_law_at_a_low_rate() -> None:
+    doc = dict(load_config().document)
+    doc["service"] = {**doc["service"], "rate_hz": 2.0}
+    s = 25.0
+    servo = dict(doc["undercarriage"]["steer_servo"])
+    servo.update(virtual_mass=servo["virtual_mass"] * s**2, damping=servo["damping"] * s)
+    doc["undercarriage"] = {**doc["undercarriage"], "steer_servo": servo}
+    doc["controller"] = {"rho_mass": 0.2 * s**2, "rho_damping": 4.0 * s}
+    with pytest.raises(ConfigError, match=r"rate_hz = 2: the ICM law .* needs at least 17 Hz"):
+        config_from_document(doc, "slow.toml")

@@ -251,6 +251,8 @@ def test_below_the_tested_rates_h_is_held_at_the_longest_tested_step(
         **doc.get("controller", {}),
         "rho_mass": 0.2 * k**2,
         "rho_damping": 4.0 * k,
+        "m": 0.25 * k**2,
+        "k_v": 4.0 * k,
     }
     with caplog.at_level("WARNING"):
         config = config_from_document(doc)

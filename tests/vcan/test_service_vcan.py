@@ -110,11 +110,12 @@ STANDSTILL = 50
 def _service_overrides() -> dict[str, dict[str, object]]:
     """Configuration of the test: the packaged one, relaxed for emulation.
 
-    Under emulation also time-scaled: the steering servo and the rho law are second-order laws
-    integrated explicitly once per cycle (u += dt * (k*e - c*u) / m), stable only while
-    dt * c / m < 2, i.e. above ~14 Hz with the packaged gains (below, the steering runs into a
-    +-max_rate limit cycle). With s = period / 20 ms, mass * s^2 and damping * s make one slow
-    cycle do exactly what one 50 Hz cycle does (the base just responds s times slower).
+    Under emulation also time-scaled: the steering servo, the rho law and the ICM law are
+    second-order laws integrated once per cycle (u += dt * (k*e - c*u) / m), stable only
+    above ~17 Hz with the packaged gains (`ppf_driver.core.stability`, which the service
+    checks at start; below, the steering runs into a +-max_rate limit cycle and the ICM
+    rings). With s = period / 20 ms, mass * s^2 and damping * s make one slow cycle do
+    exactly what one 50 Hz cycle does (the base just responds s times slower).
     """
     from ppf_driver.service.config import load_config
 
@@ -144,6 +145,9 @@ def _service_overrides() -> dict[str, dict[str, object]]:
             out["controller"] = {
                 "rho_mass": ctl.rho_mass * scale**2,
                 "rho_damping": ctl.rho_damping * scale,
+                # the ICM law too (explicit Euler: unstable once period * k_v / m > 1)
+                "m": ctl.m * scale**2,
+                "k_v": ctl.k_v * scale,
             }
     return out
 
@@ -390,14 +394,6 @@ def _wait_for_every_emcy_8130(r: Rig, since: float) -> bool:
     return r.observer.wait_until(_every_drive_sent_emcy_8130, timeout, since)
 
 
-@pytest.mark.xfail(
-    rig.EMULATED,
-    reason="open regression at 1-5 Hz under emulation: since the servo limits and the "
-    "rate-following "
-    "prediction step landed, the wheel set points do not settle to the commanded speed within the "
-    "test's window (seen 2026-12-15, see the closing note)",
-    strict=False,
-)
 # ------------------------------------------------------------------------------ tests
 def test_cycles_command_and_killed_service(make_rig: Rig, say: Any) -> None:
     """SYNC/set points/answers every cycle; a Zenoh twist moves the drives; SIGKILL of the
@@ -567,14 +563,6 @@ def _elmo_overrides() -> dict[str, dict[str, object]]:
     return out
 
 
-@pytest.mark.xfail(
-    rig.EMULATED,
-    reason="open regression at 1-5 Hz under emulation: since the servo limits and the "
-    "rate-following "
-    "prediction step landed, the wheel set points do not settle to the commanded speed within the "
-    "test's window (seen 2026-12-15, see the closing note)",
-    strict=False,
-)
 def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_path: Path) -> None:
     """protocol = "elmo" as separate processes: the service homes the emulated Harmonicas,
     then per SYNC one JV + BG to each of the eight drives and a TPDO1 from each; a Zenoh twist
@@ -649,14 +637,6 @@ def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_pat
     _check_log(r.observer, say)
 
 
-@pytest.mark.xfail(
-    rig.EMULATED,
-    reason="open regression at 1-5 Hz under emulation: since the servo limits and the "
-    "rate-following "
-    "prediction step landed, the wheel set points do not settle to the commanded speed within the "
-    "test's window (seen 2026-12-15, see the closing note)",
-    strict=False,
-)
 @pytest.mark.parametrize("protocol", ["cia402", "elmo"])
 def test_dead_drive_fault_stop_and_reset(
     make_rig: Rig, say: Any, tmp_path: Path, protocol: str
