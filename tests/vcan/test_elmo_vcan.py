@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from hw.bus import open_bus
-from hw.config import hw_config_from_dict
+from hw.config import HwConfig, hw_config_from_dict
 from hw.driver import UndercarriageDriver
 from hw.elmo_codec import DriveErrorCode
 from hw.types import DriveChainState, FaultCause
@@ -35,8 +35,9 @@ STEER_CPR = 12.6667 * 4096 / (2 * math.pi)
 SWITCH = 0.2
 
 
-def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) -> None:
-    channel = vcan_channel
+def _config(channel: str) -> HwConfig:
+    """The shipped Elmo profile on `channel`, homing switches SWITCH rad from the start,
+    supervision times roomy for the emulated VM."""
     data = tomllib.loads(ELMO_CONFIG.read_text())
     data["bus"]["channel"] = f"socketcan:{channel}"
     data["drives"].update(
@@ -52,7 +53,55 @@ def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) 
             "pdo_answer_timeout_ms": 50.0,
         }
     )
-    cfg = hw_config_from_dict(data, "vcan-elmo.toml")
+    return hw_config_from_dict(data, "vcan-elmo.toml")
+
+
+def _record_cycles(drv: UndercarriageDriver, observer: can.BusABC, n: int) -> list[can.Message]:
+    """Run `n` idle cycles; every frame the observer saw during them."""
+    while observer.recv(timeout=0) is not None:
+        pass
+    # a reader thread keeps the observer's socket drained (its buffer holds ~200 frames)
+    reader = can.BufferedReader()
+    notifier = can.Notifier(observer, [reader], timeout=0.1)
+    try:
+        for _ in range(n):
+            drv.cycle(np.zeros(M), np.full(M, 2.0), time.monotonic())
+            drv.wait_for_feedback(2.0)
+            time.sleep(0.02)
+        t_end = time.time()
+        frames = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            msg = reader.get_message(0.5)
+            if msg is None:
+                continue
+            if msg.timestamp > t_end + 1.0:  # everything of the cycles is in
+                break
+            frames.append(msg)
+    finally:
+        notifier.stop()
+    return frames
+
+
+def _check_drive_error_found_and_recovered(drv: UndercarriageDriver, sim: SimUndercarriage) -> None:
+    """An SR drive error is found by the round-robin and named; after it clears, a reset
+    brings the chain back to OPERATIONAL."""
+    sim.drive(2).fail_drive(DriveErrorCode.UNDER_VOLTAGE)  # type: ignore[attr-defined]
+    for _ in range(40):
+        drv.cycle(np.zeros(M), np.full(M, 2.0), time.monotonic())
+        drv.wait_for_feedback(2.0)
+        if drv.state is DriveChainState.FAULT:
+            break
+    faults = [f for f in drv.faults() if f.node == 2]
+    assert faults and faults[0].cause is FaultCause.DRIVE_FAULT
+    assert "under-voltage" in faults[0].detail
+    sim.clear(2)
+    drv.reset_faults(timeout_s=60.0)
+    assert drv.state is DriveChainState.OPERATIONAL
+
+
+def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) -> None:
+    cfg = _config(vcan_channel)
     sim = SimUndercarriage(
         cfg, open_bus(cfg.bus), own_bus=True, initial_steer=homing_start_steer(cfg)
     ).start()
@@ -65,29 +114,8 @@ def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) 
         assert drv.state is DriveChainState.OPERATIONAL
         for node in (1, 3, 5, 7):
             assert len(sim.drive(node).homing_events) == 1  # type: ignore[attr-defined]
-        while observer.recv(timeout=0) is not None:
-            pass
-        # a reader thread keeps the observer's socket drained (its buffer holds ~200 frames)
-        reader = can.BufferedReader()
-        notifier = can.Notifier(observer, [reader], timeout=0.1)
         n = 16
-        try:
-            for _ in range(n):
-                drv.cycle(np.zeros(M), np.full(M, 2.0), time.monotonic())
-                drv.wait_for_feedback(2.0)
-                time.sleep(0.02)
-            t_end = time.time()
-            frames = []
-            deadline = time.monotonic() + 60.0
-            while time.monotonic() < deadline:
-                msg = reader.get_message(0.5)
-                if msg is None:
-                    continue
-                if msg.timestamp > t_end + 1.0:  # everything of the cycles is in
-                    break
-                frames.append(msg)
-        finally:
-            notifier.stop()
+        frames = _record_cycles(drv, observer, n)
         ids = [m.arbitration_id for m in frames]
         assert ids.count(0x080) == n
         for node in range(1, 9):
@@ -97,19 +125,7 @@ def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) 
         meas = drv.measurements()
         neutral = cfg.undercarriage.neutral_steer  # homed to encoder 0: the neutral heading
         assert np.all(np.abs(meas.steer_angle - neutral) < 0.04), meas.steer_angle
-        # an SR drive error is found by the round-robin and named
-        sim.drive(2).fail_drive(DriveErrorCode.UNDER_VOLTAGE)  # type: ignore[attr-defined]
-        for _ in range(40):
-            drv.cycle(np.zeros(M), np.full(M, 2.0), time.monotonic())
-            drv.wait_for_feedback(2.0)
-            if drv.state is DriveChainState.FAULT:
-                break
-        faults = [f for f in drv.faults() if f.node == 2]
-        assert faults and faults[0].cause is FaultCause.DRIVE_FAULT
-        assert "under-voltage" in faults[0].detail
-        sim.clear(2)
-        drv.reset_faults(timeout_s=60.0)
-        assert drv.state is DriveChainState.OPERATIONAL
+        _check_drive_error_found_and_recovered(drv, sim)
     finally:
         drv.shutdown()
         sim.stop()

@@ -394,145 +394,6 @@ def _wait_for_every_emcy_8130(r: Rig, since: float) -> bool:
     return r.observer.wait_until(_every_drive_sent_emcy_8130, timeout, since)
 
 
-# ------------------------------------------------------------------------------ tests
-def test_cycles_command_and_killed_service(make_rig: Rig, say: Any) -> None:
-    """SYNC/set points/answers every cycle; a Zenoh twist moves the drives; SIGKILL of the
-    service makes every drive quick-stop on its heartbeat consumer."""
-    r = make_rig
-    t0 = time.monotonic()
-    r.start_sim()
-    r.start_service()
-    say(
-        f"service and simulator up in {time.monotonic() - t0:.1f} s "
-        f"(rate {RATE_HZ:g} Hz, emulated={EMULATED}, controller step "
-        f"{(CALIBRATION_STEP_S or float('nan')) * 1e3:.1f} ms in the test process)"
-    )
-
-    # --- idle cycles: one SYNC per cycle, set points to all eight, answers from all eight
-    n_cycles = 40 if EMULATED else 250
-    since = time.time()
-    ok = r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) > n_cycles, 300.0, since)
-    assert ok, f"fewer than {n_cycles} SYNCs observed:\n{r.diagnostics()}"
-    frames = r.observer.frames(since)
-    stats = rig.period_stats(rig.sync_times(frames))
-    say(f"CHECK SYNC period: {stats.describe(PERIOD_S)}")
-    loop = (r.latest_state() or {}).get("loop", {})
-    say(
-        f"      service loop: cycle time p50 {loop.get('cycle_p50', float('nan')) * 1e3:.1f} ms, "
-        f"p99 {loop.get('cycle_p99', float('nan')) * 1e3:.1f} ms, overruns "
-        f"{loop.get('overruns')}/{loop.get('cycles')} cycles; load average {os.getloadavg()}"
-    )
-    assert abs(stats.median - PERIOD_S) <= PERIOD_TOLERANCE * PERIOD_S, (
-        f"median SYNC period {stats.median * 1e3:.2f} ms, configured {PERIOD_S * 1e3:.2f} ms "
-        f"(+-{PERIOD_TOLERANCE:.0%}); the service's loop: {loop}; load {os.getloadavg()}"
-    )
-    cyc = rig.cycles(frames)
-    assert len(cyc) >= n_cycles
-    bad = [
-        (k, {n: len(v) for n, v in cy.setpoints.items()})
-        for k, cy in enumerate(cyc)
-        if sorted(cy.setpoints) != sorted(NODES) or any(len(v) != 1 for v in cy.setpoints.values())
-    ]
-    assert not bad, f"cycles without exactly one set point per drive: {bad[:5]}"
-    enabled = all(v[0][0] == 0x000F for cy in cyc for v in cy.setpoints.values())
-    assert enabled, "a set point without controlword enable operation (0x000F)"
-    still = max(abs(v[0][1]) for cy in cyc for n, v in cy.setpoints.items() if n in DRIVE_NODES)
-    say(
-        f"CHECK set points: {len(cyc)} cycles, each with exactly one RPDO1 to each of the 8 "
-        f"drives (controlword 0x000F), idle drive set points max |v| = {still} counts/s"
-    )
-    assert still <= STANDSTILL, f"idle, yet a drive set point of {still} counts/s"
-    ans = rig.answers(frames, NODES)
-    missing = ans.missing()
-    lat = sorted(ans.latency) or [float("nan")]
-    say(
-        f"CHECK answers: {ans.syncs} SYNCs answered with TPDO1 + TPDO2 by all 8 drives; "
-        f"{ans.complete_before_next_sync} complete before the next SYNC, last answer "
-        f"median {lat[len(lat) // 2] * 1e3:.1f} ms, max {lat[-1] * 1e3:.1f} ms after the SYNC"
-    )
-    assert not missing, f"SYNCs without a TPDO answer, per node: {missing}"
-    assert r.latest_state() is not None, "no ppf/state telemetry received over Zenoh"
-    assert r.latest_state()["drive_chain"] == "operational"  # type: ignore[index]
-
-    # --- a Zenoh command changes the set points (and the drives follow)
-    expected = _expected_drive_counts(r.config, VX)
-    teleop = Teleop(r.client, (VX, 0.0, 0.0))
-    since = time.time()
-
-    settled = _settled_on(rig.cycles, expected)
-    try:
-        ok = r.observer.wait_until(settled, 150.0 if EMULATED else 30.0, since)
-        frames = r.observer.frames(since)
-        last = rig.cycles(frames)[-1].setpoints
-        got = {n: last.get(n, [(0, 0)])[-1][1] for n in DRIVE_NODES}
-        t_settle = rig.cycles(frames)[-3].sync_t - since if ok else float("nan")
-        say(
-            f"CHECK Zenoh command vx={VX} m/s: drive set points {got} counts/s, expected "
-            f"|v| {', '.join(f'{e:.0f}' for e in expected.values())} (+-10 %), "
-            f"settled {t_settle:.2f} s after the first command"
-        )
-        assert ok, f"set points did not follow the command: {got} vs {expected}"
-        n_sync = len(rig.sync_times(r.observer.frames()))
-        r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) >= n_sync + 5, 60.0)
-        tp1, _ = rig.latest_tpdos(r.observer.frames(since), NODES)
-        moving = {n: tp1[n][1] for n in DRIVE_NODES}
-        assert all(abs(v) > 0.5 * expected[n] for n, v in moving.items()), moving
-        st = r.latest_state()
-        assert st is not None
-        vx_meas = st["twist"]["measured"][0]
-        say(
-            f"CHECK drives follow: TPDO1 velocities {moving} counts/s; ppf/state measured "
-            f"vx = {vx_meas:.3f} m/s"
-        )
-        assert abs(vx_meas - VX) <= 0.25 * VX, f"measured vx {vx_meas} for a command of {VX}"
-
-        # --- SIGKILL the service while moving: every drive quick-stops on its own
-        t_kill = _kill_service(r)
-    finally:
-        teleop.stop()
-
-    ok = _wait_for_every_emcy_8130(r, t_kill)
-    after = r.observer.frames(t_kill)
-    host_hb = [f.t for f in r.observer.frames() if f.can_id == HOST_HEARTBEAT and not f.own]
-    last_hb = host_hb[-1]  # the killed service's last heartbeat (it came before the kill)
-    emcy_t = {
-        rig.node_of(f.can_id, 0x80): f.t - last_hb
-        for f in reversed(after)
-        if rig.node_of(f.can_id, 0x80) in NODES and f.data[:2] == b"\x30\x81"
-    }
-    say(
-        f"CHECK killed service: EMCY 0x8130 (heartbeat consumer timeout) from "
-        f"{len(emcy_t)}/8 drives, {min(emcy_t.values(), default=0) * 1e3:.0f}-"
-        f"{max(emcy_t.values(), default=0) * 1e3:.0f} ms after the last host heartbeat "
-        f"(consumer time {HOST_HEARTBEAT_TIMEOUT_MS} ms)"
-    )
-    assert ok, f"not every drive reported the host heartbeat loss:\n{r.diagnostics()}"
-    assert all(t >= HOST_HEARTBEAT_TIMEOUT_MS / 1e3 * 0.9 for t in emcy_t.values()), emcy_t
-    assert not any(f.can_id == 0x080 and not f.data for f in after if f.t > last_hb + 0.5)
-
-    # The observer stands in for a master and sends SYNCs to read the drives' TPDOs.
-    probe = time.time()
-
-    def stopped(fr: list[Frame]) -> bool:
-        tp1, st = rig.latest_tpdos(fr, NODES)
-        return (
-            len(tp1) == len(st) == len(NODES)
-            and all(abs(v) < STANDSTILL for _, v in tp1.values())
-            and all(s.name in ("QUICK_STOP_ACTIVE", "SWITCH_ON_DISABLED") for s in st.values())
-        )
-
-    ok = r.observer.wait_until(stopped, 60.0, probe, every=lambda: r.observer.send(0x080))
-    tp1, final = rig.latest_tpdos(r.observer.frames(probe), NODES)
-    say(
-        "CHECK quick stop: TPDO1 velocity "
-        + ", ".join(f"{n}:{v}" for n, (_, v) in sorted(tp1.items()))
-        + " counts/s; states "
-        + ", ".join(f"{n}:{s.value}" for n, s in sorted(final.items()))
-    )
-    assert ok, "the drives did not quick-stop after the service was killed"
-    _check_log(r.observer, say)
-
-
 ELMO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "care-o-bot-3-elmo.toml"
 #: The Elmo test's homing switches sit this far (rad) before the simulator's start angles (the
 #: neutral ones) in the search direction: the homing turns 0.5 s unarmed (about 0.5 rad), arms,
@@ -563,26 +424,153 @@ def _elmo_overrides() -> dict[str, dict[str, object]]:
     return out
 
 
-def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_path: Path) -> None:
-    """protocol = "elmo" as separate processes: the service homes the emulated Harmonicas,
-    then per SYNC one JV + BG to each of the eight drives and a TPDO1 from each; a Zenoh twist
-    changes the JV set points; SIGKILL of the service makes every drive stop on its own
-    heartbeat consumer (EMCY 0x8130)."""
-    r = make_rig
-    r.config = rig.write_service_config(tmp_path / "ppf-elmo.toml", _elmo_overrides(), ELMO_CONFIG)
-    t0 = time.monotonic()
-    r.start_sim()
-    r.start_service()
-    say(f"elmo: service (with homing) and simulator up in {time.monotonic() - t0:.1f} s")
-
-    n_cycles = 30 if EMULATED else 150
+# ------------------------------------------------------------------------------ phases
+def _check_idle_cycles(r: Rig, say: Any, n_cycles: int) -> None:
+    """CiA 402, idle: one SYNC per period, one RPDO1 (controlword 0x000F, standstill) to each
+    of the eight drives per cycle, TPDO1 + TPDO2 answers from all eight to every SYNC."""
     since = time.time()
     ok = r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) > n_cycles, 300.0, since)
     assert ok, f"fewer than {n_cycles} SYNCs observed:\n{r.diagnostics()}"
     frames = r.observer.frames(since)
+    _check_sync_period(r, say, frames, "")
+    cyc = rig.cycles(frames)
+    assert len(cyc) >= n_cycles
+    bad = [
+        (k, {n: len(v) for n, v in cy.setpoints.items()})
+        for k, cy in enumerate(cyc)
+        if sorted(cy.setpoints) != sorted(NODES) or any(len(v) != 1 for v in cy.setpoints.values())
+    ]
+    assert not bad, f"cycles without exactly one set point per drive: {bad[:5]}"
+    enabled = all(v[0][0] == 0x000F for cy in cyc for v in cy.setpoints.values())
+    assert enabled, "a set point without controlword enable operation (0x000F)"
+    still = max(abs(v[0][1]) for cy in cyc for n, v in cy.setpoints.items() if n in DRIVE_NODES)
+    say(
+        f"CHECK set points: {len(cyc)} cycles, each with exactly one RPDO1 to each of the 8 "
+        f"drives (controlword 0x000F), idle drive set points max |v| = {still} counts/s"
+    )
+    assert still <= STANDSTILL, f"idle, yet a drive set point of {still} counts/s"
+    ans = rig.answers(frames, NODES)
+    missing = ans.missing()
+    lat = sorted(ans.latency) or [float("nan")]
+    say(
+        f"CHECK answers: {ans.syncs} SYNCs answered with TPDO1 + TPDO2 by all 8 drives; "
+        f"{ans.complete_before_next_sync} complete before the next SYNC, last answer "
+        f"median {lat[len(lat) // 2] * 1e3:.1f} ms, max {lat[-1] * 1e3:.1f} ms after the SYNC"
+    )
+    assert not missing, f"SYNCs without a TPDO answer, per node: {missing}"
+    assert r.latest_state() is not None, "no ppf/state telemetry received over Zenoh"
+    assert r.latest_state()["drive_chain"] == "operational"  # type: ignore[index]
+
+
+def _check_sync_period(r: Rig, say: Any, frames: list[Frame], label: str) -> None:
+    """The median SYNC period is the configured one (within PERIOD_TOLERANCE)."""
     stats = rig.period_stats(rig.sync_times(frames))
-    say(f"CHECK elmo SYNC period: {stats.describe(PERIOD_S)}")
-    assert abs(stats.median - PERIOD_S) <= PERIOD_TOLERANCE * PERIOD_S, stats
+    say(f"CHECK {label}SYNC period: {stats.describe(PERIOD_S)}")
+    loop = (r.latest_state() or {}).get("loop", {})
+    say(
+        f"      service loop: cycle time p50 {loop.get('cycle_p50', float('nan')) * 1e3:.1f} ms, "
+        f"p99 {loop.get('cycle_p99', float('nan')) * 1e3:.1f} ms, overruns "
+        f"{loop.get('overruns')}/{loop.get('cycles')} cycles; load average {os.getloadavg()}"
+    )
+    assert abs(stats.median - PERIOD_S) <= PERIOD_TOLERANCE * PERIOD_S, (
+        f"median SYNC period {stats.median * 1e3:.2f} ms, configured {PERIOD_S * 1e3:.2f} ms "
+        f"(+-{PERIOD_TOLERANCE:.0%}); the service's loop: {loop}; load {os.getloadavg()}"
+    )
+
+
+def _check_command_settles(r: Rig, say: Any, split: Any, label: str) -> float:
+    """With the Teleop running: the set points of the four drive motors settle within 10 % of
+    the pure-vx wheel speed. Returns when the command started (time.time())."""
+    expected = _expected_drive_counts(r.config, VX)
+    since = time.time()
+    ok = r.observer.wait_until(_settled_on(split, expected), 150.0 if EMULATED else 30.0, since)
+    frames = r.observer.frames(since)
+    cyc = split(frames)
+    last = cyc[-1].setpoints if cyc else {}
+    got = {n: last.get(n, [(0, 0)])[-1][1] for n in DRIVE_NODES}
+    t_settle = cyc[-3].sync_t - since if ok else float("nan")
+    say(
+        f"CHECK {label}Zenoh command vx={VX} m/s: drive set points {got} counts/s, expected "
+        f"|v| {', '.join(f'{e:.0f}' for e in expected.values())} (+-10 %), "
+        f"settled {t_settle:.2f} s after the first command"
+    )
+    assert ok, f"set points did not follow the command: {got} vs {expected}"
+    return since
+
+
+def _check_drives_follow(r: Rig, say: Any, since: float) -> None:
+    """The drives' own TPDO1 velocities and the measured twist on ppf/state follow VX."""
+    expected = _expected_drive_counts(r.config, VX)
+    n_sync = len(rig.sync_times(r.observer.frames()))
+    r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) >= n_sync + 5, 60.0)
+    tp1, _ = rig.latest_tpdos(r.observer.frames(since), NODES)
+    moving = {n: tp1[n][1] for n in DRIVE_NODES}
+    assert all(abs(v) > 0.5 * expected[n] for n, v in moving.items()), moving
+    st = r.latest_state()
+    assert st is not None
+    vx_meas = st["twist"]["measured"][0]
+    say(
+        f"CHECK drives follow: TPDO1 velocities {moving} counts/s; ppf/state measured "
+        f"vx = {vx_meas:.3f} m/s"
+    )
+    assert abs(vx_meas - VX) <= 0.25 * VX, f"measured vx {vx_meas} for a command of {VX}"
+
+
+def _check_heartbeat_loss_timing(r: Rig, say: Any, t_kill: float) -> None:
+    """EMCY 0x8130 from all eight drives, no earlier than the consumer time after the killed
+    service's last heartbeat, and no SYNC from anyone after it."""
+    ok = _wait_for_every_emcy_8130(r, t_kill)
+    after = r.observer.frames(t_kill)
+    host_hb = [f.t for f in r.observer.frames() if f.can_id == HOST_HEARTBEAT and not f.own]
+    last_hb = host_hb[-1]  # the killed service's last heartbeat (it came before the kill)
+    emcy_t = {
+        rig.node_of(f.can_id, 0x80): f.t - last_hb
+        for f in reversed(after)
+        if rig.node_of(f.can_id, 0x80) in NODES and f.data[:2] == b"\x30\x81"
+    }
+    say(
+        f"CHECK killed service: EMCY 0x8130 (heartbeat consumer timeout) from "
+        f"{len(emcy_t)}/8 drives, {min(emcy_t.values(), default=0) * 1e3:.0f}-"
+        f"{max(emcy_t.values(), default=0) * 1e3:.0f} ms after the last host heartbeat "
+        f"(consumer time {HOST_HEARTBEAT_TIMEOUT_MS} ms)"
+    )
+    assert ok, f"not every drive reported the host heartbeat loss:\n{r.diagnostics()}"
+    assert all(t >= HOST_HEARTBEAT_TIMEOUT_MS / 1e3 * 0.9 for t in emcy_t.values()), emcy_t
+    assert not any(f.can_id == 0x080 and not f.data for f in after if f.t > last_hb + 0.5)
+
+
+def _check_quick_stopped(r: Rig, say: Any) -> None:
+    """The observer stands in for a master and sends SYNCs to read the drives' TPDOs: every
+    drive at standstill in QUICK_STOP_ACTIVE or SWITCH_ON_DISABLED."""
+    probe = time.time()
+
+    def stopped(fr: list[Frame]) -> bool:
+        tp1, st = rig.latest_tpdos(fr, NODES)
+        return (
+            len(tp1) == len(st) == len(NODES)
+            and all(abs(v) < STANDSTILL for _, v in tp1.values())
+            and all(s.name in ("QUICK_STOP_ACTIVE", "SWITCH_ON_DISABLED") for s in st.values())
+        )
+
+    ok = r.observer.wait_until(stopped, 60.0, probe, every=lambda: r.observer.send(0x080))
+    tp1, final = rig.latest_tpdos(r.observer.frames(probe), NODES)
+    say(
+        "CHECK quick stop: TPDO1 velocity "
+        + ", ".join(f"{n}:{v}" for n, (_, v) in sorted(tp1.items()))
+        + " counts/s; states "
+        + ", ".join(f"{n}:{s.value}" for n, s in sorted(final.items()))
+    )
+    assert ok, "the drives did not quick-stop after the service was killed"
+
+
+def _check_elmo_idle_cycles(r: Rig, say: Any, n_cycles: int) -> None:
+    """Elmo, idle: one SYNC per period, one JV + BG to each of the eight drives per cycle,
+    a TPDO1 from each drive to every SYNC."""
+    since = time.time()
+    ok = r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) > n_cycles, 300.0, since)
+    assert ok, f"fewer than {n_cycles} SYNCs observed:\n{r.diagnostics()}"
+    frames = r.observer.frames(since)
+    _check_sync_period(r, say, frames, "elmo ")
     cyc = rig.interpreter_cycles(frames)
     assert len(cyc) >= n_cycles
     bad = [
@@ -600,24 +588,10 @@ def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_pat
     )
     assert not short, f"drives that did not answer every SYNC with a TPDO1: {short}"
 
-    expected = _expected_drive_counts(r.config, VX)
-    teleop = Teleop(r.client, (VX, 0.0, 0.0))
-    since = time.time()
 
-    settled = _settled_on(rig.interpreter_cycles, expected)
-    try:
-        ok = r.observer.wait_until(settled, 150.0 if EMULATED else 30.0, since)
-        last = rig.interpreter_cycles(r.observer.frames(since))[-1].setpoints
-        got = {n: last.get(n, [(0, 0)])[-1][1] for n in DRIVE_NODES}
-        say(
-            f"CHECK elmo Zenoh command vx={VX} m/s: JV {got} counts/s, expected |v| "
-            f"{', '.join(f'{e:.0f}' for e in expected.values())} (+-10 %)"
-        )
-        assert ok, f"JV set points did not follow the command: {got} vs {expected}"
-        t_kill = _kill_service(r)
-    finally:
-        teleop.stop()
-
+def _check_elmo_heartbeat_loss(r: Rig, say: Any, t_kill: float) -> None:
+    """EMCY 0x8130 from all eight Harmonicas, then motor off and NMT stopped (error
+    behaviour 0x1029:1 = 2): heartbeats say 0x04."""
     ok = _wait_for_every_emcy_8130(r, t_kill)
     codes = rig.emcy_codes(r.observer.frames(t_kill), NODES)
     say(
@@ -626,7 +600,6 @@ def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_pat
     )
     assert ok, f"not every drive reported the host heartbeat loss:\n{r.diagnostics()}"
 
-    # Motor off, and NMT stopped (error behaviour 0x1029:1 = 2): heartbeats say 0x04, no PDOs.
     def nmt_stopped(fr: list[Frame]) -> bool:
         last = {rig.node_of(f.can_id, 0x700): f.data[:1] for f in fr if len(f.data) == 1}
         return all(last.get(n) == b"\x04" for n in NODES)
@@ -634,110 +607,115 @@ def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_pat
     ok = r.observer.wait_until(nmt_stopped, 30.0, t_kill)
     say(f"CHECK elmo drives after the kill: NMT stopped (heartbeat 0x04) from all 8: {ok}")
     assert ok, "not every drive went to NMT stopped after the host heartbeat loss"
-    _check_log(r.observer, say)
 
 
-@pytest.mark.parametrize("protocol", ["cia402", "elmo"])
-def test_dead_drive_fault_stop_and_reset(
-    make_rig: Rig, say: Any, tmp_path: Path, protocol: str
-) -> None:
-    """A drive that falls silent puts the service into its fault stop (every set point zero:
-    CiA 402 quick stop, Elmo JV 0 + BG; FAULT on ppf/state and ppf/status); {prefix}/reset
-    brings it back."""
-    r = make_rig
-    if protocol == "elmo":
-        r.config = rig.write_service_config(
-            tmp_path / "ppf-elmo.toml", _elmo_overrides(), ELMO_CONFIG
-        )
-    split = rig.cycles if protocol == "cia402" else rig.interpreter_cycles
+@dataclass(frozen=True)
+class Protocol:
+    """What a dead-drive test reads off the wire for one drive protocol."""
+
+    name: str
+    split: Any  # rig.cycles or rig.interpreter_cycles
     #: the fault stop's set point on the wire, the same for every drive
-    stop = (0x0002, 0) if protocol == "cia402" else (1, 0)
-    sim = r.start_sim(control=True)
-    r.start_service()
+    stop: tuple[int, int]
+    #: the enable flag of a running set point (CiA 402 controlword; Elmo: BG follows JV)
+    enable: int
+
+
+PROTOCOLS = {
+    "cia402": Protocol("cia402", rig.cycles, (0x0002, 0), 0x000F),
+    "elmo": Protocol("elmo", rig.interpreter_cycles, (1, 0), 1),
+}
+
+
+def _wait_moving(r: Rig, proto: Protocol) -> None:
+    """Every drive motor's set point above half the commanded wheel speed."""
     expected = _expected_drive_counts(r.config, VX)
-    teleop = Teleop(r.client, (VX, 0.0, 0.0))
-    try:
-        since = time.time()
 
-        def moving(fr: list[Frame]) -> bool:
-            cyc = split(fr)
-            return bool(cyc) and all(
-                abs(cyc[-1].setpoints.get(n, [(0, 0)])[-1][1]) > 0.5 * e
-                for n, e in expected.items()
-            )
-
-        assert r.observer.wait_until(moving, 60.0, since), r.diagnostics()
-
-        # --- node 3 (steer2) dies: no heartbeat, no TPDO, no SDO answer any more
-        t_kill = time.time()
-        sim.command("inject silent:3")
-        assert sim.wait_line(r"^ok inject silent:3", 30.0), sim.tail()
-
-        def fault_stop(fr: list[Frame]) -> bool:
-            cyc = split(fr)
-            return len(cyc) >= 3 and all(
-                sorted(cy.setpoints) == sorted(NODES)
-                and all(v == [stop] for v in cy.setpoints.values())
-                for cy in cyc[-3:]
-            )
-
-        ok = r.observer.wait_until(fault_stop, 60.0, t_kill)
-        t_detected = time.time()
-        frames = r.observer.frames(t_kill)
-        cyc = split(frames)
-        first = next(
-            (k for k, cy in enumerate(cyc) if all(v == [stop] for v in cy.setpoints.values())),
-            None,
+    def moving(fr: list[Frame]) -> bool:
+        cyc = proto.split(fr)
+        return bool(cyc) and all(
+            abs(cyc[-1].setpoints.get(n, [(0, 0)])[-1][1]) > 0.5 * e for n, e in expected.items()
         )
-        t_stop = cyc[first].sync_t - t_kill if first is not None else float("nan")
-        what = "quick stop (controlword 0x0002, velocity 0)" if protocol == "cia402" else "JV 0"
-        say(
-            f"CHECK dead drive (node 3 silenced): all 8 set points {what} from cycle {first} "
-            f"after the fault, {t_stop:.2f} s"
+
+    assert r.observer.wait_until(moving, 60.0, time.time()), r.diagnostics()
+
+
+def _silence_node_3_and_check_fault_stop(r: Rig, say: Any, sim: Proc, proto: Protocol) -> None:
+    """Node 3 (steer2) falls silent: within 3 cycles every set point is the fault stop; the
+    service stays alive."""
+    t_kill = time.time()
+    sim.command("inject silent:3")
+    assert sim.wait_line(r"^ok inject silent:3", 30.0), sim.tail()
+
+    def fault_stop(fr: list[Frame]) -> bool:
+        cyc = proto.split(fr)
+        return len(cyc) >= 3 and all(
+            sorted(cy.setpoints) == sorted(NODES)
+            and all(v == [proto.stop] for v in cy.setpoints.values())
+            for cy in cyc[-3:]
         )
-        assert ok, f"no fault stop after node 3 died:\n{r.diagnostics()}"
-        assert r.service is not None and r.service.alive, "the service died instead of stopping"
-        st = _wait_drive_chain(r, "fault", 30.0)
-        assert st is not None, f"ppf/state never reported FAULT: {r.latest_state()}"
-        status = r.client.get_status(timeout=10.0)
-        faults = status["health"]["faults"]
-        say(
-            f"CHECK FAULT reported: ppf/state drive_chain={st['drive_chain']}, ppf/status "
-            f"health.drive_chain={status['health']['drive_chain']}, faults={faults[:3]}"
-        )
-        assert status["health"]["drive_chain"] == "fault"
-        assert status["health"]["ok"] is False
-        assert any("node 3" in f for f in faults), faults
-        # the seven live drives are held in quick stop / disabled: their latest answers
-        n_sync = len(rig.sync_times(r.observer.frames()))
-        r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) >= n_sync + 3, 60.0)
+
+    ok = r.observer.wait_until(fault_stop, 60.0, t_kill)
+    cyc = proto.split(r.observer.frames(t_kill))
+    first = next(
+        (k for k, cy in enumerate(cyc) if all(v == [proto.stop] for v in cy.setpoints.values())),
+        None,
+    )
+    t_stop = cyc[first].sync_t - t_kill if first is not None else float("nan")
+    what = "quick stop (controlword 0x0002, velocity 0)" if proto.name == "cia402" else "JV 0"
+    say(
+        f"CHECK dead drive (node 3 silenced): all 8 set points {what} from cycle {first} "
+        f"after the fault, {t_stop:.2f} s"
+    )
+    assert ok, f"no fault stop after node 3 died:\n{r.diagnostics()}"
+    assert r.service is not None and r.service.alive, "the service died instead of stopping"
+
+
+def _check_fault_reported(r: Rig, say: Any) -> None:
+    """FAULT on ppf/state and on ppf/status, naming node 3."""
+    st = _wait_drive_chain(r, "fault", 30.0)
+    assert st is not None, f"ppf/state never reported FAULT: {r.latest_state()}"
+    status = r.client.get_status(timeout=10.0)
+    faults = status["health"]["faults"]
+    say(
+        f"CHECK FAULT reported: ppf/state drive_chain={st['drive_chain']}, ppf/status "
+        f"health.drive_chain={status['health']['drive_chain']}, faults={faults[:3]}"
+    )
+    assert status["health"]["drive_chain"] == "fault"
+    assert status["health"]["ok"] is False
+    assert any("node 3" in f for f in faults), faults
+
+
+def _check_live_drives_held(r: Rig, say: Any, proto: Protocol) -> None:
+    """The seven live drives are held: CiA 402 out of OPERATION_ENABLED; Elmo (TPDO2 carries
+    interpreter replies, no state) standing still."""
+    t_detected = time.time()
+    n_sync = len(rig.sync_times(r.observer.frames()))
+    r.observer.wait_until(lambda fr: len(rig.sync_times(fr)) >= n_sync + 3, 60.0)
+    live = [n for n in NODES if n != 3]
+    if proto.name == "cia402":
         tp1, held = rig.latest_tpdos(r.observer.frames(t_detected), NODES)
-        live = [n for n in NODES if n != 3]
-        if protocol == "cia402":
-            say(
-                "CHECK live drives held: "
-                + ", ".join(f"{n}:{held[n].value}/{tp1[n][1]}" for n in live if n in held)
-            )
-            assert sorted(tp1) == sorted(held) == sorted(live), (sorted(tp1), sorted(held))
-            assert all(held[n].name != "OPERATION_ENABLED" for n in live), held
-        else:  # Elmo's TPDO2 carries interpreter replies, no state: the velocities stand
-            r.observer.wait_until(
-                lambda fr: all(
-                    abs(v) < STANDSTILL
-                    for n, (_, v) in rig.latest_tpdos(fr, NODES)[0].items()
-                    if n in live
-                ),
-                60.0,
-                t_detected,
-            )
-            tp1, _ = rig.latest_tpdos(r.observer.frames(t_detected), NODES)
-            say("CHECK live drives stand: TPDO1 velocity " + str({n: tp1[n][1] for n in live}))
-            assert sorted(tp1) == sorted(live), sorted(tp1)
-            assert all(abs(tp1[n][1]) < STANDSTILL for n in live), tp1
-    finally:
-        teleop.stop()
+        say(
+            "CHECK live drives held: "
+            + ", ".join(f"{n}:{held[n].value}/{tp1[n][1]}" for n in live if n in held)
+        )
+        assert sorted(tp1) == sorted(held) == sorted(live), (sorted(tp1), sorted(held))
+        assert all(held[n].name != "OPERATION_ENABLED" for n in live), held
+        return
 
-    # --- the drive comes back; the reset command re-enables all eight
+    def standing(fr: list[Frame]) -> bool:
+        tp1 = rig.latest_tpdos(fr, NODES)[0]
+        return all(abs(v) < STANDSTILL for n, (_, v) in tp1.items() if n in live)
+
+    r.observer.wait_until(standing, 60.0, t_detected)
+    tp1, _ = rig.latest_tpdos(r.observer.frames(t_detected), NODES)
+    say("CHECK live drives stand: TPDO1 velocity " + str({n: tp1[n][1] for n in live}))
+    assert sorted(tp1) == sorted(live), sorted(tp1)
+    assert all(abs(tp1[n][1]) < STANDSTILL for n in live), tp1
+
+
+def _clear_and_reset(r: Rig, say: Any, sim: Proc, proto: Protocol) -> None:
+    """Node 3 comes back; {prefix}/reset (repeated while refused) re-enables all eight."""
     sim.command("clear 3")
     assert sim.wait_line(r"^ok clear 3", 30.0), sim.tail()
     # node 3's own heartbeat consumer saw the host go quiet while it was dead: it quick-stops
@@ -745,16 +723,15 @@ def test_dead_drive_fault_stop_and_reset(
     time.sleep(2.0)
 
     def enabled(fr: list[Frame]) -> bool:
-        # CiA 402: controlword 0x000F to all eight; Elmo: JV + BG to all eight, chain up
-        cyc = split(fr)
-        flag = 0x000F if protocol == "cia402" else 1
-        up = protocol == "cia402" or (r.latest_state() or {}).get("drive_chain") == "operational"
+        cyc = proto.split(fr)
+        chain = (r.latest_state() or {}).get("drive_chain")
+        up = proto.name == "cia402" or chain == "operational"
         return (
             up
             and len(cyc) >= 3
             and all(
                 sorted(cy.setpoints) == sorted(NODES)
-                and all(v[0][0] == flag for v in cy.setpoints.values())
+                and all(v[0][0] == proto.enable for v in cy.setpoints.values())
                 for cy in cyc[-3:]
             )
         )
@@ -776,7 +753,79 @@ def test_dead_drive_fault_stop_and_reset(
     assert ok, f"no recovery after {{'reset': true}}:\n{r.diagnostics()}"
     assert _wait_drive_chain(r, "operational", 10.0) is not None, r.latest_state()
 
-    # --- graceful stop (SIGTERM): exit status 0
+
+# ------------------------------------------------------------------------------ tests
+def test_cycles_command_and_killed_service(make_rig: Rig, say: Any) -> None:
+    """SYNC/set points/answers every cycle; a Zenoh twist moves the drives; SIGKILL of the
+    service makes every drive quick-stop on its heartbeat consumer."""
+    r = make_rig
+    t0 = time.monotonic()
+    r.start_sim()
+    r.start_service()
+    say(
+        f"service and simulator up in {time.monotonic() - t0:.1f} s "
+        f"(rate {RATE_HZ:g} Hz, emulated={EMULATED}, controller step "
+        f"{(CALIBRATION_STEP_S or float('nan')) * 1e3:.1f} ms in the test process)"
+    )
+    _check_idle_cycles(r, say, 40 if EMULATED else 250)
+    teleop = Teleop(r.client, (VX, 0.0, 0.0))
+    try:
+        since = _check_command_settles(r, say, rig.cycles, "")
+        _check_drives_follow(r, say, since)
+        t_kill = _kill_service(r)  # SIGKILL while moving: every drive quick-stops on its own
+    finally:
+        teleop.stop()
+    _check_heartbeat_loss_timing(r, say, t_kill)
+    _check_quick_stopped(r, say)
+    _check_log(r.observer, say)
+
+
+def test_elmo_cycles_command_and_killed_service(make_rig: Rig, say: Any, tmp_path: Path) -> None:
+    """protocol = "elmo" as separate processes: the service homes the emulated Harmonicas,
+    then per SYNC one JV + BG to each of the eight drives and a TPDO1 from each; a Zenoh twist
+    changes the JV set points; SIGKILL of the service makes every drive stop on its own
+    heartbeat consumer (EMCY 0x8130)."""
+    r = make_rig
+    r.config = rig.write_service_config(tmp_path / "ppf-elmo.toml", _elmo_overrides(), ELMO_CONFIG)
+    t0 = time.monotonic()
+    r.start_sim()
+    r.start_service()
+    say(f"elmo: service (with homing) and simulator up in {time.monotonic() - t0:.1f} s")
+    _check_elmo_idle_cycles(r, say, 30 if EMULATED else 150)
+    teleop = Teleop(r.client, (VX, 0.0, 0.0))
+    try:
+        _check_command_settles(r, say, rig.interpreter_cycles, "elmo ")
+        t_kill = _kill_service(r)
+    finally:
+        teleop.stop()
+    _check_elmo_heartbeat_loss(r, say, t_kill)
+    _check_log(r.observer, say)
+
+
+@pytest.mark.parametrize("protocol", ["cia402", "elmo"])
+def test_dead_drive_fault_stop_and_reset(
+    make_rig: Rig, say: Any, tmp_path: Path, protocol: str
+) -> None:
+    """A drive that falls silent puts the service into its fault stop (every set point zero:
+    CiA 402 quick stop, Elmo JV 0 + BG; FAULT on ppf/state and ppf/status); {prefix}/reset
+    brings it back; SIGTERM then ends the service with status 0."""
+    r = make_rig
+    proto = PROTOCOLS[protocol]
+    if protocol == "elmo":
+        r.config = rig.write_service_config(
+            tmp_path / "ppf-elmo.toml", _elmo_overrides(), ELMO_CONFIG
+        )
+    sim = r.start_sim(control=True)
+    r.start_service()
+    teleop = Teleop(r.client, (VX, 0.0, 0.0))
+    try:
+        _wait_moving(r, proto)
+        _silence_node_3_and_check_fault_stop(r, say, sim, proto)
+        _check_fault_reported(r, say)
+        _check_live_drives_held(r, say, proto)
+    finally:
+        teleop.stop()
+    _clear_and_reset(r, say, sim, proto)
     assert r.service is not None
     rc = r.service.stop(60.0)
     say(f"CHECK SIGTERM: the service exited with status {rc}")
