@@ -1,6 +1,6 @@
 """Who may drive, measured: each kind of client against the service on `ppf-driver certs` output.
 
-The rig of tests/reliability/access_rig.py (service + simulated base on a python-can virtual
+The rig of testkit/reliability/access_rig.py (service + simulated base on a python-can virtual
 bus in this process, mutual TLS on tls/127.0.0.1, ACL by certificate common name). For each
 client: whether its TLS link came up, the time to open it and see the service's liveliness
 token, and what its attack did: for ATTACK_S it puts at 20 Hz on ppf/cmd_vel, cmd_vel (bridge
@@ -30,8 +30,8 @@ import zenoh
 
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import twist_to_cdr
-from tests.reliability.access_rig import DRIVE, TlsRig, linked, open_client, start_tls_rig
-from tests.reliability.harness import eventually
+from testkit.reliability.access_rig import DRIVE, TlsRig, linked, open_client, start_tls_rig
+from testkit.wait import eventually
 
 ATTACK_S = 2.0
 PERIOD = 0.05

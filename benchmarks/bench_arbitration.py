@@ -1,6 +1,6 @@
 """Arbitration figures: two senders at 50 Hz on the running service, arbitration on and off.
 
-The probes of tests/reliability/arbitration_probe.py (the tests assert what must hold; this
+The probes of testkit/reliability/arbitration_probe.py (the tests assert what must hold; this
 prints what was measured), each on a fresh rig (service + simulated base on a python-can
 virtual bus in this process, loopback Zenoh, one client per sender), once with the packaged
 ``[arbitration]`` and once with ``enabled = false`` (the latest command wins, as before).
@@ -31,8 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import CommandEncoding
-from tests.integration.conftest import start_rig
-from tests.reliability import arbitration_probe as ap
+from testkit.reliability import arbitration_probe as ap
+from testkit.service_rig import start_rig
 
 
 def _f(x: float, fmt: str = ".2f") -> str:

@@ -13,9 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # testkit
 
 from ppf_driver.core import Undercarriage
 from ppf_driver.core.base_controller import BaseController
@@ -26,8 +29,8 @@ from ppf_driver.core.controllers import (
     ZoneField,
     make_controller,
 )
-from ppf_driver.core.controllers.reference import LoopPpfController
 from ppf_driver.sim.timing import fig5_states, summarise, time_calls
+from testkit.reference import LoopPpfController
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_controllers.json"
 

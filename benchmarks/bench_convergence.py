@@ -11,13 +11,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # testkit
+
 from ppf_driver.core import Undercarriage
 from ppf_driver.core.controllers import ControllerKind
-from ppf_driver.sim.convergence import CASES, MOVES, run_case, settled_all
+from testkit.convergence import CASES, MOVES, run_case, settled_all
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,6 @@
 """Control-loop jitter with 0 and with N dashboard clients connected, in one run.
 
-The loop: the kinematic stand-in of the service (`dashboard.synthetic.KinematicService`): a
+The loop: the kinematic stand-in of the service (`testkit.synthetic.KinematicService`): a
 50 Hz `FixedRateLoop` (absolute deadlines) running the real command filter and PPF controller
 and publishing ppf/state + ppf/odom every cycle through the real `ZenohIO`. The dashboard runs
 IN THE SAME PROCESS (as in `ppf-driver demo`, the worst case: it shares the GIL with the loop).
@@ -33,10 +33,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dashboard.app import DashboardApp
 from dashboard.config import DashboardConfig
 from dashboard.process import DashboardProcess
-from dashboard.synthetic import KinematicService
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.zenoh_config import loopback_config, loopback_settings
-from tests.helpers import free_port
+from testkit.net import free_port
+from testkit.synthetic import KinematicService
 
 CHROMIUM_ARGS = [
     "--headless",
@@ -52,7 +52,7 @@ CHROMIUM_ARGS = [
 
 
 def ws_clients(url: str, n: int, ready: mp.Event, stop: mp.Event) -> None:  # type: ignore[valid-type]
-    from dashboard.wsclient import ViserWsClient
+    from testkit.wsclient import ViserWsClient
 
     clients = [ViserWsClient(url, decode=True) for _ in range(n)]
     ready.set()  # type: ignore[attr-defined]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.integration.test_host_heartbeat import WATCHDOG_MS, close_rig, open_rig
+from testkit.driver_rig import WATCHDOG_MS, close_rig, open_rig
 
 
 def host_loss(protocol: str) -> str:

@@ -1,7 +1,7 @@
 """Reliability figures: the fault table (time to a safe stop, together?, recovery) and load.
 
 Service + simulated undercarriage on a python-can virtual bus in this process, a loopback
-Zenoh client, the rows of tests/reliability/harness.py (the tests assert what must hold; this
+Zenoh client, the rows of testkit/reliability/ (the tests assert what must hold; this
 prints the times). Supervision as packaged (pdo_max_missed = 1, 300 ms drive heartbeat
 timeout, 250 ms host heartbeat consumer in the drives) unless --rig-supervision.
 
@@ -12,7 +12,7 @@ Recovery: first ``ppf/reset`` (or restart) to every motor turning again under th
 
     .venv/bin/python benchmarks/bench_reliability.py [--rows all|faults|load|stop] [--json FILE]
 
-``--rows stop``: the probes of issue 12 (tests/reliability/stop_probes.py).
+``--rows stop``: the probes of issue 12 (testkit/reliability/stop_probes.py).
 
 2 shared cores: os.getloadavg() is printed with every figure.
 """
@@ -35,8 +35,11 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hw.types import DriveChainState
-from tests.integration.conftest import Rig, start_rig
-from tests.reliability import harness as h
+from testkit import wait
+from testkit.reliability import drive, stops
+from testkit.reliability import faults as fr
+from testkit.reliability import load as lr
+from testkit.service_rig import Rig, start_rig
 
 
 def _ms(x: float) -> str:
@@ -48,24 +51,24 @@ def _ready(rig: Rig) -> None:
     if rig.service.driver.state is not DriveChainState.OPERATIONAL:
         faults = [str(f) for f in rig.service.driver.faults()][:3]
         print(f"  (spurious fault before the row, reset: {faults})", flush=True)
-        h.reset_and_drive(rig)
+        drive.reset_and_drive(rig)
 
 
 def _rig(drives: dict[str, Any]) -> Rig:
     return start_rig(drives=drives)
 
 
-def fault_rows(drives: dict[str, Any]) -> list[h.FaultRow]:
-    rows: list[h.FaultRow] = []
+def fault_rows(drives: dict[str, Any]) -> list[stops.FaultRow]:
+    rows: list[stops.FaultRow] = []
 
-    def run(rig: Rig, fn: Callable[[], h.FaultRow], name: str) -> None:
+    def run(rig: Rig, fn: Callable[[], stops.FaultRow], name: str) -> None:
         try:
             _ready(rig)
             row = fn()
         except AssertionError as err:  # e.g. spurious faults under load with tight tolerances
             print(f"  {name}: FAILED: {err}", flush=True)
             rows.append(
-                h.FaultRow(name, math.nan, math.nan, math.nan, f"failed: {err}", "", math.nan)
+                stops.FaultRow(name, math.nan, math.nan, math.nan, f"failed: {err}", "", math.nan)
             )
             return
         rows.append(row)
@@ -79,20 +82,20 @@ def fault_rows(drives: dict[str, Any]) -> list[h.FaultRow]:
     rig = _rig(drives)
     try:
         for index in range(len(rig.config.hw.drives.motors)):
-            run(rig, partial(h.row_drive_dropout, rig, index), f"drive {index} drops out")
-        run(rig, partial(h.row_emcy, rig, 4, 0x2310), "EMCY")
-        run(rig, partial(h.row_late_answers, rig, 6), "late answers")
-        run(rig, partial(h.row_bus_off, rig), "bus-off")
+            run(rig, partial(fr.row_drive_dropout, rig, index), f"drive {index} drops out")
+        run(rig, partial(fr.row_emcy, rig, 4, 0x2310), "EMCY")
+        run(rig, partial(fr.row_late_answers, rig, 6), "late answers")
+        run(rig, partial(fr.row_bus_off, rig), "bus-off")
         for stale in (False, True):
             try:
                 _ready(rig)
             except AssertionError as err:
                 print(f"  duplicates: FAILED to get ready: {err}", flush=True)
                 continue
-            out = h.row_duplicates(rig, 3.0, stale=stale)
+            out = fr.row_duplicates(rig, 3.0, stale=stale)
             what = "stale copies of" if stale else "duplicated"
             rows.append(
-                h.FaultRow(
+                stops.FaultRow(
                     fault=f"{what} TPDOs and heartbeats ({out['copies']} extra frames in 3 s)",
                     detected_s=math.nan,
                     safe_stop_s=math.nan,
@@ -110,20 +113,20 @@ def fault_rows(drives: dict[str, Any]) -> list[h.FaultRow]:
 
     rig = _rig(drives)
     try:
-        run(rig, partial(h.row_frozen_service, rig), "frozen service")
+        run(rig, partial(fr.row_frozen_service, rig), "frozen service")
     finally:
         rig.close()
 
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "notify.sock")
-        notify = h.NotifyListener(path)
+        notify = fr.NotifyListener(path)
         notify.start()
         os.environ.update(NOTIFY_SOCKET=path, WATCHDOG_USEC="2000000")
         try:
             rig = _rig(drives)
             try:
-                h.wait_for(lambda: len(notify.pings()) >= 2, "watchdog pings")
-                run(rig, partial(h.row_stalled_loop, rig, notify), "stalled loop")
+                wait.wait_for(lambda: len(notify.pings()) >= 2, "watchdog pings")
+                run(rig, partial(fr.row_stalled_loop, rig, notify), "stalled loop")
                 extra = rows[-1].extra
                 if "pings_before" in extra:
                     extra["pings"] = (extra["pings_before"], extra["pings_during"])
@@ -142,21 +145,21 @@ def load_rows(drives: dict[str, Any]) -> dict[str, Any]:
         _ready(rig)
         floods = []
         for _ in range(2):
-            f = h.row_flood(rig, 10_000.0, 3.0)
+            f = lr.row_flood(rig, 10_000.0, 3.0)
             seen = f.pop("requested_seen")
             f["last_requested"] = seen[-1] if seen else None
             floods.append(f)
             print(f"  flood: {f}", flush=True)
         out["flood"] = floods
         _ready(rig)
-        out["subscribers"] = h.row_subscribers(rig, 20, 3.0)
+        out["subscribers"] = lr.row_subscribers(rig, 20, 3.0)
         print(f"  subscribers: {out['subscribers']}", flush=True)
         _ready(rig)
-        out["peers"] = h.row_peers(rig, 20, 5)
+        out["peers"] = lr.row_peers(rig, 20, 5)
         print(f"  peers: {out['peers']}", flush=True)
         _ready(rig)
-        h.fresh_timing(rig)
-        with h.commanding(rig, (0.3, 0.1, 0.3)):
+        drive.fresh_timing(rig)
+        with drive.commanding(rig, (0.3, 0.1, 0.3)):
             time.sleep(4.0)
             s = rig.service.loop.summary()
         out["idle"] = {
@@ -165,17 +168,17 @@ def load_rows(drives: dict[str, Any]) -> dict[str, Any]:
             "jitter_max_ms": s.jitter_max * 1e3,
             "missed_deadlines": s.missed_deadlines,
             "cycles": s.cycles,
-            "load": h.loadavg(),
+            "load": drive.loadavg(),
         }
         print(f"  driving, no extra load: {out['idle']}", flush=True)
-        out["cpu"] = h.row_cpu_load(rig, 4.0)
+        out["cpu"] = lr.row_cpu_load(rig, 4.0)
         print(f"  busy process on each core: {out['cpu']}", flush=True)
     finally:
         rig.close()
     return out
 
 
-def print_tables(rows: list[h.FaultRow], load: dict[str, Any]) -> None:
+def print_tables(rows: list[stops.FaultRow], load: dict[str, Any]) -> None:
     if rows:
         print(
             "\n| fault | detected (ms) | all 8 motors stopped (ms) | spread (ms) "
@@ -235,7 +238,7 @@ def print_tables(rows: list[h.FaultRow], load: dict[str, Any]) -> None:
 
 
 def stop_rows(drives: dict[str, Any]) -> dict[str, Any]:
-    from tests.reliability.stop_probes import PROBES
+    from testkit.reliability.stop_probes import PROBES
 
     out: dict[str, Any] = {}
     rig = _rig(drives)
@@ -243,7 +246,7 @@ def stop_rows(drives: dict[str, Any]) -> dict[str, Any]:
         for name, probe in PROBES.items():
             try:
                 _ready(rig)
-                out[name] = probe(rig) | {"load": h.loadavg()}
+                out[name] = probe(rig) | {"load": drive.loadavg()}
             except AssertionError as err:
                 out[name] = {"failed": str(err)}
             print(f"  {name}: {out[name]}", flush=True)
@@ -267,9 +270,9 @@ def main() -> int:
     # The simulator shares this process's GIL with the loop: with the default 5 ms switch
     # interval a thread waits longer for the GIL than the packaged 4 ms TPDO answer timeout.
     sys.setswitchinterval(args.switch_interval)
-    drives = {} if args.rig_supervision else h.PACKAGED_DRIVES
+    drives = {} if args.rig_supervision else drive.PACKAGED_DRIVES
     print(
-        f"load average at start: {h.loadavg()}, supervision: {drives or 'rig'}, "
+        f"load average at start: {drive.loadavg()}, supervision: {drives or 'rig'}, "
         f"GIL switch interval {sys.getswitchinterval() * 1e3:g} ms",
         flush=True,
     )

@@ -1,7 +1,7 @@
 """Tune PF, classic PF, MPC and PPF with the same budget on training sequences; report on
 held-out sequences the tuning never saw (fig5 among them). Issue 14's protocol.
 
-Protocol (`ppf_driver/sim/protocol.py` defines the sequences, the score and the slip metric):
+Protocol (`testkit/tuning.py` defines the sequences, the score and the slip metric):
 - training: TRAIN_COUNT seeded random 4-target sequences (seed TRAIN_SEED), targets outside
   the zones, 3 s holds, closed loop at 50 Hz with the wheel-module plant;
 - budget: BUDGET settings per controller (the same for all four), each run on every training
@@ -37,11 +37,13 @@ from typing import Any
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # testkit
+
 from ppf_driver.core import Undercarriage
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
 from ppf_driver.sim.closed_loop import simulate
-from ppf_driver.sim.protocol import run_figures, sequences
 from ppf_driver.sim.scenarios import fig5
+from testkit.tuning import run_figures, sequences
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TRAIN_SEED, HELDOUT_SEED = 1, 2

@@ -1,4 +1,9 @@
-"""A small TOML writer for the values the core stores (stdlib has only a reader)."""
+"""A small TOML writer for the values the core stores (stdlib has only a reader).
+
+Shipped, not test-only: `Undercarriage.to_toml()` (the documented way to write a base's
+`[undercarriage]` table, docs/core.md) and `Undercarriage.__hash__` use it. It keeps the
+control core free of a runtime dependency on a TOML writer package.
+"""
 
 from __future__ import annotations
 

@@ -30,7 +30,7 @@ import pytest
 from dashboard.panels import ICM_PANEL_TITLE
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.helpers import free_port
+from testkit.net import free_port
 
 pytestmark = pytest.mark.browser
 
@@ -134,7 +134,7 @@ def _demo_feed() -> Feed:
 def _kinematic_feed() -> Feed:
     from dashboard.app import DashboardApp
     from dashboard.config import DashboardConfig
-    from dashboard.synthetic import KinematicService
+    from testkit.synthetic import KinematicService
 
     zport = free_port()
     service = KinematicService(loopback_config(listen_port=zport)).start()

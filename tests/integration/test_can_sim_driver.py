@@ -21,7 +21,7 @@ from hw.driver import UndercarriageDriver
 from hw.types import BusHealth, DriveChainState, FaultCause
 from ppf_driver.errors import DriveError
 from sim_backend.sim import SimUndercarriage
-from tests.integration.driver_rig import DriverRig as Rig
+from testkit.driver_rig import DriverRig as Rig
 
 M = 4
 MOVING_STEER_QS = (Cia402State.QUICK_STOP_ACTIVE, Cia402State.SWITCH_ON_DISABLED, Cia402State.FAULT)

@@ -21,7 +21,7 @@ from ppf_driver.cli import main
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import OdomMessage
 from ppf_driver.service.zenoh_config import load_config
-from tests.helpers import free_port
+from testkit.net import free_port
 
 
 def _certs(out: Path, *extra: str) -> int:

@@ -19,8 +19,6 @@ from dashboard.app import DashboardApp
 from dashboard.config import DashboardConfig
 from dashboard.scene import PLANE_SCALE
 from dashboard.shaping import sphere_from_phi_theta
-from dashboard.synthetic import KinematicService
-from dashboard.wsclient import ViserWsClient
 from ppf_driver.core import singular_points
 from ppf_driver.core.base_controller import BaseController
 from ppf_driver.core.controllers import ControllerParams
@@ -30,7 +28,9 @@ from ppf_driver.service.codecs import encode_json
 from ppf_driver.service.command_filter import CommandFilter
 from ppf_driver.service.telemetry import state_message
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.helpers import free_port
+from testkit.net import free_port
+from testkit.synthetic import KinematicService
+from testkit.wsclient import ViserWsClient
 
 UC = Undercarriage.care_o_bot_3()
 

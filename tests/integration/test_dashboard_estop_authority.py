@@ -13,7 +13,7 @@ from dashboard.app import DashboardApp
 from dashboard.config import DashboardConfig
 from dashboard.estop_authority import release_decision
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.integration.conftest import Rig, wait_for
+from testkit.service_rig import Rig, wait_for
 
 
 def _dashboard(rig: Rig, **config: Any) -> DashboardApp:

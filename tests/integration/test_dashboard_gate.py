@@ -20,10 +20,10 @@ from websockets.typing import Subprotocol
 from dashboard.app import DashboardApp
 from dashboard.config import DashboardConfig
 from dashboard.gate import COOKIE, Verdict
-from dashboard.wsclient import ViserWsClient
 from ppf_driver.service.codecs import decode_json
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.helpers import free_port
+from testkit.net import free_port
+from testkit.wsclient import ViserWsClient
 
 WAIT = 10.0
 

@@ -37,7 +37,7 @@ from sim_backend.sim import (
     homing_start_steer,
     homing_switch_steer,
 )
-from tests.integration.driver_rig import DriverRig as Rig
+from testkit.driver_rig import DriverRig as Rig
 
 M = 4
 ELMO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "care-o-bot-3-elmo.toml"

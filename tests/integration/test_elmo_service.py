@@ -23,8 +23,9 @@ from hw.elmo_codec import decode
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import OdomMessage
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.helpers import free_port, zenoh_loopback_file
-from tests.integration.conftest import ELMO_CONFIG, Rig, wait_for
+from testkit.configs import ELMO_CONFIG
+from testkit.net import free_port, zenoh_loopback_file
+from testkit.service_rig import Rig, wait_for
 
 DEMO_DEADLINE = 60.0  # s: homing from the neutral angles, on a loaded machine
 STEER_NODES = (1, 3, 5, 7)

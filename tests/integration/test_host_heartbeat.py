@@ -12,58 +12,18 @@ from __future__ import annotations
 import logging
 import math
 import time
-import tomllib
-import uuid
 from collections.abc import Iterator
-from pathlib import Path
 
 import can
 import pytest
 
 from hw import cia402_codec as c
-from hw.config import DEFAULT_CONFIG_PATH, HwConfig, hw_config_from_dict
-from hw.driver import UndercarriageDriver
 from hw.types import DriveChainState
 from ppf_driver.errors import DriveError
-from sim_backend.sim import SimUndercarriage, homing_start_steer
-from tests.integration.driver_rig import DriverRig as Rig
+from testkit.driver_rig import WATCHDOG_MS, close_rig, open_rig
+from testkit.driver_rig import DriverRig as Rig
 
-ELMO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "care-o-bot-3-elmo.toml"
-CONFIG_OF = {"cia402": DEFAULT_CONFIG_PATH, "elmo": ELMO_CONFIG}
-WATCHDOG_MS = 300  # the drives' consumer time in these tests
 NODES = [1, 3, 5, 7, 2, 4, 6, 8]
-
-
-def config(protocol: str, channel: str, **drives: object) -> HwConfig:
-    data = tomllib.loads(CONFIG_OF[protocol].read_text())
-    data["bus"]["channel"] = f"virtual:{channel}"
-    data["drives"].update(
-        {
-            "host_heartbeat_timeout_ms": WATCHDOG_MS,
-            "steer_heartbeat_timeout_ms": 1000,
-            "drive_heartbeat_timeout_ms": 1000,
-            "pdo_max_missed": 3,
-        }
-    )
-    data["drives"].update(drives)
-    return hw_config_from_dict(data, f"test-{protocol}.toml")
-
-
-def open_rig(protocol: str, **sim_kw: object) -> Rig:
-    channel = f"ppf-hb-{uuid.uuid4().hex[:12]}"
-    cfg = config(protocol, channel)
-    if protocol == "elmo":
-        sim_kw.setdefault("initial_steer", homing_start_steer(cfg))
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    sim = SimUndercarriage(cfg, sim_bus, own_bus=True, **sim_kw).start()  # type: ignore[arg-type]
-    spy = can.Bus(interface="virtual", channel=channel)
-    return Rig(cfg, sim, UndercarriageDriver(cfg), spy)
-
-
-def close_rig(rig: Rig) -> None:
-    rig.drv.shutdown()
-    rig.sim.stop()
-    rig.spy.shutdown()
 
 
 @pytest.fixture(params=["cia402", "elmo"])

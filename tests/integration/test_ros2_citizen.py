@@ -28,7 +28,7 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.integration.conftest import DEADLINE, SEND_PERIOD, Rig, wait_for
+from testkit.service_rig import DEADLINE, SEND_PERIOD, Rig, wait_for
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 GID = bytes(range(100, 116))

@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 
 if TYPE_CHECKING:
-    from conftest import Rig
-
     from ppf_driver.service.client import Encoding
+    from testkit.service_rig import Rig
 
 # A curve: forward, sideways and turning, so that all three components and the steering count.
 COMMAND = (0.3, 0.1, 0.25)

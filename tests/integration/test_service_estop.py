@@ -26,10 +26,10 @@ import pytest
 
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.helpers import free_port, zenoh_loopback_file
+from testkit.net import free_port, zenoh_loopback_file
 
 if TYPE_CHECKING:
-    from tests.integration.conftest import Rig
+    from testkit.service_rig import Rig
 
 CRUISE = (0.3, 0.0, 0.0)
 QUIET = 0.5  # s, [estop] release_quiet_s (the default)

@@ -25,7 +25,7 @@ from ppf_driver.service.zenoh_io import ROS_TWIST_HASH, ROS_TWIST_TYPE
 from tests.integration.setpoints import first_stop, host_sent_motor_off, setpoint_cycles
 
 if TYPE_CHECKING:
-    from conftest import Rig
+    from testkit.service_rig import Rig
 
 CRUISE = (0.3, 0.0, 0.0)  # m/s: a moderate speed (issue 5: e-stop from 0.3 m/s)
 #: Margin on the issue's stale bound: the drives' own ramp and velocity loop, the measurement

@@ -23,10 +23,10 @@ import pytest
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import OdomMessage
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.helpers import free_port, zenoh_loopback_file
+from testkit.net import free_port, zenoh_loopback_file
 
 if TYPE_CHECKING:
-    from conftest import Rig
+    from testkit.service_rig import Rig
 
 
 def test_status_answers_configuration_health_and_drives(rig: Rig) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import free_port, zenoh_loopback_file
+from testkit.net import free_port, zenoh_loopback_file
 
 
 def _recv_all(sock: socket.socket, until: float) -> list[str]:

@@ -13,7 +13,7 @@ from ppf_driver.service.client import PpfClient
 from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
 from ppf_driver.service.zenoh_config import loopback_config
 from sim_backend.process import SimProcess
-from tests.helpers import free_port
+from testkit.net import free_port
 
 
 def _wait(predicate: Any, timeout: float = 10.0) -> bool:

@@ -17,7 +17,8 @@ from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import twist_to_cdr
 from ppf_driver.service.zenoh_config import loopback_config
 from ppf_driver.service.zenoh_io import ZenohIO
-from tests.integration.test_zenoh_io import free_port, wait_for
+from testkit.net import free_port
+from testkit.wait import wait_for
 
 
 class Clock:

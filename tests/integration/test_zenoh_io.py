@@ -8,7 +8,6 @@ message; the deadlines only bound a failing test, they assert no timing.
 from __future__ import annotations
 
 import math
-import socket
 import subprocess
 import sys
 import threading
@@ -39,28 +38,8 @@ from ppf_driver.service.command_filter import (
 from ppf_driver.service.telemetry import Pose2D, odom_message
 from ppf_driver.service.zenoh_config import loopback_config
 from ppf_driver.service.zenoh_io import LatestSlot, ZenohIO, ZenohKeys, _EstopSlot
-
-DEADLINE = 20.0  # s; only reached when a test fails
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for(
-    predicate: Callable[[], bool], what: str, action: Callable[[], None] | None = None
-) -> None:
-    end = time.monotonic() + DEADLINE
-    while time.monotonic() < end:
-        if action is not None:
-            action()
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
+from testkit.net import free_port
+from testkit.wait import DEADLINE, wait_for
 
 STATUS = {"config": {"rate_hz": 50.0}, "health": "ok", "drives": ["OPERATION_ENABLED"] * 4}
 

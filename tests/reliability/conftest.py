@@ -14,7 +14,8 @@ from collections.abc import Callable
 import pytest
 
 # The same fixtures as the integration suite, not a copy of them.
-from tests.integration.conftest import Rig, make_rig, start_rig
+from testkit.service_rig import Rig, start_rig
+from tests.integration.conftest import make_rig
 
 __all__ = ["Rig", "make_rig", "rig", "start_rig"]
 

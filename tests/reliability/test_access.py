@@ -26,7 +26,7 @@ from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import twist_to_cdr
 from ppf_driver.service.zenoh_config import load_config
 from ppf_driver.service.zenoh_io import ZenohIO
-from tests.helpers import free_port
+from testkit.net import free_port
 
 ACL_TLS = Path(__file__).resolve().parents[2] / "config" / "zenoh-acl-tls.json5"
 WAIT = 10.0  # s; reached only when a test fails

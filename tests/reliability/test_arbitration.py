@@ -16,8 +16,8 @@ from collections.abc import Callable
 
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.integration.conftest import Rig
-from tests.reliability import arbitration_probe as ap
+from testkit.reliability import arbitration_probe as ap
+from testkit.service_rig import Rig
 
 TIMEOUT = 0.5  # the packaged timeout of every input (s)
 

@@ -22,8 +22,8 @@ from ppf_driver.commands.certs import generate
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import twist_to_cdr
 from ppf_driver.service.zenoh_config import load_config
-from tests.helpers import free_port
-from tests.reliability.access_rig import (
+from testkit.net import free_port
+from testkit.reliability.access_rig import (
     DRIVE,
     PERIOD,
     TRY_S,
@@ -33,7 +33,7 @@ from tests.reliability.access_rig import (
     open_client,
     start_tls_rig,
 )
-from tests.reliability.harness import eventually
+from testkit.wait import eventually
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from hw.types import DriveChainState, FaultCause
-from tests.integration.conftest import Rig
-from tests.reliability import harness as h
+from testkit import wait
+from testkit.reliability import drive, faults, load, stops
+from testkit.service_rig import Rig
 
 MOTORS = 8
 
@@ -22,8 +23,8 @@ MOTORS = 8
 @pytest.mark.parametrize("index", range(MOTORS))
 def test_each_drive_dropping_out_stops_every_motor_and_reset_recovers(rig: Rig, index: int) -> None:
     mc = rig.config.hw.drives.motors[index]
-    row = h.row_drive_dropout(rig, index)
-    m: h.StopMeasurement = row.extra["measurement"]
+    row = faults.row_drive_dropout(rig, index)
+    m: stops.StopMeasurement = row.extra["measurement"]
     assert m.all_stopped, m.t_stop
     assert m.moving.all(), f"not every motor was turning at the injection: {m.moving}"
     # The host found the lost drive by its silence (TPDO answers or heartbeat), by node.
@@ -51,12 +52,12 @@ def chain_ok(rig: Rig) -> bool:
 
 def test_emcy_is_detected_within_two_cycles_and_stops_every_motor_together(rig: Rig) -> None:
     node = 4
-    row = h.row_emcy(rig, node, 0x2310)
-    m: h.StopMeasurement = row.extra["measurement"]
+    row = faults.row_emcy(rig, node, 0x2310)
+    m: stops.StopMeasurement = row.extra["measurement"]
     assert m.all_stopped and m.moving.all(), (m.t_stop, m.moving)
     causes = {(f.node, f.cause) for f in row.extra["faults"]}
     assert (node, FaultCause.EMCY) in causes, causes
-    qs: h.QuickStopCycle = row.extra["quick_stop"]
+    qs: stops.QuickStopCycle = row.extra["quick_stop"]
     # Issue bound: detected within two cycles, counted in SYNCs after the EMCY frame.
     assert qs is not None and qs.syncs_to_quick_stop <= 2, qs
     assert qs.nodes_in_first_cycle == {mc.node_id for mc in rig.config.hw.drives.motors}, qs
@@ -67,7 +68,7 @@ def test_emcy_is_detected_within_two_cycles_and_stops_every_motor_together(rig: 
 def test_duplicated_and_stale_copies_of_tpdos_and_heartbeats_do_not_confuse_supervision(
     rig: Rig, stale: bool
 ) -> None:
-    out = h.row_duplicates(rig, seconds=3.0, stale=stale)
+    out = faults.row_duplicates(rig, seconds=3.0, stale=stale)
     assert out["copies"] > 500, out  # 8 drives x 2 TPDOs x 50 Hz x 3 s, plus heartbeats
     assert out["state"] is DriveChainState.OPERATIONAL, out["new_faults"]
     assert out["new_faults"] == [], out["new_faults"]
@@ -79,8 +80,8 @@ def test_late_answers_are_a_pdo_timeout_and_the_late_frames_do_not_undo_it(rig: 
     missed = rig.config.hw.drives.pdo_max_missed
     # Late by seconds, many answers in a row: however many cycles a loaded machine skips or
     # runs as catch-up (not judged), more than pdo_max_missed pass without an answer.
-    row = h.row_late_answers(rig, node, delay=4.0, answers=3 * missed + 10)
-    m: h.StopMeasurement = row.extra["measurement"]
+    row = faults.row_late_answers(rig, node, delay=4.0, answers=3 * missed + 10)
+    m: stops.StopMeasurement = row.extra["measurement"]
     assert m.all_stopped, m.t_stop
     assert (node, FaultCause.PDO_TIMEOUT) in {(f.node, f.cause) for f in row.extra["faults"]}
     assert row.extra["held"] is DriveChainState.FAULT
@@ -100,12 +101,14 @@ def test_a_steady_stream_of_late_answers_is_detected(rig: Rig) -> None:
     period = rig.config.service.period_s
     if rig.config.hw.drives.pdo_max_missed < 6:
         pytest.skip("needs pdo_max_missed > 5: a 5-cycle delay is caught by the count")
-    with h.commanding(rig):
-        h.wait_for(lambda: h.all_motors_turning(rig), "every motor turning")
+    with drive.commanding(rig):
+        wait.wait_for(lambda: drive.all_motors_turning(rig), "every motor turning")
         for _ in range(3 * rig.config.hw.drives.pdo_max_missed + 50):
             rig.sim.inject_delay(node, 5 * period)  # every answer 5 cycles old on arrival
         try:
-            h.wait_for(lambda: h.chain(rig) is DriveChainState.FAULT, "a fault", deadline=5.0)
+            wait.wait_for(
+                lambda: drive.chain(rig) is DriveChainState.FAULT, "a fault", deadline=5.0
+            )
         finally:
             rig.sim.clear(node)
     assert (node, FaultCause.PDO_TIMEOUT) in {
@@ -114,8 +117,8 @@ def test_a_steady_stream_of_late_answers_is_detected(rig: Rig) -> None:
 
 
 def test_bus_off_stops_every_drive_on_its_own_watchdog_and_restart_recovers(rig: Rig) -> None:
-    row = h.row_bus_off(rig)
-    m: h.StopMeasurement = row.extra["measurement"]
+    row = faults.row_bus_off(rig)
+    m: stops.StopMeasurement = row.extra["measurement"]
     assert m.all_stopped, m.t_stop
     assert FaultCause.BUS_OFF in {f.cause for f in row.extra["faults"]}
     assert row.extra["bus"].value == "bus off"
@@ -128,8 +131,8 @@ def test_bus_off_stops_every_drive_on_its_own_watchdog_and_restart_recovers(rig:
 def test_frozen_service_every_drive_quick_stops_by_itself_and_a_restart_recovers(
     rig: Rig,
 ) -> None:
-    row = h.row_frozen_service(rig)
-    m: h.StopMeasurement = row.extra["measurement"]
+    row = faults.row_frozen_service(rig)
+    m: stops.StopMeasurement = row.extra["measurement"]
     assert m.all_stopped and m.moving.all(), (m.t_stop, m.moving)
     consumer = row.extra["consumer"]
     for node, losses in row.extra["losses"].items():
@@ -142,18 +145,18 @@ def test_stalled_loop_stops_feeding_the_watchdog_and_the_drives_stop_by_themselv
     make_rig: object, tmp_path: object, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     path = str(tmp_path / "notify.sock")  # type: ignore[operator]
-    notify = h.NotifyListener(path)
+    notify = faults.NotifyListener(path)
     notify.start()
     monkeypatch.setenv("NOTIFY_SOCKET", path)
     monkeypatch.setenv("WATCHDOG_USEC", "2000000")  # the unit's WatchdogSec=2
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
     try:
         rig = make_rig()  # type: ignore[operator]
-        h.wait_for(lambda: len(notify.pings()) >= 2, "watchdog pings from the loop")
-        row = h.row_stalled_loop(rig, notify)
+        wait.wait_for(lambda: len(notify.pings()) >= 2, "watchdog pings from the loop")
+        row = faults.row_stalled_loop(rig, notify)
     finally:
         notify.stop()
-    m: h.StopMeasurement = row.extra["measurement"]
+    m: stops.StopMeasurement = row.extra["measurement"]
     assert row.extra["pings_before"] >= 2
     assert row.extra["pings_during"] == 0, "a watchdog ping came from a stalled loop"
     assert m.all_stopped and m.moving.all(), (m.t_stop, m.moving)
@@ -163,7 +166,7 @@ def test_stalled_loop_stops_feeding_the_watchdog_and_the_drives_stop_by_themselv
 
 
 def test_zenoh_peers_coming_and_going_leave_the_loop_and_liveliness_alone(rig: Rig) -> None:
-    out = h.row_peers(rig, rounds=15, per_round=4)
+    out = load.row_peers(rig, rounds=15, per_round=4)
     assert out["telemetry_received_by_peers"] > 0, out
     assert out["liveliness_lost"] == [], out
     assert out["new_faults"] == [], out["new_faults"]
@@ -172,7 +175,7 @@ def test_zenoh_peers_coming_and_going_leave_the_loop_and_liveliness_alone(rig: R
 
 
 def test_cpu_load_on_both_cores_the_base_still_follows(rig: Rig) -> None:
-    out = h.row_cpu_load(rig, seconds=3.0)
+    out = load.row_cpu_load(rig, seconds=3.0)
     assert out["busy_procs_alive"], "the load processes died: the row measured nothing"
     assert out["follows"], out
     assert out["state"] is DriveChainState.OPERATIONAL, out["new_faults"]

@@ -13,13 +13,13 @@ import itertools
 import pytest
 
 from hw.types import DriveChainState
-from tests.integration.conftest import Rig
-from tests.reliability import harness as h
+from testkit.reliability import load
+from testkit.service_rig import Rig
 
 
 @pytest.mark.slow
 def test_cmd_vel_flood_newest_command_wins_and_the_loop_runs_on(rig: Rig) -> None:
-    out = h.row_flood(rig, rate=10_000.0, seconds=2.0)
+    out = load.row_flood(rig, rate=10_000.0, seconds=2.0)
     assert out["received"] > 0.5 * out["sent"], out  # the flood reached the service
     # Latest wins: the slot replaced (dropped) older commands instead of queueing them.
     assert out["twist_replaced"] > 0.5 * out["received"], out
@@ -34,7 +34,7 @@ def test_cmd_vel_flood_newest_command_wins_and_the_loop_runs_on(rig: Rig) -> Non
 
 
 def test_twenty_telemetry_subscribers_all_get_state_and_odom(rig: Rig) -> None:
-    out = h.row_subscribers(rig, sessions=20, seconds=2.0)
+    out = load.row_subscribers(rig, sessions=20, seconds=2.0)
     assert out["every_session_got_both"], out
     assert out["state"] is DriveChainState.OPERATIONAL
     assert out["follows"], out

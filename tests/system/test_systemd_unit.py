@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import free_port, zenoh_loopback_file
+from testkit.net import free_port, zenoh_loopback_file
 from tests.system.conftest import require_tool
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -22,7 +22,7 @@ from ppf_driver.core.controllers import (
     ppf_direction,
 )
 from ppf_driver.core.controllers.horizon import prediction_matrix
-from ppf_driver.core.controllers.reference import (
+from testkit.reference import (
     LoopPpfController,
     loop_forward_pass,
     loop_mpc_gradient,

@@ -22,7 +22,7 @@ from ppf_driver.core.controllers import (
     forward_pass,
     ppf_direction,
 )
-from ppf_driver.sim.convergence import CASES, ConvergenceCase, run_case
+from testkit.convergence import CASES, ConvergenceCase, run_case
 
 UC = Undercarriage.care_o_bot_3()
 

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from tests.helpers import free_port, zenoh_loopback_file
+from testkit.net import free_port, zenoh_loopback_file
 
 EXE = [sys.executable, "-m", "ppf_driver.cli"]
 

@@ -11,8 +11,8 @@ from ppf_driver.core import Undercarriage, twist_from_icm, wheel_states_from_twi
 from ppf_driver.core.controllers import ControllerKind, ControllerParams, ZoneField
 from ppf_driver.core.slip import slip_fit
 from ppf_driver.sim.closed_loop import simulate
-from ppf_driver.sim.protocol import run_figures, sequences
 from ppf_driver.sim.scenarios import fig5
+from testkit.tuning import run_figures, sequences
 
 UC = Undercarriage.care_o_bot_3()
 

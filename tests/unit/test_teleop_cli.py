@@ -14,7 +14,7 @@ import zenoh
 from ppf_driver.service.codecs import twist_from_json
 from ppf_driver.service.zenoh_config import loopback_config
 from ppf_driver.teleop.joystick import JS_EVENT_AXIS, JS_EVENT_BUTTON, encode_event
-from tests.helpers import free_port, zenoh_loopback_file
+from testkit.net import free_port, zenoh_loopback_file
 
 EXE = [sys.executable, "-m", "ppf_driver.cli"]
 

@@ -23,7 +23,7 @@ from ppf_driver.teleop.joystick import (
 )
 from ppf_driver.teleop.mapping import JoystickState, joystick_twist
 from ppf_driver.teleop.publisher import TeleopPublisher
-from tests.helpers import free_port
+from testkit.net import free_port
 
 
 def test_decode_js_events() -> None:

@@ -1,10 +1,11 @@
-"""A kinematic stand-in of the driver service, for the dashboard's tests, benchmark and docs.
+"""A kinematic stand-in of the driver service, for the dashboard's tests and benchmark.
 
 Real parts: the service's Zenoh edge (`ZenohIO`: cmd_vel, e-stop, state, odom, status,
 liveliness), its `CommandFilter`, the control core's `BaseController` (PPF) and the service's
 own telemetry shaping (`state_message`, `odom_message`). Only the CAN drive chain is replaced
 by ideal wheel modules (measured = commanded). It runs on a `FixedRateLoop` like the service.
-Until ``ppf-driver demo`` is there, this is what feeds the dashboard in tests.
+It lives in testkit, not in the dashboard package: only tests and benchmarks/bench_dashboard.py
+use it (``ppf-driver demo`` runs the real service on the simulator instead).
 """
 
 from __future__ import annotations

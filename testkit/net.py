@@ -1,4 +1,4 @@
-"""Shared test helpers: free loopback ports and Zenoh loopback config files."""
+"""Free loopback ports and Zenoh loopback config files (tests and benchmarks)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A cmd_vel flood from its own process: ``python -m tests.reliability.flood --port P``.
+"""A cmd_vel flood from its own process: ``python -m testkit.reliability.flood --port P``.
 
 Puts JSON twists on ``{prefix}/cmd_vel`` at --rate Hz (absolute deadlines, in bursts when the
 process falls behind) for --seconds, then holds the last value at 20 Hz for --hold seconds

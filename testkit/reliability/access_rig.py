@@ -22,9 +22,9 @@ from ppf_driver.service.app import DriverService
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.zenoh_config import load_config
 from sim_backend.sim import SimUndercarriage
-from tests.helpers import free_port
-from tests.integration.conftest import service_config
-from tests.reliability.harness import eventually
+from testkit.net import free_port
+from testkit.service_rig import service_config
+from testkit.wait import eventually
 
 DRIVE = (0.2, 0.0, 0.0)
 WAIT = 10.0  # s; reached only when a test fails

@@ -1,5 +1,6 @@
 """A minimal viser websocket client (tests and the benchmark): what a browser tab does on the
 wire, without the rendering. Receives the server's message windows and can press a button.
+msgspec, websockets and zstandard are declared in the `dev` extra (viser itself needs them).
 
 Wire format of viser 1.1 (server -> client): [8 B msgpack length][8 B compressed length]
 [zstd(msgpack {"messages": [...], ...})][padding][raw array buffers]. Client -> server: plain

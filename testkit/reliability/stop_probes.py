@@ -21,7 +21,7 @@ from ppf_driver.service.client import PpfClient
 from ppf_driver.service.zenoh_config import loopback_config
 
 if TYPE_CHECKING:
-    from tests.integration.conftest import Rig
+    from testkit.service_rig import Rig
 
 CRUISE = (0.3, 0.0, 0.0)
 

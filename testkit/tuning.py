@@ -1,4 +1,5 @@
-"""The tuning/evaluation protocol of the controller comparison (issue 14).
+"""The tuning/evaluation protocol of the controller comparison (issue 14), used by
+benchmarks/tune_controllers.py and tests/unit/test_protocol.py (so in testkit, not shipped).
 
 Sequences: seeded random sequences of held (phi, theta) targets, each outside every zone
 (elliptic distance >= r_0 from every singular point, so every controller can reach it exactly),

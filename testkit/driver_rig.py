@@ -1,20 +1,26 @@
 """The drive chain alone on a virtual bus: an UndercarriageDriver, the SimUndercarriage answering
 on the same python-can channel, and a spy bus recording every frame (both protocols' driver
-tests use it; the service tests use conftest's Rig instead)."""
+tests and the host-heartbeat benchmark use it; the service tests use `service_rig.Rig`).
+
+`open_rig(protocol)` builds one with the host-heartbeat settings (consumer time WATCHDOG_MS).
+"""
 
 from __future__ import annotations
 
 import time
+import tomllib
+import uuid
 from dataclasses import dataclass
 from typing import Any
 
 import can
 import numpy as np
 
-from hw.config import HwConfig
+from hw.config import DEFAULT_CONFIG_PATH, HwConfig, hw_config_from_dict
 from hw.driver import UndercarriageDriver
 from hw.types import DriveChainState
-from sim_backend.sim import SimUndercarriage
+from sim_backend.sim import SimUndercarriage, homing_start_steer
+from testkit.configs import ELMO_CONFIG
 
 
 @dataclass
@@ -57,3 +63,39 @@ class DriverRig:
                 return True
             time.sleep(0.02)
         return False
+
+
+CONFIG_OF = {"cia402": DEFAULT_CONFIG_PATH, "elmo": ELMO_CONFIG}
+WATCHDOG_MS = 300  # the drives' consumer time in these tests
+
+
+def config(protocol: str, channel: str, **drives: object) -> HwConfig:
+    data = tomllib.loads(CONFIG_OF[protocol].read_text())
+    data["bus"]["channel"] = f"virtual:{channel}"
+    data["drives"].update(
+        {
+            "host_heartbeat_timeout_ms": WATCHDOG_MS,
+            "steer_heartbeat_timeout_ms": 1000,
+            "drive_heartbeat_timeout_ms": 1000,
+            "pdo_max_missed": 3,
+        }
+    )
+    data["drives"].update(drives)
+    return hw_config_from_dict(data, f"test-{protocol}.toml")
+
+
+def open_rig(protocol: str, **sim_kw: object) -> DriverRig:
+    channel = f"ppf-hb-{uuid.uuid4().hex[:12]}"
+    cfg = config(protocol, channel)
+    if protocol == "elmo":
+        sim_kw.setdefault("initial_steer", homing_start_steer(cfg))
+    sim_bus = can.Bus(interface="virtual", channel=channel)
+    sim = SimUndercarriage(cfg, sim_bus, own_bus=True, **sim_kw).start()  # type: ignore[arg-type]
+    spy = can.Bus(interface="virtual", channel=channel)
+    return DriverRig(cfg, sim, UndercarriageDriver(cfg), spy)
+
+
+def close_rig(rig: DriverRig) -> None:
+    rig.drv.shutdown()
+    rig.sim.stop()
+    rig.spy.shutdown()

@@ -1,8 +1,9 @@
 """Straightforward Python-loop versions of the MPC and PPF steps (spec 3.2/3.3, literally).
 
 A loop over the horizon per pass, one point at a time. Not for the control loop: the reference
-the vectorised implementation is tested against and benchmarked against
-(`benchmarks/bench_controllers.py`).
+the vectorised implementation (ppf_driver.core.controllers) is tested against
+(tests/unit/test_controllers.py) and benchmarked against (benchmarks/bench_controllers.py),
+so it lives in testkit, not in the shipped package.
 """
 
 from __future__ import annotations

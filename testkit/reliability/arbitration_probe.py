@@ -25,7 +25,7 @@ import numpy as np
 
 from ppf_driver.service.client import Encoding, PpfClient
 from ppf_driver.service.zenoh_config import loopback_config
-from tests.integration.conftest import DEADLINE, Rig
+from testkit.service_rig import DEADLINE, Rig
 
 RATE_HZ = 50.0
 
