@@ -83,9 +83,15 @@ class Feed:
     ) -> None:
         self.url, self.zenoh_port, self.stop = url, zenoh_port, stop
         self.log = log if log is not None else []
+        self.kind = ""
+
+    @property
+    def suffix(self) -> str:
+        """Of the screenshot names: none for the demo (the documented images)."""
+        return "" if self.kind == "demo" else f"-{self.kind}"
 
 
-def _demo_feed() -> Feed:
+def _demo_feed(state_dir: Path) -> Feed:
     exe = shutil.which("ppf-driver", path=str(Path(sys.executable).parent)) or "ppf-driver"
     command = os.environ.get("PPF_DEMO_COMMAND", f"{exe} demo").split()
     port = free_port()
@@ -94,6 +100,8 @@ def _demo_feed() -> Feed:
         stdout=subprocess.PIPE,  # the demo's own lines (print)
         stderr=subprocess.PIPE,  # the log
         text=True,
+        # Module-scoped, so tests/conftest.py's per-test STATE_DIRECTORY is not set yet.
+        env={**os.environ, "STATE_DIRECTORY": str(state_dir)},
     )
     lines: list[str] = []
     found: dict[str, str] = {}
@@ -147,10 +155,16 @@ def _kinematic_feed() -> Feed:
     return Feed(app.url, zport, stop)
 
 
-@pytest.fixture(params=["demo", "kinematic"])
-def feed(request: pytest.FixtureRequest) -> Iterator[Feed]:
+@pytest.fixture(scope="module", params=["demo", "kinematic"])
+def feed(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Feed]:
+    """One feed for all the tests of this module (in their order: first load, motion, e-stop),
+    so the demo and Chromium start once per feed."""
     _require_browser()
-    f = _demo_feed() if request.param == "demo" else _kinematic_feed()
+    state_dir = tmp_path_factory.mktemp("state")
+    f = _demo_feed(state_dir) if request.param == "demo" else _kinematic_feed()
+    f.kind = request.param
     yield f
     f.stop()
 
@@ -196,73 +210,102 @@ def _assert_key_plots_visible(page: Any) -> None:
         assert box["y"] >= 0 and bottom <= VIEWPORT["height"], (title, box, plot)
 
 
-def test_dashboard_in_chromium(feed: Feed, tmp_path: Path, request: pytest.FixtureRequest) -> None:
-    sync_playwright = _require_browser()
-    driver = PpfClient(loopback_config(connect=[feed.zenoh_port]), source="browser-test")
-    odom: list[float] = []
-    driver.subscribe_odom(lambda o: odom.append(abs(o.vx) + abs(o.vy) + abs(o.wz)))
-    driving = threading.Event()
-    driving.set()
-    done = threading.Event()
+class Driver:
+    """An outside Zenoh client sending (0.25, 0.1, 0.3) every 0.1 s on a thread, and the
+    odometry speeds (|vx| + |vy| + |wz|) it receives."""
 
-    def drive() -> None:
-        while not done.is_set():
-            if driving.is_set():
-                driver.send_twist(0.25, 0.1, 0.3)
+    def __init__(self, zenoh_port: int) -> None:
+        self.client = PpfClient(loopback_config(connect=[zenoh_port]), source="browser-test")
+        self.odom: list[float] = []
+        self.client.subscribe_odom(lambda o: self.odom.append(abs(o.vx) + abs(o.vy) + abs(o.wz)))
+        self._done = threading.Event()
+        self._sender = threading.Thread(target=self._drive, daemon=True)
+        self._sender.start()
+
+    def _drive(self) -> None:
+        while not self._done.is_set():
+            self.client.send_twist(0.25, 0.1, 0.3)
             time.sleep(0.1)
 
-    sender = threading.Thread(target=drive, daemon=True)
-    sender.start()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch_persistent_context(
-                str(tmp_path / "chromium-profile"),
-                executable_path=CHROMIUM,
-                headless=True,
-                args=CHROMIUM_ARGS,
-                viewport=VIEWPORT,
-            )
-            try:
-                page = browser.new_page()
-                page.set_default_timeout(90_000)
-                page.goto(feed.url)
-                page.get_by_text(ICM_PANEL_TITLE).first.wait_for()
-                assert page.locator("canvas").count() >= 1  # the 3-D scene
-                # Complete on the first load: every section there, the status lines filled.
-                assert wait_for(lambda: "CAN bus:" in page.inner_text("body"), 30)
-                body = page.inner_text("body")
-                for panel in PANEL_SECTIONS:
-                    assert panel in body, panel
-                assert "Share" not in body
-                if request.node.callspec.id == "demo":  # the kinematic stand-in has no CAN
-                    assert wait_for(lambda: "CAN bus: OK" in page.inner_text("body"), 60)
-                _assert_key_plots_visible(page)
-                # The base moves: odometry velocity up, the ICM panel shows a moving ICM.
-                if not wait_for(lambda: odom and odom[-1] > 0.1, 60):
-                    health = driver.get_status().get("health")
-                    pytest.fail(
-                        f"the base did not move: odom {odom[-3:]}, health {health}\n"
-                        + "".join(line for line in feed.log if "ERROR" in line)[-3000:]
-                    )
-                assert wait_for(lambda: "+0.000 m/s" not in _icm_text(page), 60), _icm_text(page)
-                IMG.mkdir(parents=True, exist_ok=True)
-                suffix = "" if request.node.callspec.id == "demo" else "-kinematic"
-                shot = IMG / f"dashboard{suffix}.png"
-                _dismiss_toasts(page)
-                page.wait_for_timeout(4000)  # the scene fades in; let the trail grow
-                page.screenshot(path=str(shot))  # while it moves
-                assert shot.stat().st_size > 10_000
-                first = page.inner_text("body")
-                assert wait_for(lambda: page.inner_text("body") != first, 30)  # it updates
-                # E-stop from the page: the base stops although the client keeps sending.
-                page.get_by_role("button", name="E-STOP", exact=True).click()
-                assert wait_for(lambda: odom and odom[-1] < 1e-3, 60), f"odom {odom[-5:]}"
-                assert wait_for(lambda: "E-STOP ENGAGED" in page.inner_text("body"), 30)
-                page.screenshot(path=str(IMG / f"dashboard{suffix}-estop.png"))
-                page.get_by_role("button", name="Release e-stop", exact=True).click()
-            finally:
-                browser.close()
-    finally:
-        done.set()
-        sender.join(2)
-        driver.close()
+    def close(self) -> None:
+        self._done.set()
+        self._sender.join(2)
+        self.client.close()
+
+
+@pytest.fixture(scope="module")
+def driver(feed: Feed) -> Iterator[Driver]:
+    d = Driver(feed.zenoh_port)
+    yield d
+    d.close()
+
+
+@pytest.fixture(scope="module")
+def page(feed: Feed, driver: Driver, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    """Chromium (1400x900) on the dashboard, the ICM panel shown."""
+    sync_playwright = _require_browser()
+    with sync_playwright() as p:
+        browser = p.chromium.launch_persistent_context(
+            str(tmp_path_factory.mktemp("chromium-profile")),
+            executable_path=CHROMIUM,
+            headless=True,
+            args=CHROMIUM_ARGS,
+            viewport=VIEWPORT,
+        )
+        try:
+            page = browser.new_page()
+            page.set_default_timeout(90_000)
+            page.goto(feed.url)
+            page.get_by_text(ICM_PANEL_TITLE).first.wait_for()
+            yield page
+        finally:
+            browser.close()
+
+
+def _wait_moving(feed: Feed, driver: Driver) -> None:
+    if not wait_for(lambda: driver.odom and driver.odom[-1] > 0.1, 60):
+        health = driver.client.get_status().get("health")
+        pytest.fail(
+            f"the base did not move: odom {driver.odom[-3:]}, health {health}\n"
+            + "".join(line for line in feed.log if "ERROR" in line)[-3000:]
+        )
+
+
+def test_the_dashboard_is_complete_on_the_first_load(feed: Feed, page: Any) -> None:
+    assert page.locator("canvas").count() >= 1  # the 3-D scene
+    # Complete on the first load: every section there, the status lines filled.
+    assert wait_for(lambda: "CAN bus:" in page.inner_text("body"), 30)
+    body = page.inner_text("body")
+    for panel in PANEL_SECTIONS:
+        assert panel in body, panel
+    assert "Share" not in body
+    if feed.kind == "demo":  # the kinematic stand-in has no CAN
+        assert wait_for(lambda: "CAN bus: OK" in page.inner_text("body"), 60)
+    _assert_key_plots_visible(page)
+
+
+def test_the_dashboard_shows_the_base_moving_and_updates(
+    feed: Feed, driver: Driver, page: Any
+) -> None:
+    # The base moves: odometry velocity up, the ICM panel shows a moving ICM.
+    _wait_moving(feed, driver)
+    assert wait_for(lambda: "+0.000 m/s" not in _icm_text(page), 60), _icm_text(page)
+    IMG.mkdir(parents=True, exist_ok=True)
+    shot = IMG / f"dashboard{feed.suffix}.png"
+    _dismiss_toasts(page)
+    page.wait_for_timeout(4000)  # the scene fades in; let the trail grow
+    page.screenshot(path=str(shot))  # while it moves
+    assert shot.stat().st_size > 10_000
+    first = page.inner_text("body")
+    assert wait_for(lambda: page.inner_text("body") != first, 30)  # it updates
+
+
+def test_the_pages_estop_stops_the_base(feed: Feed, driver: Driver, page: Any) -> None:
+    """The base stops although the client keeps sending."""
+    _wait_moving(feed, driver)
+    page.get_by_role("button", name="E-STOP", exact=True).click()
+    assert wait_for(lambda: driver.odom and driver.odom[-1] < 1e-3, 60), f"odom {driver.odom[-5:]}"
+    assert wait_for(lambda: "E-STOP ENGAGED" in page.inner_text("body"), 30)
+    IMG.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(IMG / f"dashboard{feed.suffix}-estop.png"))
+    page.get_by_role("button", name="Release e-stop", exact=True).click()

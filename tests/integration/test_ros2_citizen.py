@@ -18,7 +18,7 @@ import math
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -131,128 +131,157 @@ def yaw_of(q: Any) -> float:
     return 2.0 * math.atan2(q.z, q.w)
 
 
-def test_an_outside_ros2_client_sees_decodes_and_drives_the_node(
-    make_rig: Callable[..., Rig],
-) -> None:
+OUTPUTS = {
+    "/odom": "nav_msgs/msg/Odometry",
+    "/tf": "tf2_msgs/msg/TFMessage",
+    "/joint_states": "sensor_msgs/msg/JointState",
+}
+
+
+@dataclass
+class Outside:
+    """The service (ros_rate_hz 25) and an outside client's Zenoh session subscribed to its
+    ROS outputs (`received`)."""
+
+    rig: Rig
+    session: zenoh.Session
+    received: Received
+    open: bool = True
+
+    def last(self, topic: str) -> tuple[Any, bytes | None]:
+        got = self.received.last(topic)
+        assert got is not None, f"no {topic} message"
+        return got
+
+    def standing_outputs(self) -> None:
+        """Wait for two messages of each output (the base standing)."""
+        for name in OUTPUTS:
+            wait_for(lambda n=name: self.received.count(n) >= 2, f"two {name} messages")  # type: ignore[misc]
+
+    def close(self) -> None:
+        if self.open:
+            self.open = False
+            self.session.close()
+
+
+@pytest.fixture
+def outside(make_rig: Callable[..., Rig]) -> Iterator[Outside]:
     rig = make_rig("cia402", zenoh={"ros_rate_hz": 25.0})
-    received = Received()
-    session = zenoh.open(loopback_config(connect=[rig.port]))
+    ros = Outside(rig, zenoh.open(loopback_config(connect=[rig.port])), Received())
+    subs = [subscribe(ros.session, ros.received, t, ty) for t, ty in OUTPUTS.items()]
     try:
-        # 1. The graph: node, subscriptions, publishers, with types and hashes.
-        tokens: list[Token] = []
-
-        def graph() -> bool:
-            tokens[:] = [
-                parse_token(str(r.ok.key_expr))
-                for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0)
-                if r.ok is not None
-            ]
-            return len(tokens) >= 6
-
-        wait_for(graph, "the node's liveliness tokens")
-        nodes = {(t.namespace, t.node) for t in tokens if t.kind == "NN"}
-        assert nodes == {("/", "ppf_driver")}
-        endpoints = {(t.kind, t.topic, t.type, t.type_hash) for t in tokens if t.kind != "NN"}
-        expected = {
-            ("MS", "/cmd_vel", "geometry_msgs/msg/Twist"),
-            ("MS", "/cmd_vel", "geometry_msgs/msg/TwistStamped"),
-            ("MP", "/odom", "nav_msgs/msg/Odometry"),
-            ("MP", "/tf", "tf2_msgs/msg/TFMessage"),
-            ("MP", "/joint_states", "sensor_msgs/msg/JointState"),
-        }
-        assert endpoints == {(k, t, dds(ty), TS.hash_rihs01(ty)) for k, t, ty in expected}
-        assert all(t.domain == 0 and t.node == "ppf_driver" for t in tokens)
-
-        # 2. Decode the outputs (each with an attachment) while standing.
-        subs = [
-            subscribe(session, received, "/odom", "nav_msgs/msg/Odometry"),
-            subscribe(session, received, "/tf", "tf2_msgs/msg/TFMessage"),
-            subscribe(session, received, "/joint_states", "sensor_msgs/msg/JointState"),
-        ]
-        for name in ("/odom", "/tf", "/joint_states"):
-            wait_for(lambda n=name: received.count(n) >= 2, f"two {name} messages")  # type: ignore[misc]
-        odom, att = received.last("/odom")  # type: ignore[misc]
-        assert odom.header.frame_id == "odom" and odom.child_frame_id == "base_link"
-        cov = np.asarray(odom.pose.covariance).reshape(6, 6)
-        assert np.all(np.diag(cov) > 0) and np.all(cov == np.diag(np.diag(cov)))
-        assert att is not None and len(att) == 33
-        seq, stamp, n = struct.unpack_from("<qqB", att)
-        assert seq >= 2 and n == 16 and abs(stamp - time.time_ns()) < 5e9
-        tf, _ = received.last("/tf")  # type: ignore[misc]
-        assert [(t.header.frame_id, t.child_frame_id) for t in tf.transforms] == [
-            ("odom", "base_link")
-        ]
-        joints, _ = received.last("/joint_states")  # type: ignore[misc]
-        assert len(joints.name) == 8 and len(joints.position) == 8 and len(joints.velocity) == 8
-        assert joints.name[0] == "fl_caster_rotation_joint"
-        x0 = odom.pose.pose.position.x
-        yaw0 = yaw_of(odom.pose.pose.orientation)
-
-        # 3. A Twist on domain 42, a wrong type hash, no attachment: nothing moves.
-        twist_cdr = bytes(TS.serialize_cdr(twist_msg(0.3, 0.0, 0.0), "geometry_msgs/msg/Twist"))
-        bad = [
-            (rmw_key(42, "/cmd_vel", "geometry_msgs/msg/Twist"), twist_cdr, attachment(1)),
-            (
-                f"0/cmd_vel/{dds('geometry_msgs/msg/Twist')}/RIHS01_whatever",
-                twist_cdr,
-                attachment(2),
-            ),
-            (rmw_key(0, "/cmd_vel", "geometry_msgs/msg/Twist"), twist_cdr, None),
-        ]
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            for key, payload, att in bad:
-                session.put(key, payload, attachment=att)
-            time.sleep(SEND_PERIOD)
-        assert rig.standing()
-        status = rig.status()["zenoh"]
-        assert status["received"]["cdr-rmw"] == 0  # none reached the command filter
-        rejected = status["ros"]["rejected"]
-        assert rejected["wrong_domain"] >= 10
-        assert rejected["wrong_type_hash"] >= 10
-        assert rejected["bad_attachment"] >= 10
-
-        # 4. Drive forward and turn with TwistStamped (+ attachment): odometry follows.
-        key = rmw_key(0, "/cmd_vel", "geometry_msgs/msg/TwistStamped")
-        seq = 10
-
-        def send() -> None:
-            nonlocal seq
-            seq += 1
-            session.put(key, twist_stamped(0.3, 0.0, 0.4), attachment=attachment(seq))
-
-        wait_for(
-            rig.reaches((0.3, 0.0, 0.4), rel=0.05),
-            "the base at the TwistStamped",
-            action=send,
-            poll=SEND_PERIOD,
-        )
-        for _ in range(20):
-            send()
-            time.sleep(SEND_PERIOD)
-        odom, _ = received.last("/odom")  # type: ignore[misc]
-        truth = rig.truth()
-        twist = odom.twist.twist
-        assert twist.linear.x == pytest.approx(0.3, abs=0.03)
-        assert twist.angular.z == pytest.approx(0.4, abs=0.04)
-        moved = math.hypot(odom.pose.pose.position.x - x0, odom.pose.pose.position.y)
-        assert moved > 0.1
-        assert yaw_of(odom.pose.pose.orientation) != pytest.approx(yaw0, abs=0.05)
-        # The pose follows the true base (the sim's ground truth, from its own start pose).
-        assert odom.pose.pose.position.x == pytest.approx(float(truth.pose[0]), abs=0.05)
-        assert odom.pose.pose.position.y == pytest.approx(float(truth.pose[1]), abs=0.05)
-        tf, _ = received.last("/tf")  # type: ignore[misc]
-        assert tf.transforms[0].transform.translation.x == pytest.approx(
-            odom.pose.pose.position.x, abs=0.05
-        )
-        joints, _ = received.last("/joint_states")  # type: ignore[misc]
-        assert max(abs(v) for v in joints.velocity[4:]) > 1.0  # the wheels roll (rad/s)
-        # The covariance grew with the path.
-        assert odom.pose.covariance[0] > cov[0, 0]
-        for sub in subs:
-            sub.undeclare()
+        yield ros
     finally:
-        session.close()
+        if ros.open:
+            for sub in subs:
+                sub.undeclare()
+        ros.close()
+
+
+def test_an_outside_ros2_client_sees_the_node_its_subscriptions_and_publishers(
+    outside: Outside,
+) -> None:
+    tokens: list[Token] = []
+
+    def graph() -> bool:
+        tokens[:] = [
+            parse_token(str(r.ok.key_expr))
+            for r in outside.session.liveliness().get("@ros2_lv/0/**", timeout=2.0)
+            if r.ok is not None
+        ]
+        return len(tokens) >= 6
+
+    wait_for(graph, "the node's liveliness tokens")
+    nodes = {(t.namespace, t.node) for t in tokens if t.kind == "NN"}
+    assert nodes == {("/", "ppf_driver")}
+    endpoints = {(t.kind, t.topic, t.type, t.type_hash) for t in tokens if t.kind != "NN"}
+    expected = {
+        ("MS", "/cmd_vel", "geometry_msgs/msg/Twist"),
+        ("MS", "/cmd_vel", "geometry_msgs/msg/TwistStamped"),
+        *(("MP", topic, ros_type) for topic, ros_type in OUTPUTS.items()),
+    }
+    assert endpoints == {(k, t, dds(ty), TS.hash_rihs01(ty)) for k, t, ty in expected}
+    assert all(t.domain == 0 and t.node == "ppf_driver" for t in tokens)
+
+
+def test_an_outside_ros2_client_decodes_the_outputs_with_their_attachments(
+    outside: Outside,
+) -> None:
+    outside.standing_outputs()
+    odom, att = outside.last("/odom")
+    assert odom.header.frame_id == "odom" and odom.child_frame_id == "base_link"
+    cov = np.asarray(odom.pose.covariance).reshape(6, 6)
+    assert np.all(np.diag(cov) > 0) and np.all(cov == np.diag(np.diag(cov)))
+    assert att is not None and len(att) == 33
+    seq, stamp, n = struct.unpack_from("<qqB", att)
+    assert seq >= 2 and n == 16 and abs(stamp - time.time_ns()) < 5e9
+    tf, _ = outside.last("/tf")
+    assert [(t.header.frame_id, t.child_frame_id) for t in tf.transforms] == [("odom", "base_link")]
+    joints, _ = outside.last("/joint_states")
+    assert len(joints.name) == 8 and len(joints.position) == 8 and len(joints.velocity) == 8
+    assert joints.name[0] == "fl_caster_rotation_joint"
+
+
+def test_a_twist_on_another_domain_a_wrong_type_hash_or_no_attachment_does_nothing(
+    outside: Outside,
+) -> None:
+    rig = outside.rig
+    twist_cdr = bytes(TS.serialize_cdr(twist_msg(0.3, 0.0, 0.0), "geometry_msgs/msg/Twist"))
+    bad = [
+        (rmw_key(42, "/cmd_vel", "geometry_msgs/msg/Twist"), twist_cdr, attachment(1)),
+        (
+            f"0/cmd_vel/{dds('geometry_msgs/msg/Twist')}/RIHS01_whatever",
+            twist_cdr,
+            attachment(2),
+        ),
+        (rmw_key(0, "/cmd_vel", "geometry_msgs/msg/Twist"), twist_cdr, None),
+    ]
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        for key, payload, att in bad:
+            outside.session.put(key, payload, attachment=att)
+        time.sleep(SEND_PERIOD)
+    assert rig.standing()
+    status = rig.status()["zenoh"]
+    assert status["received"]["cdr-rmw"] == 0  # none reached the command filter
+    rejected = status["ros"]["rejected"]
+    assert rejected["wrong_domain"] >= 10
+    assert rejected["wrong_type_hash"] >= 10
+    assert rejected["bad_attachment"] >= 10
+
+
+def test_a_twist_stamped_drives_the_base_and_the_outputs_follow(outside: Outside) -> None:
+    rig = outside.rig
+    outside.standing_outputs()
+    odom0, _ = outside.last("/odom")
+    x0, yaw0 = odom0.pose.pose.position.x, yaw_of(odom0.pose.pose.orientation)
+    cov0 = odom0.pose.covariance[0]
+    key = rmw_key(0, "/cmd_vel", "geometry_msgs/msg/TwistStamped")
+    seq = iter(range(11, 10**9))
+
+    def send() -> None:
+        outside.session.put(key, twist_stamped(0.3, 0.0, 0.4), attachment=attachment(next(seq)))
+
+    wait_for(rig.reaches((0.3, 0.0, 0.4), rel=0.05), "the base at the TwistStamped", send)
+    for _ in range(20):
+        send()
+        time.sleep(SEND_PERIOD)
+    odom, _ = outside.last("/odom")
+    truth = rig.truth()
+    assert odom.twist.twist.linear.x == pytest.approx(0.3, abs=0.03)
+    assert odom.twist.twist.angular.z == pytest.approx(0.4, abs=0.04)
+    pose = odom.pose.pose
+    assert math.hypot(pose.position.x - x0, pose.position.y) > 0.1
+    assert yaw_of(pose.orientation) != pytest.approx(yaw0, abs=0.05)
+    # The pose follows the true base (the sim's ground truth, from its own start pose).
+    assert pose.position.x == pytest.approx(float(truth.pose[0]), abs=0.05)
+    assert pose.position.y == pytest.approx(float(truth.pose[1]), abs=0.05)
+    tf, _ = outside.last("/tf")
+    assert tf.transforms[0].transform.translation.x == pytest.approx(pose.position.x, abs=0.05)
+    joints, _ = outside.last("/joint_states")
+    assert max(abs(v) for v in joints.velocity[4:]) > 1.0  # the wheels roll (rad/s)
+    assert odom.pose.covariance[0] > cov0  # the covariance grew with the path
+    outside.close()
     wait_for(rig.standing, "the base to stop when the TwistStamped stops", deadline=DEADLINE)
 
 

@@ -16,6 +16,7 @@ import math
 import time
 from typing import TYPE_CHECKING
 
+import can
 import numpy as np
 import pytest
 
@@ -190,26 +191,35 @@ def _from_host(cob: int, host_heartbeat: int) -> bool:
     return cob in (0x000, SYNC_COB_ID, host_heartbeat) or rpdo or 0x600 < cob < 0x680
 
 
-@pytest.mark.parametrize("kind", ["fault", "silent"])
-def test_drive_fault_stops_every_motor_and_reset_recovers(rig: Rig, kind: str) -> None:
-    node = 4  # drive2
-    nodes = [mc.node_id for mc in rig.config.hw.drives.motors]
-    index = nodes.index(node)
+FAULT_NODE = 4  # drive2
+FAULT_KINDS = ["fault", "silent"]
+
+
+def _fault_while_cruising(rig: Rig, kind: str) -> list[can.Message]:
+    """Cruise, then drive FAULT_NODE faults (EMCY 0x2310) or falls silent while the command
+    goes on (the fault, not silence, must stop the base); returns the frames from a few
+    cruising cycles before the fault to every motor standing."""
     rig.drive_until(CRUISE, rig.reaches(CRUISE), "cruise speed")
     rig.frames()
     rig.drive(CRUISE, 0.1)  # a few cruising cycles on record before the fault
     if kind == "fault":
-        rig.sim.inject_fault(node, 0x2310)
+        rig.sim.inject_fault(FAULT_NODE, 0x2310)
     else:
-        rig.sim.inject_silent(node)
-    # Keep commanding: the fault, not silence, must stop the base.
+        rig.sim.inject_silent(FAULT_NODE)
     rig.drive_until(CRUISE, rig.standing, "every motor to stop")
+    return rig.frames()
+
+
+@pytest.mark.parametrize("kind", FAULT_KINDS)
+def test_drive_fault_stops_every_motor_in_one_cycle(rig: Rig, kind: str) -> None:
+    frames = _fault_while_cruising(rig, kind)
     gt = rig.truth()
     assert np.all(np.abs(gt.motor_velocity) < 0.05), gt.motor_velocity
 
     # Every motor got its stop in the same cycle (one SYNC), none kept its set point.
-    cycles = [c for c in setpoint_cycles(rig.frames(), rig.protocol) if c]
-    live = [n for n in nodes if not (kind == "silent" and n == node)]
+    nodes = [mc.node_id for mc in rig.config.hw.drives.motors]
+    cycles = [c for c in setpoint_cycles(frames, rig.protocol) if c]
+    live = [n for n in nodes if not (kind == "silent" and n == FAULT_NODE)]
     drive_nodes = [mc.node_id for mc in rig.config.hw.drives.motors if mc.kind.value == "drive"]
     # CiA 402 marks the stop (QUICK_STOP) on every motor; Elmo's stop is JV 0, which a steer
     # at cruise gets anyway, so there the first drive motor sent JV 0 marks the stop cycle.
@@ -226,6 +236,12 @@ def test_drive_fault_stops_every_motor_and_reset_recovers(rig: Rig, kind: str) -
         "a motor got a set point again while the chain was in FAULT"
     )
 
+
+@pytest.mark.parametrize("kind", FAULT_KINDS)
+def test_drive_fault_is_reported_with_its_node(rig: Rig, kind: str) -> None:
+    _fault_while_cruising(rig, kind)
+    node = FAULT_NODE
+    index = [mc.node_id for mc in rig.config.hw.drives.motors].index(node)
     state = rig.state_where(lambda s: s["drive_chain"] == "fault", "ppf/state drive_chain fault")
     assert state["drives"][index]["fault"] is not None, state["drives"]
     status = rig.status()
@@ -242,6 +258,11 @@ def test_drive_fault_stops_every_motor_and_reset_recovers(rig: Rig, kind: str) -
             lambda: rig.status()["drives"][index]["state"] == "fault", "the drive state 'fault'"
         )
 
+
+@pytest.mark.parametrize("kind", FAULT_KINDS)
+def test_reset_recovers_from_a_drive_fault_once_its_cause_is_cleared(rig: Rig, kind: str) -> None:
+    _fault_while_cruising(rig, kind)
+    rig.wait_for(lambda: rig.status()["health"]["drive_chain"] == "fault", "the fault")
     if kind == "fault":
         # A reset while the cause persists does not bring the chain back, and the loop lives.
         rig.client.put("ppf/reset", b'{"reset": true}')
@@ -249,13 +270,13 @@ def test_drive_fault_stops_every_motor_and_reset_recovers(rig: Rig, kind: str) -
         assert rig.status()["health"]["drive_chain"] == "fault"
         assert rig.service.loop.running and rig.standing()
     # Clear the cause, then reset over Zenoh: the base drives again.
-    rig.sim.clear(node)
+    rig.sim.clear(FAULT_NODE)
     time.sleep(0.2)
     rig.client.put("ppf/reset", b'{"reset": true}')
     rig.wait_for(
         lambda: rig.status()["health"]["drive_chain"] == "operational", "the chain back up"
     )
-    assert rig.sim.drive_states()[node] is Cia402State.OPERATION_ENABLED
+    assert rig.sim.drive_states()[FAULT_NODE] is Cia402State.OPERATION_ENABLED
     rig.wait_for(
         lambda: rig.service.filter.is_armed(rig.client.source),
         "the re-arm after the reset",
