@@ -26,11 +26,12 @@ import numpy as np
 from ppf_driver.service.client import Encoding, PpfClient
 from ppf_driver.service.zenoh_config import loopback_config
 from testkit.service_rig import DEADLINE, Rig
+from testkit.worker import Worker
 
 RATE_HZ = 50.0
 
 
-class Sender(threading.Thread):
+class Sender(Worker):
     """Puts `twist` at `rate_hz` from a client of its own until stop(); `last_put` is the
     monotonic time of its last put."""
 
@@ -43,38 +44,27 @@ class Sender(threading.Thread):
         rate_hz: float = RATE_HZ,
         seed: int | None = None,
     ) -> None:
-        super().__init__(name=f"ppf-sender-{name}", daemon=True)
+        super().__init__(f"ppf-sender-{name}")
         self.client = PpfClient(loopback_config(connect=[rig.port]), source=name)
         self.twist, self.encoding, self.period = twist, encoding, 1.0 / rate_hz
         self._random = random.Random(name if seed is None else seed)
         self.sent = 0
         self.first_put = math.nan
         self.last_put = math.nan
-        self.error: BaseException | None = None
-        self._halt = threading.Event()
 
-    def run(self) -> None:
+    def work(self) -> None:
+        """Until stop() (the client stays open until close())."""
         due = time.monotonic()
-        try:
-            while not self._halt.is_set():
-                at = due + self._random.uniform(0.0, self.period)
-                if self._halt.wait(max(0.0, at - time.monotonic())):
-                    break
-                self.client.send_twist(*self.twist, encoding=self.encoding)
-                self.last_put = time.monotonic()
-                if self.sent == 0:
-                    self.first_put = self.last_put
-                self.sent += 1
-                due += self.period
-        except BaseException as err:  # reported by stop()
-            self.error = err
-
-    def stop(self) -> None:
-        """Stop sending (the client stays open until close())."""
-        self._halt.set()
-        self.join(5.0)
-        if self.error is not None:
-            raise AssertionError(f"sender {self.name} failed: {self.error!r}") from self.error
+        while not self.halted.is_set():
+            at = due + self._random.uniform(0.0, self.period)
+            if self.halted.wait(max(0.0, at - time.monotonic())):
+                break
+            self.client.send_twist(*self.twist, encoding=self.encoding)
+            self.last_put = time.monotonic()
+            if self.sent == 0:
+                self.first_put = self.last_put
+            self.sent += 1
+            due += self.period
 
     def close(self) -> None:
         if self.is_alive():
@@ -82,16 +72,15 @@ class Sender(threading.Thread):
         self.client.close()
 
 
-class Recorder(threading.Thread):
+class Recorder(Worker):
     """Samples the true twist every 10 ms; collects (t, command source) from ppf/state."""
 
     def __init__(self, rig: Rig) -> None:
-        super().__init__(name="ppf-arb-recorder", daemon=True)
+        super().__init__("ppf-arb-recorder")
         self.rig = rig
         self.lock = threading.Lock()
         self.truth: list[tuple[float, np.ndarray]] = []
         self.sources: list[tuple[float, str | None]] = []
-        self._halt = threading.Event()
         rig.client.subscribe_state(self._on_state)
 
     def _on_state(self, message: dict[str, Any]) -> None:
@@ -100,14 +89,10 @@ class Recorder(threading.Thread):
             with self.lock:
                 self.sources.append((float(t), (message.get("command") or {}).get("source")))
 
-    def run(self) -> None:
-        while not self._halt.wait(0.01):
+    def work(self) -> None:
+        while not self.halted.wait(0.01):
             with self.lock:
                 self.truth.append((time.monotonic(), self.rig.truth().twist.copy()))
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(2.0)
 
     def window(self, t0: float, t1: float) -> tuple[np.ndarray, list[str | None]]:
         """True twists (N, 3) and the held command sources between t0 and t1 (monotonic s)."""

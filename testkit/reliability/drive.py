@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import time
 import tomllib
 from collections.abc import Iterator
@@ -18,6 +17,7 @@ from hw.types import DriveChainState
 from ppf_driver.service.config import DEFAULT_CONFIG
 from ppf_driver.service.timing import LoopTiming
 from testkit.wait import DEADLINE, wait_for
+from testkit.worker import Worker
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -66,37 +66,26 @@ def sweep(t: float) -> Twist:
     return (SWEEP_SPEED * math.cos(a), SWEEP_SPEED * math.sin(a), 0.0)
 
 
-class Commander(threading.Thread):
+class Commander(Worker):
     """Sends a command every `period` s on the rig's client until stopped (``ppf-commander``).
 
     twist: a fixed (vx, vy, wz), or None for the sweep.
     """
 
     def __init__(self, rig: Rig, twist: Twist | None = None, period: float = 0.05) -> None:
-        super().__init__(name="ppf-commander", daemon=True)
+        super().__init__("ppf-commander")
         self.rig, self.twist, self.period = rig, twist, period
-        self._halt = threading.Event()
         self.sent = 0
-        self.error: BaseException | None = None
 
     def command(self, t: float) -> Twist:
         return self.twist if self.twist is not None else sweep(t)
 
-    def run(self) -> None:
+    def work(self) -> None:
         t0 = time.monotonic()
-        try:
-            while not self._halt.is_set():
-                self.rig.client.send_twist(*self.command(time.monotonic() - t0))
-                self.sent += 1
-                self._halt.wait(self.period)
-        except BaseException as err:  # reported by stop()
-            self.error = err
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(5.0)
-        if self.error is not None:
-            raise AssertionError(f"the commander failed: {self.error!r}") from self.error
+        while not self.halted.is_set():
+            self.rig.client.send_twist(*self.command(time.monotonic() - t0))
+            self.sent += 1
+            self.halted.wait(self.period)
 
 
 @contextmanager

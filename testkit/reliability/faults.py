@@ -35,6 +35,7 @@ from testkit.reliability.stops import (
     together,
 )
 from testkit.wait import DEADLINE, eventually, wait_for
+from testkit.worker import Worker
 
 if TYPE_CHECKING:
     from testkit.service_rig import Rig
@@ -90,7 +91,7 @@ def row_emcy(rig: Rig, node: int = 4, code: int = 0x2310) -> FaultRow:
     )
 
 
-class Duplicator(threading.Thread):
+class Duplicator(Worker):
     """Re-sends every TPDO and drive heartbeat once more (``ppf-duplicator``).
 
     stale=False: the copy right away (duplicated frames); stale=True: the copy of the previous
@@ -98,15 +99,14 @@ class Duplicator(threading.Thread):
     """
 
     def __init__(self, channel: str, stale: bool = False) -> None:
-        super().__init__(name="ppf-duplicator", daemon=True)
+        super().__init__("ppf-duplicator")
         self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         self.stale = stale
         self.sent = 0
         self._last: dict[int, bytes] = {}
-        self._halt = threading.Event()
 
-    def run(self) -> None:
-        while not self._halt.is_set():
+    def work(self) -> None:
+        while not self.halted.is_set():
             msg = self.bus.recv(timeout=0.05)
             if msg is None or msg.is_error_frame:
                 continue
@@ -121,9 +121,10 @@ class Duplicator(threading.Thread):
                 self.sent += 1
 
     def stop(self) -> None:
-        self._halt.set()
-        self.join(5.0)
-        self.bus.shutdown()
+        try:
+            super().stop()
+        finally:
+            self.bus.shutdown()
 
 
 def row_duplicates(rig: Rig, seconds: float = 3.0, stale: bool = False) -> dict[str, Any]:
@@ -257,19 +258,18 @@ def row_frozen_service(rig: Rig) -> FaultRow:
     )
 
 
-class NotifyListener(threading.Thread):
+class NotifyListener(Worker):
     """Receives sd_notify datagrams on `path` and time-stamps them (``ppf-notify-listener``)."""
 
     def __init__(self, path: str) -> None:
-        super().__init__(name="ppf-notify-listener", daemon=True)
+        super().__init__("ppf-notify-listener")
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(path)
         self.sock.settimeout(0.05)
         self.messages: list[tuple[float, str]] = []
-        self._halt = threading.Event()
 
-    def run(self) -> None:
-        while not self._halt.is_set():
+    def work(self) -> None:
+        while not self.halted.is_set():
             try:
                 data = self.sock.recv(4096)
             except TimeoutError:
@@ -283,9 +283,10 @@ class NotifyListener(threading.Thread):
         return [t for t, line in list(self.messages) if line == "WATCHDOG=1" and after < t < before]
 
     def stop(self) -> None:
-        self._halt.set()
-        self.join(5.0)
-        self.sock.close()
+        try:
+            super().stop()
+        finally:
+            self.sock.close()
 
 
 def row_stalled_loop(rig: Rig, notify: NotifyListener, stall_s: float | None = None) -> FaultRow:

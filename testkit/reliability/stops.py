@@ -4,7 +4,6 @@ the bus, and the `FaultRow` a fault row returns."""
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,6 +16,7 @@ from hw.cia402_codec import EMCY_BASE, RPDO_BASE, SYNC_COB_ID, Controlword
 from hw.types import DriveChainState
 from testkit.reliability.drive import HOLD_S, MOTOR_STILL, commanding, loadavg, wait_all_turning
 from testkit.wait import wait_for
+from testkit.worker import Worker
 
 if TYPE_CHECKING:
     from testkit.service_rig import Rig
@@ -51,26 +51,21 @@ class StopMeasurement:
         return float(np.max(t) - np.min(t)) if t.size else 0.0
 
 
-class StopRecorder(threading.Thread):
+class StopRecorder(Worker):
     """Samples the simulator's motor velocities and the chain state (``ppf-stop-recorder``)."""
 
     def __init__(self, rig: Rig, poll: float = 0.002) -> None:
-        super().__init__(name="ppf-stop-recorder", daemon=True)
+        super().__init__("ppf-stop-recorder")
         self.rig, self.poll = rig, poll
         self.samples: list[tuple[float, np.ndarray, DriveChainState]] = []
-        self._halt = threading.Event()
 
-    def run(self) -> None:
-        while not self._halt.is_set():
+    def work(self) -> None:
+        while not self.halted.is_set():
             gt = self.rig.truth()
             self.samples.append(
                 (time.monotonic(), np.abs(gt.motor_velocity), self.rig.service.driver.state)
             )
             time.sleep(self.poll)
-
-    def stop(self) -> None:
-        self._halt.set()
-        self.join(5.0)
 
     def standing_for(self, hold: float) -> bool:
         """Every motor below MOTOR_STILL for the last `hold` s of samples."""

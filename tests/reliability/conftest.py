@@ -1,10 +1,10 @@
 """Fixtures of the reliability suite: the integration rig (service + sim + client), reused.
 
-`rig` / `make_rig` come from tests/integration/conftest.py (`start_rig`): the packaged
-Care-O-bot 3 config on a python-can virtual channel of its own, the SimUndercarriage in this
-process, a loopback Zenoh client. Its supervision tolerances (RIG_DRIVES there) are relaxed
+`make_rig` comes from tests/integration/conftest.py (`testkit.service_rig.start_rig`): the
+packaged Care-O-bot 3 config on a python-can virtual channel of its own, the SimUndercarriage
+in this process, a loopback Zenoh client. Its supervision tolerances (RIG_DRIVES there) are relaxed
 for two shared cores; benchmarks/bench_reliability.py measures with the packaged ones
-(`harness.PACKAGED_DRIVES`).
+(`testkit.reliability.drive.PACKAGED_DRIVES`).
 """
 
 from __future__ import annotations
