@@ -89,7 +89,9 @@ class DashboardModel:
         )
         self.jitter_plot = PlotSeries.make([f"{k} (ms)" for k in JITTER_KEYS], plot_window)
         self.emcy = EmcyLog()
-        self.zone_r0 = 1.0  # r_0 of the zones (ppf/status: configuration.controller.r_0)
+        # r_0 of the zones for a ppf/state without zones.r_0 (an older service): ppf/status
+        # configuration.controller.r_0 once read; None: unknown, no outlines drawn
+        self.zone_r0: float | None = None
         self._last_t = -math.inf
         self.samples = 0
 

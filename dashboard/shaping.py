@@ -152,10 +152,11 @@ def seam_segments(phi_theta: ArrayLike) -> FloatArray:
 
 
 def zone_outlines(
-    singular_points: ArrayLike, axes: ArrayLike, r_0: float = 1.0, n: int = 48
+    singular_points: ArrayLike, axes: ArrayLike, r_0: float, n: int = 48
 ) -> FloatArray:
     """The zone boundaries r_j = r_0 as closed, unwrapped (phi, theta) polylines: (K, n + 1, 2).
 
+    r_0: the zones' radius (ppf/state ``zones.r_0``, the controller's configuration).
     singular_points: (K, 2) centres (phi_j, theta_j). axes: (2,) one (a, b) for every zone or
     (K, 2) one per zone (rad). phi of the outline is NOT wrapped (it may leave (-pi, pi]): pass
     each outline through `split_at_seam` for the plane, or `sphere_from_phi_theta` (which
@@ -533,8 +534,13 @@ class IcmView:
     nearest_zone: ZoneStatus | None
 
 
-def icm_view(state: Mapping[str, Any], r_0: float = 1.0, n: int = 48) -> IcmView:
-    """The ICM part of one ppf/state message (missing parts: nan / empty)."""
+def icm_view(state: Mapping[str, Any], r_0: float | None = None, n: int = 48) -> IcmView:
+    """The ICM part of one ppf/state message (missing parts: nan / empty).
+
+    The zones' radius is the message's ``zones.r_0`` (the service's configuration); `r_0` is
+    used only for a message without it (a service older than that key; the dashboard passes
+    ppf/status ``configuration.controller.r_0``). With neither, the zone outlines are not
+    drawn and no zone counts as entered: the dashboard never makes a size up."""
     icm = _triple(_get(state, "icm", "state"))
     target = _triple(_get(state, "icm", "target"))
     raw_pred = _get(state, "icm", "predicted") or []
@@ -550,16 +556,18 @@ def icm_view(state: Mapping[str, Any], r_0: float = 1.0, n: int = 48) -> IcmView
     axes = _get(state, "zones", "axes") or []
     zr0 = _get(state, "zones", "r_0")
     r0 = float(zr0) if isinstance(zr0, int | float) and not isinstance(zr0, bool) else r_0
+    if r0 is not None and not (math.isfinite(r0) and r0 > 0):
+        r0 = None  # a bad value on the wire draws nothing rather than raising per frame
     outlines = (
         zone_outlines(centres, axes, r0, n)
-        if centres.shape[0] and axes
+        if centres.shape[0] and axes and r0 is not None
         else np.zeros((0, n + 1, 2))
     )
     nearest = None
     if centres.shape[0] and axes and np.all(np.isfinite(icm[1:])):
         r = elliptic_distances(icm[1:], centres, axes)
         j = int(np.nanargmin(r))
-        nearest = ZoneStatus(j, float(r[j]), bool(r[j] < r0))
+        nearest = ZoneStatus(j, float(r[j]), r0 is not None and bool(r[j] < r0))
     return IcmView(icm, target, predicted, centres, outlines, nearest)
 
 

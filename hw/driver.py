@@ -107,6 +107,13 @@ class UndercarriageDriver:
         n = len(self._motors)
         self._m = config.num_wheels
         self._cpr = np.array([mc.counts_per_rad for mc in self._motors])
+        # Once, not every cycle: motor scale (sign * gear) of the 2M motors, steer then drive,
+        # and a reusable python-can frame per COB-ID of the cyclic traffic (no per-frame churn).
+        motors = config.motors
+        self._scale = np.concatenate([motors._steer_scale, motors._drive_scale])
+        self._heading_zero = np.asarray(motors.steer_zero, dtype=np.float64)
+        self._frames: dict[int, can.Message] = {}
+        self._loop_thread: int | None = None
         self._vmax = np.array([mc.max_velocity for mc in self._motors])
         self._hb_timeout = np.array([mc.heartbeat_timeout_ms / 1000.0 for mc in self._motors])
         self._active: dict[tuple[int | None, FaultCause], Fault] = {}
@@ -130,7 +137,18 @@ class UndercarriageDriver:
         bus = self._bus
         if bus is None:
             raise BusError(f"{self.config.bus.spec}: not open")
-        msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+        if threading.get_ident() == self._loop_thread:
+            # The cycle's frames (set points, SYNC, heartbeat) reuse one Message per COB-ID:
+            # python-can buses serialise (or copy, the virtual bus) a frame inside send().
+            msg = self._frames.get(cob_id)
+            if msg is None:
+                msg = self._frames[cob_id] = can.Message(
+                    arbitration_id=cob_id, is_extended_id=False
+                )
+            msg.data = bytearray(data)
+            msg.dlc = len(data)
+        else:
+            msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
         try:
             bus.send(msg)
         except can.CanError as err:
@@ -229,8 +247,21 @@ class UndercarriageDriver:
         `state` and `faults()`. Raises ValueError for bad set points, DriveError before
         `start()`, and re-raises an exception from the receive thread.
         """
-        steer_motor, drive_motor = self.config.motors.motor_from_wheel(steer_rate, drive_rate)
-        counts = np.rint(np.concatenate([steer_motor, drive_motor]) * self._cpr)
+        wheel = np.concatenate(
+            [
+                np.asarray(steer_rate, dtype=np.float64).ravel(),
+                np.asarray(drive_rate, dtype=np.float64).ravel(),
+            ]
+        )
+        if wheel.shape != self._scale.shape or np.ndim(steer_rate) != 1:
+            raise ValueError(
+                f"cycle(): expected steer_rate and drive_rate of shape ({self._m},) each, got "
+                f"{np.shape(steer_rate)} and {np.shape(drive_rate)}"
+            )
+        if not np.isfinite(wheel).all():
+            raise ValueError(f"cycle(): set points must be finite, got {wheel.tolist()!r}")
+        # motor = wheel * (sign * gear), counts = rint(motor * cpr): as MotorScaling rounds it
+        counts = np.rint(wheel * self._scale * self._cpr)
         clipped = np.abs(counts) > self._vmax
         if clipped.any():
             self.stats.clipped_setpoints += int(clipped.sum())
@@ -240,6 +271,7 @@ class UndercarriageDriver:
             self._raise_background_error()
             if self._state in (DriveChainState.STOPPED, DriveChainState.STARTING):
                 raise DriveError(f"cycle(): the drive chain is {self._state.value}; call start()")
+            self._loop_thread = threading.get_ident()
             self._supervise(now)
             self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
 
@@ -344,8 +376,26 @@ class UndercarriageDriver:
                 answered = self._answered(fb)
             self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
         hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
+        # Vectorised first: the per-motor loop below runs only for motors with something to
+        # report (none, in a healthy cycle).
+        suspect = (self._missed >= pdo_max) | (hb_age > self._hb_timeout)
+        seen_hb = fb.heartbeat_count > self._hb_count_at_arm
+        seen_status = fb.status_count > self._status_count_at_arm
         operational = self._state is DriveChainState.OPERATIONAL
-        for i, mc in enumerate(self._motors):
+        states = fb.motor_state
+        comm_ok = fb.comm_ok
+        for i in np.flatnonzero(suspect | seen_hb | seen_status).tolist():
+            st = states[i]
+            if not (
+                suspect[i]
+                or (seen_hb[i] and not comm_ok[i])
+                or (
+                    seen_status[i]
+                    and (st is MotorState.FAULT or (operational and st is not MotorState.ENABLED))
+                )
+            ):
+                continue
+            mc = self._motors[i]
             who = (mc.node_id, mc.name)
             if self._missed[i] >= pdo_max:
                 found.append(
@@ -365,10 +415,9 @@ class UndercarriageDriver:
                         now,
                     )
                 )
-            if fb.heartbeat_count[i] > self._hb_count_at_arm[i] and not fb.comm_ok[i]:
+            if seen_hb[i] and not comm_ok[i]:
                 found.append(Fault(*who, FaultCause.NMT_STATE, self._protocol.describe(i), now))
-            if fb.status_count[i] > self._status_count_at_arm[i]:
-                st = fb.motor_state[i]
+            if seen_status[i]:
                 if st is MotorState.FAULT:
                     found.append(
                         Fault(*who, FaultCause.DRIVE_FAULT, self._protocol.describe(i), now)
@@ -384,7 +433,8 @@ class UndercarriageDriver:
                 bus_state = can.BusState.ACTIVE
             if bus_state is can.BusState.ERROR:
                 found.append(Fault(None, None, FaultCause.BUS_OFF, "bus.state is ERROR", now))
-        self._add_faults(found)
+        if found:
+            self._add_faults(found)
 
     def _answered(self, fb: Feedback) -> np.ndarray:
         return (fb.position_count > self._pos_count_at_sync) & (
@@ -472,14 +522,16 @@ class UndercarriageDriver:
         t = self._clock() if now is None else now
         fb = self._protocol.feedback()
         m = self._m
-        angle = fb.position / self._cpr
-        rate = fb.velocity / self._cpr
-        _, drive_angle = self.config.motors.wheel_from_motor(angle[:m], angle[m:])
+        # wheel = motor / (sign * gear), motor = counts / cpr: as MotorScaling.wheel_from_motor
+        # rounds it, for the 2M motors at once
+        angle = fb.position / self._cpr / self._scale
+        rate = fb.velocity / self._cpr / self._scale
+        drive_angle = angle[m:]
         # the heading: encoder angle + the heading at encoder 0 (Harmonicas: the neutral angle)
-        steer_angle = self.config.motors.heading_from_motor(angle[:m])
-        steer_rate, drive_rate = self.config.motors.wheel_from_motor(rate[:m], rate[m:])
+        steer_angle = self._heading_zero + angle[:m]
+        steer_rate, drive_rate = rate[:m], rate[m:]
         age = t - fb.position_time
-        fresh = bool(np.all(fb.position_count > self._pos_count_at_sync)) and self._synced
+        fresh = self._synced and bool((fb.position_count > self._pos_count_at_sync).all())
         return WheelMeasurements(
             steer_angle=steer_angle,
             steer_rate=steer_rate,

@@ -36,18 +36,22 @@ import zenoh
 
 from hw.driver import UndercarriageDriver
 from hw.types import DriveChainState
-from ppf_driver.core import (
-    rolling_from_drive_rates,
-    singular_points,
-    twist_from_wheel_states,
-)
-from ppf_driver.core.base_controller import BaseController
+from ppf_driver.core import rolling_from_drive_rates, singular_points
+from ppf_driver.core.base_controller import BaseController, CycleCommand
 from ppf_driver.errors import PpfError
 from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import ResetCommand, log_safe
-from ppf_driver.service.command_filter import CommandFilter, CommandState, screen_twist
+from ppf_driver.service.command_filter import CommandFilter, FilterOutput, screen_twist
 from ppf_driver.service.config import DriverConfig
+from ppf_driver.service.decision import (
+    ZERO_TWIST,
+    ControllerAction,
+    SetPoints,
+    TargetDecision,
+    decide_target,
+)
 from ppf_driver.service.loop import FixedRateLoop
+from ppf_driver.service.measured import MeasuredMotion, Motion
 from ppf_driver.service.reset import (
     ResetReport,
     ResetState,
@@ -66,22 +70,18 @@ from ppf_driver.service.systemd import SystemdNotifier
 from ppf_driver.service.telemetry import (
     AgreementMonitor,
     OdometryIntegrator,
+    Pose2D,
+    StateMessage,
     odom_message,
-    state_message,
 )
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 from ppf_driver.service.zenoh_io import ZenohIO, ZenohKeys
 
 log = logging.getLogger(__name__)
 
-#: Cycles between refreshes of the ppf/status snapshot.
-_STATUS_EVERY = 10
-
-#: Command states that stop the base: there the controller's speed (rho) may not exceed the
-#: filter's ramped target, so the stop follows the filter's ramp (e-stop: estop decelerations)
-#: instead of the slow exponential tail of the rho law (measured: 0.3 m/s still at 0.046 m/s
-#: 0.5 s after an e-stop without this).
-_STOPPING = (CommandState.ESTOP, CommandState.STALE)
+#: Seconds between refreshes of the ppf/status snapshot (and of the loop's percentiles):
+#: every 10 cycles at 50 Hz, as before, and no more often at higher rates.
+_STATUS_PERIOD_S = 0.2
 
 
 def ros_sample(
@@ -190,9 +190,15 @@ class DriverService:
             on_error=self._on_loop_error,
         )
         self.odometry = OdometryIntegrator()
+        self.measured = MeasuredMotion(uc)
         self.agreement = AgreementMonitor(uc)
         self._zones = singular_points(uc)
         self._zone_axes = np.array([config.controller.a, config.controller.b])
+        self._zone_r0 = float(config.controller.r_0)
+        self._zero_wheels = np.zeros(uc.num_wheels)
+        self._zero_wheels.setflags(write=False)
+        self._config_summary = config.summary()  # fixed for the service's life
+        self._status_due = -math.inf
         self._status_snapshot: dict[str, Any] = {"mode": self.mode.value}
         self._cycle_count = 0
         self._held_for_fault = False
@@ -207,7 +213,7 @@ class DriverService:
         self._watchdog_every = 1
         self._error: BaseException | None = None
         self._timing_cache: dict[str, Any] | None = None
-        self._timing_cycle = -1
+        self._timing_due = -math.inf
         self._status_key: tuple[DriveChainState, bool] | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -298,96 +304,155 @@ class DriverService:
 
     # ------------------------------------------------------------------ the cycle
     def _cycle(self, now: float, dt: float) -> None:
-        period = self.config.service.period_s
+        """One control cycle, as a sequence of small steps (each below)."""
         self.zenoh.check()
         meas = self.driver.measurements(now)
         self._finish_reset(now, meas.steer_angle)
+        command = self._take_command(now)
+        chain = self.driver.state  # at the start of the cycle (ppf/state.drive_chain)
+        decision = decide_target(
+            command.twist,
+            command.state,
+            chain,
+            resetting=self._reset.running,
+            stop_requested=self._begin_shutdown(now),
+            held=self._held_for_fault,
+        )
+        cycle = self._control(decision, command, meas.steer_angle)
+        self._send_setpoints(decision, cycle, now)
+        motion = self.measured.step(meas.steer_angle, meas.steer_rate, meas.drive_rate)
+        pose = self.odometry.step(motion.twist, dt)
+        self.agreement.update(
+            cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate, slip=motion.slip
+        )
+        self._cycle_count += 1
+        self._publish_ros(now, pose, motion, meas)
+        self._take_reset_request(now, meas, command, decision)
+        self._publish_telemetry(now, cycle, command, meas, motion, pose, chain)
+        self._keep_status(now)
+        self._finish_shutdown(now, motion, cycle)
+
+    def _take_command(self, now: float) -> FilterOutput:
+        """Zenoh inputs into the command filter; its output this cycle (e-stop persisted)."""
         self.zenoh.feed(self.filter, now)
-        command = self.filter.step(now, period)
+        command = self.filter.step(now, self.config.service.period_s)
         if self.filter.latch.version != self._estop_version:
             self._persist_estop()
-        resetting = self._reset.running
+        return command
 
-        state = self.driver.state
-        # While a reset runs, its thread holds the drive chain: no set points from here.
-        operational = state is DriveChainState.OPERATIONAL and not resetting
-        target = command.twist
-        if self._stop_requested.is_set():
-            if self._zero_cycles_left is None:
-                self._zero_cycles_left = self.config.service.shutdown_zero_cycles
-                self._shutdown_deadline = now + self.config.service.shutdown_max_s
-                log.info("stopping: zero command, then quick stop and disable")
-            target = np.zeros(3)
-        if not operational:
-            if not self._held_for_fault:
-                log.warning("drive chain %s: holding the ICM at zero speed", state.value)
-                self.controller.stop()
-                self._held_for_fault = True
-            target = np.zeros(3)
-        elif self._held_for_fault:
+    def _begin_shutdown(self, now: float) -> bool:
+        """Whether a graceful stop runs (its zero-command cycles start on the first call)."""
+        if not self._stop_requested.is_set():
+            return False
+        if self._zero_cycles_left is None:
+            self._zero_cycles_left = self.config.service.shutdown_zero_cycles
+            self._shutdown_deadline = now + self.config.service.shutdown_max_s
+            log.info("stopping: zero command, then quick stop and disable")
+        return True
+
+    def _control(
+        self, decision: TargetDecision, command: FilterOutput, steer_angle: np.ndarray
+    ) -> CycleCommand:
+        """Apply the decision's controller action, then one controller step."""
+        action = decision.action
+        if action is ControllerAction.HOLD:
+            log.warning("drive chain %s: holding the ICM at zero speed", self.driver.state.value)
+            self.controller.stop()
+            self._held_for_fault = True
+        elif action is ControllerAction.RESUME:
             # Back from a fault: start again from where the wheels really are.
-            self.controller.reset(meas.steer_angle)
+            self.controller.reset(steer_angle)
             self._held_for_fault = False
-
-        if command.state in _STOPPING:
+        if decision.limit_speed:
             self._limit_speed(command.twist)
-        cycle = self.controller.step(target, meas.steer_angle, period)
-        if operational:
-            self.driver.cycle(cycle.steer_rate_cmd, cycle.drive_rate_cmd, now)
-        elif not resetting:
-            m = self.undercarriage.num_wheels
-            self.driver.cycle(np.zeros(m), np.zeros(m), now)
+        return self.controller.step(decision.target, steer_angle, self.config.service.period_s)
 
-        rolling = rolling_from_drive_rates(self.undercarriage, meas.drive_rate, meas.steer_rate)
-        measured_twist = twist_from_wheel_states(self.undercarriage, meas.steer_angle, rolling)
-        pose = self.odometry.step(measured_twist, dt)
-        self.agreement.update(cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate)
-        self._cycle_count += 1
-        if now >= self._ros_due:
-            # On a grid of the ROS period (no drift, no burst after a late cycle).
-            self._ros_due = max(self._ros_due + self._ros_period, now)
-            self.zenoh.publish_ros(
-                ros_sample(
-                    self._wall_clock_ns(),
-                    pose,
-                    measured_twist,
-                    self.odometry,
-                    meas,
-                    rolling,
-                    self.undercarriage,
-                )
+    def _send_setpoints(self, decision: TargetDecision, cycle: CycleCommand, now: float) -> None:
+        if decision.setpoints is SetPoints.COMMAND:
+            self.driver.cycle(cycle.steer_rate_cmd, cycle.drive_rate_cmd, now)
+        elif decision.setpoints is SetPoints.QUICK_STOP:
+            self.driver.cycle(self._zero_wheels, self._zero_wheels, now)
+
+    def _publish_ros(self, now: float, pose: Pose2D, motion: Motion, meas: Any) -> None:
+        """odom, tf and joint_states for ROS 2, on a grid of the ROS period (no drift, no
+        burst after a late cycle)."""
+        if now < self._ros_due:
+            return
+        self._ros_due = max(self._ros_due + self._ros_period, now)
+        self.zenoh.publish_ros(
+            ros_sample(
+                self._wall_clock_ns(),
+                pose,
+                motion.twist,
+                self.odometry,
+                meas,
+                motion.rolling,
+                self.undercarriage,
             )
+        )
+
+    def _take_reset_request(
+        self, now: float, meas: Any, command: FilterOutput, decision: TargetDecision
+    ) -> None:
         request = self.zenoh.take_reset()
         if request is not None:
-            commanded = command.twist if operational else np.zeros(3)
+            commanded = command.twist if decision.operational else ZERO_TWIST
             self._request_reset(request, now, moving_speed(self.undercarriage, meas, commanded))
 
-        telemetry = self._cycle_count % self.config.service.telemetry_divisor == 0
-        if telemetry and self.zenoh.wanted("odom"):
-            self.zenoh.publish_odom(odom_message(now, pose, measured_twist))
-        if telemetry and self.zenoh.wanted("state"):  # no dict building for nobody
-            self.zenoh.publish_state(
-                state_message(
-                    t=now,
-                    cycle=cycle,
-                    command=command,
-                    steer_meas=meas.steer_angle,
-                    drive_rate_meas=rolling,
-                    measured_twist=measured_twist,
-                    drive_states=self.driver.motor_states(),
-                    drive_faults=self._drive_faults(),
-                    singular_points=self._zones,
-                    zone_axes=self._zone_axes,
-                    timing=self._timing(),
-                    counters=self.filter.counters(),
-                )
-                | {"drive_chain": state.value, "bus": self.driver.bus_state.value}
-                | {"arbitration": self.zenoh.arbitration_active()}
-                | {"agreement": self.agreement.section()}
-            )
-        # Also at once when the drive chain or the e-stop changes: ppf/status never reports a
-        # healthy base for up to _STATUS_EVERY cycles after a fault.
-        if self._cycle_count % _STATUS_EVERY == 0 or self._status_key != (
+    def _publish_telemetry(
+        self,
+        now: float,
+        cycle: CycleCommand,
+        command: FilterOutput,
+        meas: Any,
+        motion: Motion,
+        pose: Pose2D,
+        chain: DriveChainState,
+    ) -> None:
+        """ppf/odom and ppf/state every telemetry_divisor-th cycle, each only for a reader
+        (no message building for nobody)."""
+        if self._cycle_count % self.config.service.telemetry_divisor != 0:
+            return
+        if self.zenoh.wanted("odom"):
+            self.zenoh.publish_odom(odom_message(now, pose, motion.twist))
+        if self.zenoh.wanted("state"):
+            self.zenoh.publish_state(self._state_message(now, cycle, command, meas, motion, chain))
+
+    def _state_message(
+        self,
+        now: float,
+        cycle: CycleCommand,
+        command: FilterOutput,
+        meas: Any,
+        motion: Motion,
+        chain: DriveChainState,
+    ) -> StateMessage:
+        """The one place a ppf/state message is built (shaped to JSON off the loop thread)."""
+        return StateMessage(
+            t=now,
+            cycle=cycle,
+            command=command,
+            steer_meas=meas.steer_angle,
+            drive_rate_meas=motion.rolling,
+            measured_twist=motion.twist,
+            drive_states=self.driver.motor_states(),
+            drive_faults=self._drive_faults(),
+            singular_points=self._zones,
+            zone_axes=self._zone_axes,
+            zone_r0=self._zone_r0,
+            timing=self._timing(),
+            counters=self.filter.counters(),
+            drive_chain=chain.value,
+            bus=self.driver.bus_state.value,
+            arbitration=self.zenoh.arbitration_active(),
+            agreement=self.agreement.section(),
+        )
+
+    def _keep_status(self, now: float) -> None:
+        """The ppf/status snapshot every status period, and at once when the drive chain or
+        the e-stop changes (ppf/status never reports a healthy base for a period after a
+        fault); the systemd watchdog."""
+        if now >= self._status_due or self._status_key != (
             self.driver.state,
             self.filter.estop,
         ):
@@ -395,12 +460,16 @@ class DriverService:
         if self._cycle_count % self._watchdog_every == 0:
             self.notifier.watchdog()
 
-        if self._zero_cycles_left is not None:
-            self._zero_cycles_left -= 1
-            still = float(np.max(np.abs(rolling))) < 0.05 and abs(cycle.icm[0]) < 1e-3
-            if (self._zero_cycles_left <= 0 and still) or now >= self._shutdown_deadline:
-                self.loop.stop()
-                self._done.set()
+    def _finish_shutdown(self, now: float, motion: Motion, cycle: CycleCommand) -> None:
+        """During a graceful stop: end the loop once the zero cycles are done and the wheels
+        stand (or at the deadline)."""
+        if self._zero_cycles_left is None:
+            return
+        self._zero_cycles_left -= 1
+        still = float(np.max(np.abs(motion.rolling))) < 0.05 and abs(cycle.icm[0]) < 1e-3
+        if (self._zero_cycles_left <= 0 and still) or now >= self._shutdown_deadline:
+            self.loop.stop()
+            self._done.set()
 
     def _limit_speed(self, twist: np.ndarray) -> None:
         """Clamp the controller's |rho| (m/s) to the rho of `twist` (3,), the filter's output."""
@@ -466,15 +535,14 @@ class DriverService:
         return [by_node.get(mc.node_id) for mc in self.config.hw.drives.motors]
 
     def _timing(self) -> dict[str, Any]:
-        """Loop figures for telemetry; the percentiles are recomputed every _STATUS_EVERY
-        cycles only (they cost about a millisecond), the counters every cycle."""
-        if self._timing_cache is None or (
-            self._cycle_count % _STATUS_EVERY == 0 and self._timing_cycle != self._cycle_count
-        ):  # once per such cycle: the telemetry and the status snapshot share it
+        """Loop figures for telemetry and status; the percentiles are recomputed once per
+        status period only (they cost about a millisecond), the counters every call."""
+        now = self._clock()
+        if self._timing_cache is None or now >= self._timing_due:
             summary = self.loop.summary().to_dict()
             summary["period"] = self.config.service.period_s
             self._timing_cache = summary
-            self._timing_cycle = self._cycle_count
+            self._timing_due = now + _STATUS_PERIOD_S
         timing = self.loop.timing
         return self._timing_cache | {
             "cycles": timing.cycles,
@@ -494,6 +562,7 @@ class DriverService:
     # ------------------------------------------------------------------ status
     def _refresh_status(self) -> None:
         now = self._clock()
+        self._status_due = now + _STATUS_PERIOD_S
         self._status_key = (self.driver.state, self.filter.estop)
         faults = [str(f) for f in self.driver.faults()]
         self._status_snapshot = {
@@ -535,7 +604,7 @@ class DriverService:
             "rearm_gate": self.filter.gated,
             "reset": self._reset_report.to_dict(),
             "agreement": self.agreement.summary(),
-            "configuration": self.config.summary(),
+            "configuration": self._config_summary,
         }
 
     def _status(self) -> dict[str, Any]:

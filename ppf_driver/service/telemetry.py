@@ -82,9 +82,13 @@ def pose_from_twist(pose: Pose2D, twist: ArrayLike, dt: float) -> Pose2D:
     on curves from the integration itself. Raises ValueError for a non-finite twist or dt < 0.
     """
     vx, vy, wz = _vec(twist, "twist", 3)
+    return _pose_step(pose, vx, vy, wz, dt)
+
+
+def _pose_step(pose: Pose2D, vx: float, vy: float, wz: float, dt: float) -> Pose2D:
     if not (math.isfinite(dt) and dt >= 0.0):
         raise ValueError(f"pose_from_twist: dt must be finite and >= 0, got {dt!r}")
-    if not all(math.isfinite(v) for v in (vx, vy, wz)):
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
         raise ValueError(f"pose_from_twist: twist must be finite, got {(vx, vy, wz)!r}")
     a = wz * dt
     if abs(a) < 1e-6:  # series of sin(a)/a and (1-cos(a))/a
@@ -113,8 +117,8 @@ class OdometryIntegrator:
 
     def step(self, twist: ArrayLike, dt: float) -> Pose2D:
         """Advance by dt (s) with the measured twist (3,) (m/s, m/s, rad/s); returns the pose."""
-        self.pose = pose_from_twist(self.pose, twist, dt)
         vx, vy, wz = _vec(twist, "twist", 3)
+        self.pose = _pose_step(self.pose, vx, vy, wz, dt)
         self.distance += math.hypot(vx, vy) * dt
         self.turned += abs(wz) * dt
         return self.pose
@@ -174,6 +178,108 @@ def command_section(
     }
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class StateMessage:
+    """The typed ``ppf/state`` message of one cycle; `to_dict()` is its JSON (the wire form).
+
+    The service builds one per telemetry cycle in one place (`DriverService._state_message`)
+    and hands it to the publisher thread, which calls `to_dict()`: a message a newer one
+    replaced before it was sent is never shaped. The fields hold the cycle's own arrays
+    (fresh every cycle, never written afterwards). Units: s, m, rad, m/s, rad/s.
+
+    t: the cycle's time (s, monotonic). cycle: the controller's result (see CycleLike).
+    command: the filter's output this cycle; counters: CommandFilter.counters().
+    steer_meas (M,) rad, drive_rate_meas (M,) rad/s (rolling rate): measured wheel states.
+    measured_twist: (3,) from forward kinematics, or None.
+    drive_states / drive_faults: per drive (enum members by name, None as null).
+    singular_points: (K, 2) (phi, theta) of the zones; zone_axes: (2,) one (a, b) for all
+    zones, or (K, 2); zone_r0: the zones' radius r_0 (the ellipse r_j = r_0), or None.
+    timing: loop figures (period, jitter, overruns, ...), passed through.
+    drive_chain, bus: DriveChainState / BusHealth values; arbitration: {"input", "source"}
+    of the sender that drives, or None; agreement: AgreementMonitor.section(). These four
+    are the service's section: present on the wire when drive_chain is given.
+    """
+
+    t: float
+    cycle: CycleLike
+    command: FilterOutput
+    steer_meas: ArrayLike
+    drive_rate_meas: ArrayLike
+    measured_twist: ArrayLike | None = None
+    drive_states: Sequence[Any] = ()
+    drive_faults: Sequence[Any] = ()
+    singular_points: ArrayLike = ()
+    zone_axes: ArrayLike = ()
+    zone_r0: float | None = None
+    timing: Mapping[str, Any] | None = None
+    counters: Mapping[str, int] | None = None
+    drive_chain: str | None = None
+    bus: str | None = None
+    arbitration: Mapping[str, str] | None = None
+    agreement: Mapping[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``ppf/state`` JSON (docs/zenoh.md, "ppf/state"). Raises ValueError for an
+        array of the wrong shape."""
+        cycle = self.cycle
+        axes = np.asarray(self.zone_axes, dtype=np.float64)
+        zone_axes_out: list[Any] = axes.tolist() if axes.ndim == 1 else _rows(axes, "zone_axes", 2)
+        if axes.ndim == 1 and axes.shape[0] not in (0, 2):
+            raise ValueError(
+                f"telemetry zone_axes: expected shape (2,) or (K, 2), got {axes.shape}"
+            )
+        steer_cmd = _vec(cycle.steer_target, "steer_target")
+        m = len(steer_cmd)
+        wheels = {
+            "steer_target": steer_cmd,
+            "steer_rate_demand": _vec(cycle.steer_rate_demand, "steer_rate_demand", m),
+            "steer_rate_cmd": _vec(cycle.steer_rate_cmd, "steer_rate_cmd", m),
+            "rolling_cmd": _vec(cycle.rolling_cmd, "rolling_cmd", m),
+            "drive_rate_cmd": _vec(cycle.drive_rate_cmd, "drive_rate_cmd", m),
+            "steer_meas": _vec(self.steer_meas, "steer_meas", m),
+            "drive_rate_meas": _vec(self.drive_rate_meas, "drive_rate_meas", m),
+            "desaturation": float(cycle.desaturation),
+        }
+        zones: dict[str, Any] = {
+            "singular_points": _rows(self.singular_points, "singular_points", 2),
+            "axes": zone_axes_out,
+        }
+        if self.zone_r0 is not None:
+            zones["r_0"] = float(self.zone_r0)
+        measured = self.measured_twist
+        out: dict[str, Any] = {
+            "t": float(self.t),
+            "icm": {
+                "target": _vec(cycle.target_icm, "target_icm", 3),
+                "state": _vec(cycle.icm, "icm", 3),
+                "rate": _vec(cycle.icm_rate, "icm_rate", 3),
+                "predicted": _rows(cycle.predicted, "predicted", 2),
+            },
+            "twist": {
+                "commanded": _vec(cycle.twist, "twist", 3),
+                "measured": None if measured is None else _vec(measured, "measured", 3),
+            },
+            "zones": zones,
+            "wheels": wheels,
+            "drives": [
+                {"state": _name(s), "fault": _name(f)}
+                for s, f in zip(
+                    self.drive_states,
+                    _pad(self.drive_faults, len(self.drive_states)),
+                    strict=True,
+                )
+            ],
+            "command": command_section(self.command, self.counters),
+            "loop": dict(self.timing or {}),
+        }
+        if self.drive_chain is not None:
+            out["drive_chain"] = self.drive_chain
+            out["bus"] = self.bus
+            out["arbitration"] = None if self.arbitration is None else dict(self.arbitration)
+            out["agreement"] = dict(self.agreement or {})
+        return out
+
+
 def state_message(
     *,
     t: float,
@@ -188,56 +294,24 @@ def state_message(
     zone_axes: ArrayLike = (),
     timing: Mapping[str, Any] | None = None,
     counters: Mapping[str, int] | None = None,
+    zone_r0: float | None = None,
 ) -> dict[str, Any]:
-    """The ``ppf/state`` JSON of one cycle. Units: s, m, rad, m/s, rad/s.
-
-    cycle: the controller's result (see CycleLike). command: the filter's output this cycle.
-    steer_meas (M,) rad, drive_rate_meas (M,) rad/s: measured wheel states.
-    measured_twist: (3,) from forward kinematics. drive_states / drive_faults: per drive (enum
-    members are sent by name, None as null). singular_points: (K, 2) (phi, theta) of the zones;
-    zone_axes: (2,) one (a, b) for all zones, or (K, 2). timing: loop figures (period, jitter,
-    overruns, ...), passed through. counters: command counters (CommandFilter.counters()).
-    """
-    axes = np.asarray(zone_axes, dtype=np.float64)
-    zone_axes_out: list[Any] = axes.tolist() if axes.ndim == 1 else _rows(axes, "zone_axes", 2)
-    if axes.ndim == 1 and axes.shape[0] not in (0, 2):
-        raise ValueError(f"telemetry zone_axes: expected shape (2,) or (K, 2), got {axes.shape}")
-    steer_cmd = _vec(cycle.steer_target, "steer_target")
-    m = len(steer_cmd)
-    wheels = {
-        "steer_target": steer_cmd,
-        "steer_rate_demand": _vec(cycle.steer_rate_demand, "steer_rate_demand", m),
-        "steer_rate_cmd": _vec(cycle.steer_rate_cmd, "steer_rate_cmd", m),
-        "rolling_cmd": _vec(cycle.rolling_cmd, "rolling_cmd", m),
-        "drive_rate_cmd": _vec(cycle.drive_rate_cmd, "drive_rate_cmd", m),
-        "steer_meas": _vec(steer_meas, "steer_meas", m),
-        "drive_rate_meas": _vec(drive_rate_meas, "drive_rate_meas", m),
-        "desaturation": float(cycle.desaturation),
-    }
-    return {
-        "t": float(t),
-        "icm": {
-            "target": _vec(cycle.target_icm, "target_icm", 3),
-            "state": _vec(cycle.icm, "icm", 3),
-            "rate": _vec(cycle.icm_rate, "icm_rate", 3),
-            "predicted": _rows(cycle.predicted, "predicted", 2),
-        },
-        "twist": {
-            "commanded": _vec(cycle.twist, "twist", 3),
-            "measured": None if measured_twist is None else _vec(measured_twist, "measured", 3),
-        },
-        "zones": {
-            "singular_points": _rows(singular_points, "singular_points", 2),
-            "axes": zone_axes_out,
-        },
-        "wheels": wheels,
-        "drives": [
-            {"state": _name(s), "fault": _name(f)}
-            for s, f in zip(drive_states, _pad(drive_faults, len(drive_states)), strict=True)
-        ],
-        "command": command_section(command, counters),
-        "loop": dict(timing or {}),
-    }
+    """The ``ppf/state`` JSON of one cycle: `StateMessage(...).to_dict()` (see there)."""
+    return StateMessage(
+        t=t,
+        cycle=cycle,
+        command=command,
+        steer_meas=steer_meas,
+        drive_rate_meas=drive_rate_meas,
+        measured_twist=measured_twist,
+        drive_states=drive_states,
+        drive_faults=drive_faults,
+        singular_points=singular_points,
+        zone_axes=zone_axes,
+        zone_r0=zone_r0,
+        timing=timing,
+        counters=counters,
+    ).to_dict()
 
 
 def _pad(values: Sequence[Any], n: int) -> list[Any]:
@@ -264,17 +338,26 @@ class AgreementMonitor:
         self._disagreement: collections.deque[float] = collections.deque(maxlen=window)
         self._inconsistency: collections.deque[float] = collections.deque(maxlen=window)
         self._slowed: collections.deque[bool] = collections.deque(maxlen=window)
-        self._last: dict[str, Any] = {}
+        self._last_cycle: tuple[Any, float, float, float, float] | None = None
 
     def update(
-        self, cycle: Any, steer: ArrayLike, steer_rate: ArrayLike, drive_rate: ArrayLike
+        self,
+        cycle: Any,
+        steer: ArrayLike,
+        steer_rate: ArrayLike,
+        drive_rate: ArrayLike,
+        *,
+        slip: float | None = None,
     ) -> None:
         """One cycle: the controller's result and the measured steer angle, steer rate and
-        drive rate (M,) each (rad, rad/s at the wheel)."""
-        from ppf_driver.core.slip import slip_fit
+        drive rate (M,) each (rad, rad/s at the wheel). slip: the slip residual (m/s) of
+        those wheel states when the caller has it already (`service.measured`); by default
+        `slip_fit` computes it."""
+        if slip is None:
+            from ppf_driver.core.slip import slip_fit
 
-        _, rms = slip_fit(self.undercarriage, steer, steer_rate, drive_rate)
-        slip = float(rms)
+            _, rms = slip_fit(self.undercarriage, steer, steer_rate, drive_rate)
+            slip = float(rms)
         disagreement = float(getattr(cycle, "icm_disagreement", math.nan))
         inconsistency = float(getattr(cycle, "steer_inconsistency", math.nan))
         scale = float(getattr(cycle, "agreement_scale", 1.0))
@@ -282,9 +365,18 @@ class AgreementMonitor:
         self._disagreement.append(disagreement)
         self._inconsistency.append(inconsistency)
         self._slowed.append(scale < 1.0)
+        # kept as is; section() shapes it, only for a cycle whose ppf/state is sent
+        self._last_cycle = (cycle, slip, disagreement, inconsistency, scale)
+
+    def section(self) -> dict[str, Any]:
+        """ppf/state ``agreement``: slip_residual (m/s), icm_measured (phi, theta),
+        icm_disagreement, steer_inconsistency (rad), steer_error (M,) rad, speed_scale."""
+        if self._last_cycle is None:
+            return {}
+        cycle, slip, disagreement, inconsistency, scale = self._last_cycle
         measured = getattr(cycle, "icm_measured", None)
         error = getattr(cycle, "steer_error", None)
-        self._last = {
+        return {
             "slip_residual": slip,
             "icm_measured": None if measured is None else _vec(measured, "icm_measured", 2),
             "icm_disagreement": disagreement,
@@ -292,11 +384,6 @@ class AgreementMonitor:
             "steer_error": None if error is None else _vec(error, "steer_error"),
             "speed_scale": scale,
         }
-
-    def section(self) -> dict[str, Any]:
-        """ppf/state ``agreement``: slip_residual (m/s), icm_measured (phi, theta),
-        icm_disagreement, steer_inconsistency (rad), steer_error (M,) rad, speed_scale."""
-        return dict(self._last)
 
     def summary(self) -> dict[str, Any]:
         """ppf/status ``agreement`` over the last cycles (empty before the first)."""

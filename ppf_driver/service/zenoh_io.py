@@ -72,6 +72,7 @@ from ppf_driver.service.ros_messages import (
     OdometrySample,
     twist_command_from_bridge,
 )
+from ppf_driver.service.telemetry import StateMessage
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 
 _log = logging.getLogger(__name__)
@@ -253,6 +254,10 @@ class _RejectTally:
         return tuple((r, n, d) for r, (n, d) in pending.items())
 
 
+#: A telemetry message as the loop hands it over: JSON-ready, or typed (shaped off-thread).
+Message = StateMessage | Mapping[str, Any]
+
+
 class _Publisher(threading.Thread):
     """Background telemetry publisher: latest-wins slot per key, JSON encoding, put()."""
 
@@ -260,14 +265,14 @@ class _Publisher(threading.Thread):
         super().__init__(name="ppf-zenoh-pub", daemon=True)
         self._publishers = dict(publishers)
         self._lock = threading.Lock()
-        self._pending: dict[str, Mapping[str, Any]] = {}
+        self._pending: dict[str, Message] = {}
         self._wake = threading.Event()
         self._stopping = False
         self.error: BaseException | None = None
         self.published = dict.fromkeys(publishers, 0)
         self.replaced = dict.fromkeys(publishers, 0)
 
-    def submit(self, name: str, message: Mapping[str, Any]) -> None:
+    def submit(self, name: str, message: Message) -> None:
         with self._lock:
             if name in self._pending:
                 self.replaced[name] += 1
@@ -288,13 +293,18 @@ class _Publisher(threading.Thread):
                 with self._lock:
                     pending, self._pending = self._pending, {}
                 for name, message in pending.items():
-                    self._publishers[name].put(encode_json(message))
+                    self._publishers[name].put(encode_json(_wire(message)))
                     self.published[name] += 1
                 if self._stopping:
                     return
         except BaseException as err:  # stored and re-raised by ZenohIO.check()
             self.error = err
             _log.exception("telemetry publisher thread failed")
+
+
+def _wire(message: Message) -> Mapping[str, Any]:
+    """The JSON-ready form of a telemetry message (a StateMessage is shaped here)."""
+    return message.to_dict() if isinstance(message, StateMessage) else message
 
 
 def _rmw_sender(sample: zenoh.Sample) -> str | None:
@@ -679,22 +689,23 @@ class ZenohIO:
     def _on_matching(self, name: str, status: Any) -> None:
         self._matching[name] = bool(getattr(status, "matching", status))
 
-    def publish_state(self, message: Mapping[str, Any]) -> None:
-        """Publish a ``{prefix}/state`` message (see telemetry.state_message)."""
+    def publish_state(self, message: StateMessage | Mapping[str, Any]) -> None:
+        """Publish a ``{prefix}/state`` message: a telemetry.StateMessage (shaped to JSON by
+        the publisher thread, only if no newer one replaced it) or its dict."""
         self._publish("state", message)
 
     def publish_ros(self, sample: OdometrySample) -> None:
         """Publish odom, tf and joint_states for ROS 2 (ros_io.RosEdge, off-thread)."""
         self._ros.submit(sample)
 
-    def _publish(self, name: str, message: Mapping[str, Any]) -> None:
+    def _publish(self, name: str, message: Message) -> None:
         if self._pub_thread is not None:
             self._pub_thread.submit(name, message)
             return
         publisher = self._publishers.get(name)
         if publisher is None:
             raise ZenohError("ZenohIO: publish before open() or after close()")
-        publisher.put(encode_json(message))
+        publisher.put(encode_json(_wire(message)))
         self._direct_published[name] += 1
 
     # ------------------------------------------------------------------------------ health

@@ -96,7 +96,7 @@ def test_zone_outline_is_the_r0_ellipse() -> None:
 
 
 def test_zone_near_the_seam_is_drawn_on_both_sides() -> None:
-    outline = zone_outlines([[math.pi - 0.1, 0.0]], [0.75, 0.45], n=64)[0]
+    outline = zone_outlines([[math.pi - 0.1, 0.0]], [0.75, 0.45], r_0=1.0, n=64)[0]
     pieces = split_at_seam(outline)
     sides = {np.sign(np.mean(piece[:, 0])) for piece in pieces}
     assert sides == {1.0, -1.0}
@@ -202,7 +202,11 @@ def _state(**over: object) -> dict[str, object]:
             "predicted": [[0.15, 0.05], [0.17, 0.06]],
         },
         "twist": {"commanded": [0.2, 0.1, 0.3], "measured": [0.19, None, 0.29]},
-        "zones": {"singular_points": singular_points(UC).tolist(), "axes": [0.75, 0.45]},
+        "zones": {
+            "singular_points": singular_points(UC).tolist(),
+            "axes": [0.75, 0.45],
+            "r_0": 1.0,
+        },
         "wheels": {"steer_rate_cmd": [1.0, -2.0, 3.0, -4.0], "desaturation": 1.0},
         "drives": [{"state": "OPERATION_ENABLED", "fault": None}] * 3
         + [{"state": "FAULT", "fault": "overcurrent"}],
@@ -223,8 +227,23 @@ def test_icm_view_nearest_zone() -> None:
     r = elliptic_distances([0.15, 0.05], singular_points(UC), [0.75, 0.45])
     assert z.index == int(np.argmin(r)) and z.distance == pytest.approx(r.min())
     assert z.inside == bool(r.min() < 1.0)
-    # r_0 from the message wins over the default.
-    assert icm_view(_state(zones={**_state()["zones"], "r_0": 10.0})).nearest_zone.inside  # type: ignore[dict-item,union-attr]
+    # r_0 from the message wins over the caller's (ppf/status) one.
+    assert icm_view(_state(zones={**_state()["zones"], "r_0": 10.0}), r_0=0.01).nearest_zone.inside  # type: ignore[dict-item,union-attr]
+
+
+def test_icm_view_zone_size_from_the_message_else_the_callers_else_none() -> None:
+    zones = {k: v for k, v in _state()["zones"].items() if k != "r_0"}  # type: ignore[attr-defined]
+    older = _state(zones=zones)  # a service before ppf/state zones.r_0
+    unknown = icm_view(older)
+    assert unknown.zone_outlines.shape[0] == 0  # no size made up
+    assert unknown.nearest_zone is not None and not unknown.nearest_zone.inside
+    small, large = icm_view(older, r_0=0.5), icm_view(older, r_0=2.0)
+    assert small.zone_outlines.shape[0] == 8
+    np.testing.assert_allclose(
+        large.zone_outlines - large.zones_centres[:, None, :],
+        4.0 * (small.zone_outlines - small.zones_centres[:, None, :]),
+        atol=1e-12,
+    )
 
 
 def test_icm_view_tolerates_missing_parts() -> None:

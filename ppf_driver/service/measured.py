@@ -1,0 +1,102 @@
+"""The measured motion of one cycle: rolling rates, body twist and slip residual in one fit.
+
+The service needs three things from the measured wheel states every cycle: the rolling rates
+(`ppf_driver.core.rolling_from_drive_rates`), the body twist that odometry integrates
+(`ppf_driver.core.twist_from_wheel_states`) and the slip residual the agreement monitor keeps
+(`ppf_driver.core.slip.slip_fit`). The last two are the same least-squares problem (two
+no-slip equations per wheel, see `ppf_driver.core.slip`), which the core functions each build
+and solve on their own, with generic array code (a pseudo-inverse by SVD for the slip).
+
+`MeasuredMotion` solves it once, in closed form. The normal matrix of the 2M equations is
+
+    [[M, 0, p], [0, M, q], [p, q, R]]    p = sum(off*cos s_i - y_i), q = sum(off*sin s_i + x_i),
+                                         R = sum(x_i^2 + y_i^2 + off^2 + 2 off (x_i sin s_i
+                                             - y_i cos s_i))
+
+(off: the wheel offset), so the twist follows from one Schur complement, with every constant
+of the geometry computed once. Same values as the core functions (a test checks them to
+1e-10); a degenerate geometry (a singular normal matrix) falls back to them. Pure: arrays in,
+numbers out; the inputs are the driver's measurements (finite by construction).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ppf_driver.core import twist_from_wheel_states
+from ppf_driver.core.undercarriage import Undercarriage
+from ppf_driver.core.validation import FloatArray
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Motion:
+    """rolling (M,) rad/s; twist (3,) (vx, vy, wz) m/s, m/s, rad/s; slip: RMS residual (m/s)
+    of the 2M no-slip equations at that twist."""
+
+    rolling: FloatArray
+    twist: FloatArray
+    slip: float
+
+
+class MeasuredMotion:
+    """Rolling rates, least-squares twist and slip residual of measured wheel states."""
+
+    def __init__(self, undercarriage: Undercarriage) -> None:
+        uc = undercarriage
+        self.undercarriage = uc
+        self._m = uc.num_wheels
+        self._x = np.ascontiguousarray(uc.steer_axes[:, 0], dtype=np.float64)
+        self._y = np.ascontiguousarray(uc.steer_axes[:, 1], dtype=np.float64)
+        self._off = float(uc.wheel_offset)
+        self._radius = float(uc.wheel_radius)
+        self._coupling = float(uc.drive_coupling_factor)
+        self._sum_x = float(np.sum(self._x))
+        self._sum_y = float(np.sum(self._y))
+        self._r_const = float(np.sum(self._x**2 + self._y**2)) + self._m * self._off**2
+        self._2off_x = 2.0 * self._off * self._x
+        self._2off_y = 2.0 * self._off * self._y
+
+    def step(self, steer: FloatArray, steer_rate: FloatArray, drive_rate: FloatArray) -> Motion:
+        """steer (M,) rad, steer_rate and drive_rate (M,) rad/s at the wheel (measured)."""
+        rolling = drive_rate - self._coupling * steer_rate
+        c = np.cos(steer)
+        s = np.sin(steer)
+        x, y, off, m = self._x, self._y, self._off, self._m
+        k_along = s * x - c * y + off  # third column of the "along" rows
+        k_across = s * y + c * x  # third column of the "across" rows
+        speed = rolling * self._radius  # right-hand side of the "along" rows
+        g0 = float(c @ speed)
+        g1 = float(s @ speed)
+        g2 = float(k_along @ speed)
+        p = off * float(c.sum()) - self._sum_y
+        q = off * float(s.sum()) + self._sum_x
+        r = self._r_const + float(self._2off_x @ s - self._2off_y @ c)
+        schur = r - (p * p + q * q) / m
+        if not schur > 1e-9 * max(r, 1e-300):
+            return self._fallback(steer, rolling, steer_rate, drive_rate)
+        wz = (g2 - (p * g0 + q * g1) / m) / schur
+        vx = (g0 - p * wz) / m
+        vy = (g1 - q * wz) / m
+        along = c * vx + s * vy + k_along * wz - speed
+        across = c * vy - s * vx + k_across * wz
+        slip = math.sqrt((float(along @ along) + float(across @ across)) / (2 * m))
+        return Motion(rolling, np.array([vx, vy, wz]), slip)
+
+    def _fallback(
+        self,
+        steer: FloatArray,
+        rolling: FloatArray,
+        steer_rate: FloatArray,
+        drive_rate: FloatArray,
+    ) -> Motion:
+        from ppf_driver.core.slip import slip_fit
+
+        twist = twist_from_wheel_states(self.undercarriage, steer, rolling)
+        _, rms = slip_fit(self.undercarriage, steer, steer_rate, drive_rate)
+        return Motion(rolling, twist, float(rms))
+
+
+__all__ = ["MeasuredMotion", "Motion"]
