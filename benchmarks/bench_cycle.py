@@ -19,7 +19,10 @@ of the service process and is not in the table; the whole process's CPU per cycl
 below it.
 
     .venv/bin/python benchmarks/bench_cycle.py [--rate 200] [--seconds 10] [--cprofile 25]
-        [--virtual]
+        [--virtual] [--subscribe]
+
+--subscribe: a reader of ppf/state and ppf/odom (in this process, as a dashboard would be in
+its own), so that the cycle builds its telemetry; without one it builds none.
 
 --cprofile N: also run cProfile inside the loop thread and print its top N functions
 (by own time), to find the hot spots behind a stage.
@@ -153,12 +156,20 @@ def instrument(service: Any, timer: StageTimer) -> None:
         if hasattr(bc, fn):
             patch_attr(timer, bc, fn, f"{stage}: {fn}")
     for fn in ("rolling_from_drive_rates", "twist_from_wheel_states"):
-        patch_attr(timer, app, fn, f"odometry: {fn}")
+        if hasattr(app, fn) and fn in app.DriverService._cycle.__code__.co_names:
+            patch_attr(timer, app, fn, f"odometry: {fn}")
+    if hasattr(service, "measured"):  # one fit: rolling, twist and slip (service.measured)
+        patch_attr(timer, service.measured, "step", "odometry + slip: measured motion")
+    if hasattr(app, "decide_target"):
+        patch_attr(timer, app, "decide_target", "cycle: target decision")
     patch_attr(timer, service.odometry, "step", "odometry: integration")
     if hasattr(service, "agreement"):  # the wheel-agreement monitor (issue 13)
         patch_attr(timer, service.agreement, "update", "supervision: wheel agreement")
     for fn in ("state_message", "odom_message"):
-        patch_attr(timer, app, fn, "telemetry: shaping")
+        if hasattr(app, fn):
+            patch_attr(timer, app, fn, "telemetry: shaping")
+    if hasattr(service, "_state_message"):  # the typed message (shaped off the loop thread)
+        patch_attr(timer, service, "_state_message", "telemetry: shaping")
     patch_attr(timer, z, "publish_state", "telemetry: publish (hand-off)")
     patch_attr(timer, z, "publish_odom", "telemetry: publish (hand-off)")
     patch_attr(timer, d, "motor_status", "telemetry: drive status")
@@ -195,7 +206,9 @@ def timer_overhead(n: int = 20000) -> float:
     return ((t2 - t1) - (t1 - t0)) / n
 
 
-def run(rate: float, seconds: float, top: int, virtual: bool) -> dict[str, Any]:
+def run(
+    rate: float, seconds: float, top: int, virtual: bool, subscribe: bool = False
+) -> dict[str, Any]:
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.client import PpfClient
     from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
@@ -239,6 +252,9 @@ def run(rate: float, seconds: float, top: int, virtual: bool) -> dict[str, Any]:
         service.loop._cycle = profiled
     service.start()
     client = PpfClient(loopback_config(connect=[port]), source="bench-cycle")
+    if subscribe:  # a reader, as the dashboard: the service builds and sends the telemetry
+        client.subscribe_state(lambda _m: None)
+        client.subscribe_odom(lambda _m: None)
     stop = threading.Event()
 
     def commands() -> None:
@@ -281,6 +297,7 @@ def run(rate: float, seconds: float, top: int, virtual: bool) -> dict[str, Any]:
     return {
         "rate_hz": rate,
         "sim": "in process, virtual bus" if virtual else "own process, socket-pair bus",
+        "readers": "ppf/state + ppf/odom (in this process)" if subscribe else "none",
         "cycles": len(timer.cycles),
         "stages_us": {
             k: {
@@ -308,7 +325,8 @@ def run(rate: float, seconds: float, top: int, virtual: bool) -> dict[str, Any]:
 def report(r: dict[str, Any]) -> str:
     lines = [
         f"one control cycle at {r['rate_hz']:g} Hz: {r['cycles']} cycles, "
-        f"load {r['load'][0]:.2f}, loop-thread CPU (thread_time), exclusive per stage",
+        f"load {r['load'][0]:.2f}, loop-thread CPU (thread_time), exclusive per stage, "
+        f"telemetry readers: {r['readers']}",
         "",
         f"{'stage':<34} {'mean us':>8} {'p50 us':>8} {'p99 us':>8} {'share':>6}",
     ]
@@ -346,9 +364,12 @@ def main() -> int:
         help="simulator in this process on a python-can virtual bus (default: its own process)",
     )
     parser.add_argument("--cprofile", type=int, default=0, metavar="N", help="top N functions")
+    parser.add_argument(
+        "--subscribe", action="store_true", help="read ppf/state and ppf/odom (as a dashboard)"
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    r = run(args.rate, args.seconds, args.cprofile, args.virtual)
+    r = run(args.rate, args.seconds, args.cprofile, args.virtual, args.subscribe)
     print(report(r))
     if r["cprofile"]:
         print("\ncProfile of the loop thread (own time):\n" + r["cprofile"])

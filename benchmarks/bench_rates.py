@@ -14,7 +14,17 @@ only sleeps):
   loop's own LoopTiming over the whole window); drive faults.
 
     .venv/bin/python benchmarks/bench_rates.py [--seconds 20] [--rates 50 200 500]
-        [--loose] [--json benchmarks/results/rates.json]
+        [--loose] [--subscribe] [--baseline REF [--repeat 2]]
+        [--json benchmarks/results/rates.json]
+
+--subscribe: the publisher process also subscribes to ppf/state and ppf/odom (as the
+dashboard does), so the telemetry of every cycle is built and sent; without it nobody reads
+them and the service builds neither.
+
+--baseline REF: before/after in one run. The tree of git revision REF (`git archive`, into a
+temporary directory) and this working tree are measured in turns (REF, this, REF, this, ...
+--repeat times per rate), each run in a fresh process whose PYTHONPATH puts that tree first;
+the table gets a "tree" column and the ratios this/REF of the medians per rate.
 
 Figures depend on the machine and its load (2 cores shared with other jobs here): the load
 average is printed with each run. The drive supervision is the packaged configuration's,
@@ -37,17 +47,23 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 RESULTS = Path(__file__).resolve().parent / "results" / "rates.json"
 CMD_RATE = 20.0
 WARMUP = 3.0
 
 
-def publisher_main(port: int, seconds: float) -> None:
-    """Child process: a 20 Hz twist stream (a slow circle) on ppf/cmd_vel for `seconds`."""
+def publisher_main(port: int, seconds: float, subscribe: bool = False) -> None:
+    """Child process: a 20 Hz twist stream (a slow circle) on ppf/cmd_vel for `seconds`;
+    subscribe: also read ppf/state and ppf/odom (counting the samples, decoding none)."""
     from ppf_driver.service.client import PpfClient
     from ppf_driver.service.zenoh_config import loopback_config
 
     client = PpfClient(loopback_config(connect=[port]), source="bench-rates")
+    if subscribe:  # as a dashboard: the messages are decoded here, in this process
+        client.subscribe_state(lambda _m: None)
+        client.subscribe_odom(lambda _m: None)
     t0 = time.monotonic()
     due = t0
     try:
@@ -84,7 +100,9 @@ LOOSE_SUPERVISION = {
 }
 
 
-def run_once(rate: float, seconds: float, loose: bool = False) -> dict[str, Any]:
+def run_once(
+    rate: float, seconds: float, loose: bool = False, subscribe: bool = False
+) -> dict[str, Any]:
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
     from ppf_driver.service.timing import LoopTiming
@@ -104,6 +122,7 @@ def run_once(rate: float, seconds: float, loose: bool = False) -> dict[str, Any]
         service.start()
         pub = subprocess.Popen(
             [sys.executable, __file__, "--publisher", str(port), str(seconds + WARMUP + 2)]
+            + (["--subscribe"] if subscribe else [])
         )
         time.sleep(WARMUP)
         period = config.service.period_s
@@ -144,23 +163,73 @@ def run_once(rate: float, seconds: float, loose: bool = False) -> dict[str, Any]
         "fault_count": len(faults),
         "first_fault_s": first_fault,
         "supervision": "loose" if loose else "packaged",
+        "readers": "ppf/state + ppf/odom" if subscribe else "none",
     }
 
 
 def table(runs: list[dict[str, Any]]) -> str:
+    trees = any("tree" in r for r in runs)
     head = (
-        f"{'rate':>6} {'cycles':>7} {'CPU/cycle':>10} {'loop thr':>9} {'core %':>7} "
+        (f"{'tree':>10} " if trees else "")
+        + f"{'rate':>6} {'cycles':>7} {'CPU/cycle':>10} {'loop thr':>9} {'core %':>7} "
         f"{'jit p50':>8} {'jit p99':>8} {'jit max':>8} {'overrun':>8} {'missed':>7} "
         f"{'faults':>7} {'load':>5}"
     )
     lines = [head, "-" * len(head)]
     for r in runs:
         lines.append(
-            f"{r['rate_hz']:>4g}Hz {r['cycles']:>7} {r['cpu_ms_per_cycle']:>7.3f} ms "
+            (f"{r.get('tree', ''):>10} " if trees else "")
+            + f"{r['rate_hz']:>4g}Hz {r['cycles']:>7} {r['cpu_ms_per_cycle']:>7.3f} ms "
             f"{r['loop_thread_cpu_ms_per_cycle']:>6.3f} ms {r['cpu_share_pct']:>6.1f}% "
             f"{r['jitter_p50_ms']:>5.3f} ms {r['jitter_p99_ms']:>5.3f} ms "
             f"{r['jitter_max_ms']:>5.2f} ms {r['overruns']:>8} {r['missed_deadlines']:>7} "
             f"{r['fault_count']:>7} {r['load'][0]:>5.2f}"
+        )
+    return "\n".join(lines)
+
+
+def export_tree(ref: str) -> Path:
+    """The tree of git revision `ref` of this repository, in a new temporary directory."""
+    import tempfile
+
+    root = Path(__file__).resolve().parent.parent
+    out = Path(tempfile.mkdtemp(prefix="bench-rates-base-"))
+    archive = subprocess.run(
+        ["git", "-C", str(root), "archive", ref], check=True, capture_output=True
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(out)], input=archive, check=True)
+    return out
+
+
+def run_in(tree: Path, rate: float, seconds: float, loose: bool, subscribe: bool) -> dict:
+    """run_once in a fresh process with `tree` first on its PYTHONPATH."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    argv = [sys.executable, __file__, "--worker", str(rate), str(seconds)]
+    argv += (["--loose"] if loose else []) + (["--subscribe"] if subscribe else [])
+    done = subprocess.run(argv, env=env, check=True, capture_output=True, text=True, cwd=tree)
+    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return result
+
+
+def ratios(runs: list[dict[str, Any]], base: str, new: str) -> str:
+    lines = [f"ratios {new}/{base} of the medians (below 1: {new} spends less):"]
+    for rate in sorted({r["rate_hz"] for r in runs}):
+        med = {}
+        for tree in (base, new):
+            rs = [r for r in runs if r["rate_hz"] == rate and r["tree"] == tree]
+            med[tree] = {
+                k: float(np.median([r[k] for r in rs]))
+                for k in ("cpu_ms_per_cycle", "loop_thread_cpu_ms_per_cycle", "jitter_p99_ms")
+            }
+        new_loop, base_loop = (
+            med[new]["loop_thread_cpu_ms_per_cycle"],
+            med[base]["loop_thread_cpu_ms_per_cycle"],
+        )
+        lines.append(
+            f"  {rate:>4g} Hz: process CPU/cycle {med[new]['cpu_ms_per_cycle']:.3f} / "
+            f"{med[base]['cpu_ms_per_cycle']:.3f} ms = "
+            f"{med[new]['cpu_ms_per_cycle'] / med[base]['cpu_ms_per_cycle']:.2f}; loop thread "
+            f"{new_loop:.3f} / {base_loop:.3f} ms = {new_loop / base_loop:.2f}"
         )
     return "\n".join(lines)
 
@@ -172,18 +241,43 @@ def main() -> int:
     parser.add_argument(
         "--loose", action="store_true", help="loose drive supervision (no fault from a stall)"
     )
+    parser.add_argument(
+        "--subscribe", action="store_true", help="read ppf/state and ppf/odom (as a dashboard)"
+    )
+    parser.add_argument("--baseline", metavar="REF", help="also measure git revision REF")
+    parser.add_argument("--repeat", type=int, default=2, help="runs per tree and rate")
     parser.add_argument("--json", type=Path, default=RESULTS)
     parser.add_argument("--publisher", nargs=2, metavar=("PORT", "S"), help=argparse.SUPPRESS)
+    parser.add_argument("--worker", nargs=2, metavar=("RATE", "S"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.publisher:
-        publisher_main(int(args.publisher[0]), float(args.publisher[1]))
+        publisher_main(int(args.publisher[0]), float(args.publisher[1]), args.subscribe)
         return 0
     logging.basicConfig(level=logging.ERROR)
+    if args.worker:
+        r = run_once(float(args.worker[0]), float(args.worker[1]), args.loose, args.subscribe)
+        print(json.dumps(r))
+        return 0
     runs = []
-    for rate in args.rates:
-        print(f"running {rate:g} Hz, {args.seconds:g} s ...", file=sys.stderr, flush=True)
-        runs.append(run_once(rate, args.seconds, args.loose))
+    if args.baseline:
+        trees = {args.baseline: export_tree(args.baseline), "this": Path(__file__).parent.parent}
+        for rate in args.rates:
+            for i in range(args.repeat):
+                for name, tree in trees.items():
+                    print(
+                        f"running {name} at {rate:g} Hz, {args.seconds:g} s ({i + 1}) ...",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    r = run_in(tree.resolve(), rate, args.seconds, args.loose, args.subscribe)
+                    runs.append(r | {"tree": name})
+    else:
+        for rate in args.rates:
+            print(f"running {rate:g} Hz, {args.seconds:g} s ...", file=sys.stderr, flush=True)
+            runs.append(run_once(rate, args.seconds, args.loose, args.subscribe))
     print(table(runs))
+    if args.baseline:
+        print(ratios(runs, args.baseline, "this"))
     for r in runs:
         if r["faults"]:
             print(

@@ -48,6 +48,16 @@ _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 _STALL_GRACE_S = 0.002
 
 
+def _setpoints(value: ArrayLike, name: str, m: int) -> np.ndarray:
+    """(M,) finite float64 set points, or ValueError naming them (and nothing is sent)."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (m,):
+        raise ValueError(f"cycle(): {name} must have shape ({m},), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"cycle(): {name} must be finite, got {arr.tolist()!r}")
+    return arr
+
+
 @dataclass
 class TrafficStats:
     """Frames and bits this host sent and received (bits without stuffing, 47 + 8*DLC each)."""
@@ -249,17 +259,10 @@ class UndercarriageDriver:
         """
         wheel = np.concatenate(
             [
-                np.asarray(steer_rate, dtype=np.float64).ravel(),
-                np.asarray(drive_rate, dtype=np.float64).ravel(),
+                _setpoints(steer_rate, "steer_rate", self._m),
+                _setpoints(drive_rate, "drive_rate", self._m),
             ]
         )
-        if wheel.shape != self._scale.shape or np.ndim(steer_rate) != 1:
-            raise ValueError(
-                f"cycle(): expected steer_rate and drive_rate of shape ({self._m},) each, got "
-                f"{np.shape(steer_rate)} and {np.shape(drive_rate)}"
-            )
-        if not np.isfinite(wheel).all():
-            raise ValueError(f"cycle(): set points must be finite, got {wheel.tolist()!r}")
         # motor = wheel * (sign * gear), counts = rint(motor * cpr): as MotorScaling rounds it
         counts = np.rint(wheel * self._scale * self._cpr)
         clipped = np.abs(counts) > self._vmax

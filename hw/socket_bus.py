@@ -77,7 +77,7 @@ class SocketPairBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd or msg.dlc > 8:
             raise can.CanOperationError(f"SocketPairBus: classic CAN only, got {msg!r}")
-        data = bytes(msg.data)
+        data = msg.data  # bytes-like; struct pads it to 8
         flags = (
             (_EXTENDED if msg.is_extended_id else 0)
             | (_REMOTE if msg.is_remote_frame else 0)
@@ -94,13 +94,20 @@ class SocketPairBus(can.BusABC):
         if self._closed:
             raise can.CanOperationError("SocketPairBus: closed")
         try:
-            ready, _, _ = select.select([self._sock], [], [], timeout)
-        except (OSError, ValueError) as err:  # closed under us
-            raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
-        if not ready:
-            return None, False
-        try:
-            frame = self._sock.recv(64)
+            # A frame already queued is taken without a select() (the drives' answers to one
+            # SYNC arrive as a burst); select() only to wait for the next one.
+            frame = self._sock.recv(64, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            try:
+                ready, _, _ = select.select([self._sock], [], [], timeout)
+            except (OSError, ValueError) as err:  # closed under us
+                raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
+            if not ready:
+                return None, False
+            try:
+                frame = self._sock.recv(64)
+            except OSError as err:
+                raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
         except OSError as err:
             raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
         if not frame:
