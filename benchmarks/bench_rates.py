@@ -164,6 +164,7 @@ def run_once(
         "first_fault_s": first_fault,
         "supervision": "loose" if loose else "packaged",
         "readers": "ppf/state + ppf/odom" if subscribe else "none",
+        "code": str(Path(sys.modules[DriverService.__module__].__file__ or "?").parent.parent),
     }
 
 
@@ -206,9 +207,13 @@ def run_in(tree: Path, rate: float, seconds: float, loose: bool, subscribe: bool
     env = dict(os.environ, PYTHONPATH=str(tree))
     argv = [sys.executable, __file__, "--worker", str(rate), str(seconds)]
     argv += (["--loose"] if loose else []) + (["--subscribe"] if subscribe else [])
-    done = subprocess.run(argv, env=env, check=True, capture_output=True, text=True, cwd=tree)
-    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
-    return result
+    for attempt in (1, 2):  # once more after a failed start (a starved simulator, say)
+        done = subprocess.run(argv, env=env, capture_output=True, text=True, cwd=tree)
+        if done.returncode == 0:
+            result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+            return result
+        print(f"run {attempt} failed:\n{done.stderr[-2000:]}", file=sys.stderr, flush=True)
+    raise RuntimeError(f"{tree} at {rate:g} Hz failed twice")
 
 
 def ratios(runs: list[dict[str, Any]], base: str, new: str) -> str:

@@ -48,14 +48,20 @@ _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 _STALL_GRACE_S = 0.002
 
 
-def _setpoints(value: ArrayLike, name: str, m: int) -> np.ndarray:
-    """(M,) finite float64 set points, or ValueError naming them (and nothing is sent)."""
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (m,):
-        raise ValueError(f"cycle(): {name} must have shape ({m},), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"cycle(): {name} must be finite, got {arr.tolist()!r}")
-    return arr
+def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:
+    """(2M,) finite float64 set points, steer then drive, or ValueError naming the bad one
+    (and nothing is sent)."""
+    steer = np.asarray(steer_rate, dtype=np.float64)
+    drive = np.asarray(drive_rate, dtype=np.float64)
+    for name, arr in (("steer_rate", steer), ("drive_rate", drive)):
+        if arr.shape != (m,):
+            raise ValueError(f"cycle(): {name} must have shape ({m},), got {arr.shape}")
+    both = np.concatenate([steer, drive])
+    if not np.isfinite(both).all():
+        name = "steer_rate" if not np.isfinite(steer).all() else "drive_rate"
+        bad = steer if name == "steer_rate" else drive
+        raise ValueError(f"cycle(): {name} must be finite, got {bad.tolist()!r}")
+    return both
 
 
 @dataclass
@@ -257,12 +263,7 @@ class UndercarriageDriver:
         `state` and `faults()`. Raises ValueError for bad set points, DriveError before
         `start()`, and re-raises an exception from the receive thread.
         """
-        wheel = np.concatenate(
-            [
-                _setpoints(steer_rate, "steer_rate", self._m),
-                _setpoints(drive_rate, "drive_rate", self._m),
-            ]
-        )
+        wheel = _setpoints(steer_rate, drive_rate, self._m)
         # motor = wheel * (sign * gear), counts = rint(motor * cpr): as MotorScaling rounds it
         counts = np.rint(wheel * self._scale * self._cpr)
         clipped = np.abs(counts) > self._vmax
@@ -379,26 +380,43 @@ class UndercarriageDriver:
                 answered = self._answered(fb)
             self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
         hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
-        # Vectorised first: the per-motor loop below runs only for motors with something to
-        # report (none, in a healthy cycle).
-        suspect = (self._missed >= pdo_max) | (hb_age > self._hb_timeout)
-        seen_hb = fb.heartbeat_count > self._hb_count_at_arm
-        seen_status = fb.status_count > self._status_count_at_arm
         operational = self._state is DriveChainState.OPERATIONAL
-        states = fb.motor_state
-        comm_ok = fb.comm_ok
-        for i in np.flatnonzero(suspect | seen_hb | seen_status).tolist():
-            st = states[i]
-            if not (
-                suspect[i]
-                or (seen_hb[i] and not comm_ok[i])
-                or (
-                    seen_status[i]
-                    and (st is MotorState.FAULT or (operational and st is not MotorState.ENABLED))
-                )
-            ):
-                continue
-            mc = self._motors[i]
+        if not self._all_well(fb, hb_age, pdo_max, operational):
+            self._find_motor_faults(fb, hb_age, pdo_max, operational, now, found)
+        if self._bus is not None:
+            try:
+                bus_state = self._bus.state
+            except NotImplementedError:
+                bus_state = can.BusState.ACTIVE
+            if bus_state is can.BusState.ERROR:
+                found.append(Fault(None, None, FaultCause.BUS_OFF, "bus.state is ERROR", now))
+        if found:
+            self._add_faults(found)
+
+    def _all_well(self, fb: Feedback, hb_age: np.ndarray, pdo_max: int, operational: bool) -> bool:
+        """Nothing for `_find_motor_faults` to report (the healthy cycle's test, vectorised):
+        no missed answers or heartbeats over the limits, every drive that sent a heartbeat in
+        NMT operational, every drive that reported a state in ENABLED (or, outside operation,
+        none in FAULT)."""
+        if (self._missed >= pdo_max).any() or (hb_age > self._hb_timeout).any():
+            return False
+        if not all(fb.comm_ok):
+            return False
+        if operational:
+            return all(st is MotorState.ENABLED for st in fb.motor_state)
+        return all(st is not MotorState.FAULT for st in fb.motor_state)
+
+    def _find_motor_faults(
+        self,
+        fb: Feedback,
+        hb_age: np.ndarray,
+        pdo_max: int,
+        operational: bool,
+        now: float,
+        found: list[Fault],
+    ) -> None:
+        """Append each motor's faults to `found`."""
+        for i, mc in enumerate(self._motors):
             who = (mc.node_id, mc.name)
             if self._missed[i] >= pdo_max:
                 found.append(
@@ -418,9 +436,10 @@ class UndercarriageDriver:
                         now,
                     )
                 )
-            if seen_hb[i] and not comm_ok[i]:
+            if fb.heartbeat_count[i] > self._hb_count_at_arm[i] and not fb.comm_ok[i]:
                 found.append(Fault(*who, FaultCause.NMT_STATE, self._protocol.describe(i), now))
-            if seen_status[i]:
+            if fb.status_count[i] > self._status_count_at_arm[i]:
+                st = fb.motor_state[i]
                 if st is MotorState.FAULT:
                     found.append(
                         Fault(*who, FaultCause.DRIVE_FAULT, self._protocol.describe(i), now)
@@ -429,15 +448,6 @@ class UndercarriageDriver:
                     found.append(
                         Fault(*who, FaultCause.DRIVE_STATE, self._protocol.describe(i), now)
                     )
-        if self._bus is not None:
-            try:
-                bus_state = self._bus.state
-            except NotImplementedError:
-                bus_state = can.BusState.ACTIVE
-            if bus_state is can.BusState.ERROR:
-                found.append(Fault(None, None, FaultCause.BUS_OFF, "bus.state is ERROR", now))
-        if found:
-            self._add_faults(found)
 
     def _answered(self, fb: Feedback) -> np.ndarray:
         return (fb.position_count > self._pos_count_at_sync) & (
