@@ -45,6 +45,8 @@ def test_no_telemetry_built_without_a_subscriber(tmp_path: Any) -> None:
             client.subscribe_state(states.append)
             assert _wait(lambda: len(states) >= 5), "no ppf/state after a subscriber came"
             assert states[-1]["drive_chain"] == "operational"
+            # the zones' real radius reaches the readers (the dashboard drew a made-up 1.0)
+            assert states[-1]["zones"]["r_0"] == config.controller.r_0
             assert service.zenoh.stats()["published"]["odom"] == 0  # still nobody on odom
         finally:
             client.close()

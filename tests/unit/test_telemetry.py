@@ -134,6 +134,40 @@ def test_state_message_sections_and_json() -> None:
     assert decoded["twist"]["measured"] == [0.29, 0.03, 0.1]
 
 
+def test_typed_state_message_carries_r0_and_the_service_section() -> None:
+    from ppf_driver.service.telemetry import StateMessage
+
+    command = CommandFilter(FilterConfig()).step(1.0, 0.02)
+    base = {
+        "t": 2.0,
+        "cycle": _cycle(),
+        "command": command,
+        "steer_meas": np.zeros(4),
+        "drive_rate_meas": np.ones(4),
+        "singular_points": np.zeros((8, 2)),
+        "zone_axes": np.array([0.3, 0.2]),
+    }
+    plain = StateMessage(**base).to_dict()  # type: ignore[arg-type]
+    assert "r_0" not in plain["zones"] and "drive_chain" not in plain
+    assert plain == state_message(**base)  # type: ignore[arg-type]
+    full = StateMessage(
+        **base,  # type: ignore[arg-type]
+        zone_r0=0.7,
+        drive_chain="operational",
+        bus="active",
+        arbitration={"input": "json", "source": "pytest"},
+        agreement={"slip_residual": 0.001},
+    ).to_dict()
+    assert full["zones"]["r_0"] == 0.7
+    assert full["drive_chain"] == "operational" and full["bus"] == "active"
+    assert full["arbitration"] == {"input": "json", "source": "pytest"}
+    assert full["agreement"] == {"slip_residual": 0.001}
+    assert {
+        k: v for k, v in full.items() if k not in ("drive_chain", "bus", "arbitration", "agreement")
+    } | {"zones": plain["zones"]} == plain
+    json.loads(encode_json(full))
+
+
 def test_state_message_checks_wheel_shapes() -> None:
     cycle = _cycle()
     cycle.rolling_cmd = np.ones(3)
