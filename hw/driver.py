@@ -126,7 +126,9 @@ class UndercarriageDriver:
         # Once, not every cycle: motor scale (sign * gear) of the 2M motors, steer then drive,
         # and a reusable python-can frame per COB-ID of the cyclic traffic (no per-frame churn).
         motors = config.motors
-        self._scale = np.concatenate([motors._steer_scale, motors._drive_scale])
+        self._scale = np.concatenate(
+            [motors.steer_sign * motors.steer_gear, motors.drive_sign * motors.drive_gear]
+        )
         self._heading_zero = np.asarray(motors.steer_zero, dtype=np.float64)
         self._frames: dict[int, can.Message] = {}
         self._loop_thread: int | None = None
