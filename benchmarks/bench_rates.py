@@ -39,6 +39,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -283,6 +284,7 @@ def main() -> int:
     print(table(runs))
     if args.baseline:
         print(ratios(runs, args.baseline, "this"))
+        shutil.rmtree(trees[args.baseline], ignore_errors=True)
     for r in runs:
         if r["faults"]:
             print(
