@@ -48,6 +48,22 @@ _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 _STALL_GRACE_S = 0.002
 
 
+def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:
+    """(2M,) finite float64 set points, steer then drive, or ValueError naming the bad one
+    (and nothing is sent)."""
+    steer = np.asarray(steer_rate, dtype=np.float64)
+    drive = np.asarray(drive_rate, dtype=np.float64)
+    for name, arr in (("steer_rate", steer), ("drive_rate", drive)):
+        if arr.shape != (m,):
+            raise ValueError(f"cycle(): {name} must have shape ({m},), got {arr.shape}")
+    both = np.concatenate([steer, drive])
+    if not np.isfinite(both).all():
+        name = "steer_rate" if not np.isfinite(steer).all() else "drive_rate"
+        bad = steer if name == "steer_rate" else drive
+        raise ValueError(f"cycle(): {name} must be finite, got {bad.tolist()!r}")
+    return both
+
+
 @dataclass
 class TrafficStats:
     """Frames and bits this host sent and received (bits without stuffing, 47 + 8*DLC each)."""
@@ -107,6 +123,15 @@ class UndercarriageDriver:
         n = len(self._motors)
         self._m = config.num_wheels
         self._cpr = np.array([mc.counts_per_rad for mc in self._motors])
+        # Once, not every cycle: motor scale (sign * gear) of the 2M motors, steer then drive,
+        # and a reusable python-can frame per COB-ID of the cyclic traffic (no per-frame churn).
+        motors = config.motors
+        self._scale = np.concatenate(
+            [motors.steer_sign * motors.steer_gear, motors.drive_sign * motors.drive_gear]
+        )
+        self._heading_zero = np.asarray(motors.steer_zero, dtype=np.float64)
+        self._frames: dict[int, can.Message] = {}
+        self._loop_thread: int | None = None
         self._vmax = np.array([mc.max_velocity for mc in self._motors])
         self._hb_timeout = np.array([mc.heartbeat_timeout_ms / 1000.0 for mc in self._motors])
         self._active: dict[tuple[int | None, FaultCause], Fault] = {}
@@ -130,7 +155,18 @@ class UndercarriageDriver:
         bus = self._bus
         if bus is None:
             raise BusError(f"{self.config.bus.spec}: not open")
-        msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+        if threading.get_ident() == self._loop_thread:
+            # The cycle's frames (set points, SYNC, heartbeat) reuse one Message per COB-ID:
+            # python-can buses serialise (or copy, the virtual bus) a frame inside send().
+            msg = self._frames.get(cob_id)
+            if msg is None:
+                msg = self._frames[cob_id] = can.Message(
+                    arbitration_id=cob_id, is_extended_id=False
+                )
+            msg.data = bytearray(data)
+            msg.dlc = len(data)
+        else:
+            msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
         try:
             bus.send(msg)
         except can.CanError as err:
@@ -229,8 +265,9 @@ class UndercarriageDriver:
         `state` and `faults()`. Raises ValueError for bad set points, DriveError before
         `start()`, and re-raises an exception from the receive thread.
         """
-        steer_motor, drive_motor = self.config.motors.motor_from_wheel(steer_rate, drive_rate)
-        counts = np.rint(np.concatenate([steer_motor, drive_motor]) * self._cpr)
+        wheel = _setpoints(steer_rate, drive_rate, self._m)
+        # motor = wheel * (sign * gear), counts = rint(motor * cpr): as MotorScaling rounds it
+        counts = np.rint(wheel * self._scale * self._cpr)
         clipped = np.abs(counts) > self._vmax
         if clipped.any():
             self.stats.clipped_setpoints += int(clipped.sum())
@@ -240,6 +277,7 @@ class UndercarriageDriver:
             self._raise_background_error()
             if self._state in (DriveChainState.STOPPED, DriveChainState.STARTING):
                 raise DriveError(f"cycle(): the drive chain is {self._state.value}; call start()")
+            self._loop_thread = threading.get_ident()
             self._supervise(now)
             self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
 
@@ -345,6 +383,41 @@ class UndercarriageDriver:
             self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
         hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
         operational = self._state is DriveChainState.OPERATIONAL
+        if not self._all_well(fb, hb_age, pdo_max, operational):
+            self._find_motor_faults(fb, hb_age, pdo_max, operational, now, found)
+        if self._bus is not None:
+            try:
+                bus_state = self._bus.state
+            except NotImplementedError:
+                bus_state = can.BusState.ACTIVE
+            if bus_state is can.BusState.ERROR:
+                found.append(Fault(None, None, FaultCause.BUS_OFF, "bus.state is ERROR", now))
+        if found:
+            self._add_faults(found)
+
+    def _all_well(self, fb: Feedback, hb_age: np.ndarray, pdo_max: int, operational: bool) -> bool:
+        """Nothing for `_find_motor_faults` to report (the healthy cycle's test, vectorised):
+        no missed answers or heartbeats over the limits, every drive that sent a heartbeat in
+        NMT operational, every drive that reported a state in ENABLED (or, outside operation,
+        none in FAULT)."""
+        if (self._missed >= pdo_max).any() or (hb_age > self._hb_timeout).any():
+            return False
+        if not all(fb.comm_ok):
+            return False
+        if operational:
+            return all(st is MotorState.ENABLED for st in fb.motor_state)
+        return all(st is not MotorState.FAULT for st in fb.motor_state)
+
+    def _find_motor_faults(
+        self,
+        fb: Feedback,
+        hb_age: np.ndarray,
+        pdo_max: int,
+        operational: bool,
+        now: float,
+        found: list[Fault],
+    ) -> None:
+        """Append each motor's faults to `found`."""
         for i, mc in enumerate(self._motors):
             who = (mc.node_id, mc.name)
             if self._missed[i] >= pdo_max:
@@ -377,14 +450,6 @@ class UndercarriageDriver:
                     found.append(
                         Fault(*who, FaultCause.DRIVE_STATE, self._protocol.describe(i), now)
                     )
-        if self._bus is not None:
-            try:
-                bus_state = self._bus.state
-            except NotImplementedError:
-                bus_state = can.BusState.ACTIVE
-            if bus_state is can.BusState.ERROR:
-                found.append(Fault(None, None, FaultCause.BUS_OFF, "bus.state is ERROR", now))
-        self._add_faults(found)
 
     def _answered(self, fb: Feedback) -> np.ndarray:
         return (fb.position_count > self._pos_count_at_sync) & (
@@ -472,14 +537,16 @@ class UndercarriageDriver:
         t = self._clock() if now is None else now
         fb = self._protocol.feedback()
         m = self._m
-        angle = fb.position / self._cpr
-        rate = fb.velocity / self._cpr
-        _, drive_angle = self.config.motors.wheel_from_motor(angle[:m], angle[m:])
+        # wheel = motor / (sign * gear), motor = counts / cpr: as MotorScaling.wheel_from_motor
+        # rounds it, for the 2M motors at once
+        angle = fb.position / self._cpr / self._scale
+        rate = fb.velocity / self._cpr / self._scale
+        drive_angle = angle[m:]
         # the heading: encoder angle + the heading at encoder 0 (Harmonicas: the neutral angle)
-        steer_angle = self.config.motors.heading_from_motor(angle[:m])
-        steer_rate, drive_rate = self.config.motors.wheel_from_motor(rate[:m], rate[m:])
+        steer_angle = self._heading_zero + angle[:m]
+        steer_rate, drive_rate = rate[:m], rate[m:]
         age = t - fb.position_time
-        fresh = bool(np.all(fb.position_count > self._pos_count_at_sync)) and self._synced
+        fresh = self._synced and bool((fb.position_count > self._pos_count_at_sync).all())
         return WheelMeasurements(
             steer_angle=steer_angle,
             steer_rate=steer_rate,
