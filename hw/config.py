@@ -21,14 +21,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hw import protocols
 from ppf_driver.core import MotorScaling, Undercarriage
 from ppf_driver.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
 
-class DriveProtocolKind(enum.Enum):
-    """Which drive protocol the motor controllers speak."""
+class DriveProtocolKind(enum.StrEnum):
+    """The drive protocols shipped with ppf-driver (each a `hw.protocols.PROTOCOLS` entry;
+    `DrivesConfig.protocol` is one of these, or the name of a protocol registered later)."""
 
     CIA402 = "cia402"
     ELMO = "elmo"
@@ -139,7 +141,7 @@ class DrivesConfig:
     after a stall sends cycles back to back; those do not judge the previous SYNC).
     """
 
-    protocol: DriveProtocolKind
+    protocol: str
     mode: OperationMode
     steer: tuple[MotorConfig, ...]
     drive: tuple[MotorConfig, ...]
@@ -148,7 +150,12 @@ class DrivesConfig:
     state_timeout_s: float = 0.5
     pdo_max_missed: int = 1
     pdo_answer_timeout_ms: float = 4.0
-    elmo: ElmoConfig | None = None
+    options: object | None = None
+
+    @property
+    def elmo(self) -> ElmoConfig | None:
+        """The Elmo options (protocol = "elmo"), else None."""
+        return self.options if isinstance(self.options, ElmoConfig) else None
 
     @property
     def motors(self) -> tuple[MotorConfig, ...]:
@@ -189,8 +196,9 @@ def parse_bus_spec(spec: object, *, where: str = "bus.channel") -> tuple[str, st
     return interface, channel
 
 
-class _Table:
-    """A TOML table with key access that raises ConfigError naming file, key and value."""
+class ConfigTable:
+    """A TOML table with key access that raises ConfigError naming file, key and value (the
+    reader a protocol's options parser gets, see `hw.protocols`)."""
 
     def __init__(self, source: str, name: str, data: Any):
         if not isinstance(data, dict):
@@ -254,7 +262,7 @@ class _Table:
             )
 
 
-def _bus_from_table(t: _Table) -> BusConfig:
+def _bus_from_table(t: ConfigTable) -> BusConfig:
     interface, channel = parse_bus_spec(t.get("channel"), where=t.where("channel"))
     bus = BusConfig(
         interface=interface,
@@ -266,7 +274,7 @@ def _bus_from_table(t: _Table) -> BusConfig:
     return bus
 
 
-def _host_node_id(t: _Table) -> int:
+def _host_node_id(t: ConfigTable) -> int:
     value = t.get("host_node_id", HOST_NODE_ID_DEFAULT)
     if value == 0 and not isinstance(value, bool):
         raise t.fail(
@@ -279,13 +287,14 @@ def _host_node_id(t: _Table) -> int:
     return int(t.integer("host_node_id", HOST_NODE_ID_DEFAULT, lo=1, hi=127))
 
 
-def _drives_from_table(t: _Table, m: int) -> DrivesConfig:
+def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
     protocol_name = t.get("protocol", "cia402")
-    try:
-        protocol = DriveProtocolKind(protocol_name)
-    except ValueError:
-        known = [p.value for p in DriveProtocolKind]
-        raise t.fail("protocol", protocol_name, f"expected one of {known}") from None
+    entry = protocols.entry(protocol_name, where=t.where("protocol"))
+    protocol: str = (
+        DriveProtocolKind(protocol_name)
+        if protocol_name in {k.value for k in DriveProtocolKind}
+        else protocol_name
+    )
     mode_name = t.get("mode", "profile_velocity")
     try:
         mode = OperationMode[str(mode_name).upper()]
@@ -340,13 +349,17 @@ def _drives_from_table(t: _Table, m: int) -> DrivesConfig:
         state_timeout_s=t.number("state_timeout_s", 0.5),
         pdo_max_missed=t.integer("pdo_max_missed", 1, lo=1, hi=1000),
         pdo_answer_timeout_ms=t.number("pdo_answer_timeout_ms", 4.0),
-        elmo=_elmo_from_table(t, m, groups) if protocol is DriveProtocolKind.ELMO else None,
+        options=(
+            None if entry.options is None else protocols.resolve(entry.options)(t, m, groups)
+        ),
     )
     t.check_unknown()
     return drives
 
 
-def _elmo_from_table(t: _Table, m: int, groups: dict[MotorKind, list[MotorConfig]]) -> ElmoConfig:
+def elmo_options_from_table(
+    t: ConfigTable, m: int, groups: dict[MotorKind, list[MotorConfig]]
+) -> ElmoConfig:
     """The Elmo-only keys of [drives] (only read when protocol = "elmo")."""
     homing = t.get("homing", True)
     if not isinstance(homing, bool):
@@ -407,8 +420,8 @@ def hw_config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Hw
             f"{source}: motors.steer_sign has {motors.num_wheels} entries, "
             f"undercarriage has {m} wheel modules"
         )
-    bus = _bus_from_table(_Table(source, "bus", data["bus"]))
-    drives = _drives_from_table(_Table(source, "drives", data["drives"]), m)
+    bus = _bus_from_table(ConfigTable(source, "bus", data["bus"]))
+    drives = _drives_from_table(ConfigTable(source, "drives", data["drives"]), m)
     for mc in drives.motors:
         if bus.host_node_id == mc.node_id:
             raise ConfigError(
@@ -469,7 +482,7 @@ def load_hw_config(path_or_dict: str | Path | Mapping[str, Any]) -> HwConfig:
         "%s: bus %s, %s drives (%s), nodes steer %s drive %s",
         path,
         cfg.bus.spec,
-        cfg.drives.protocol.value,
+        cfg.drives.protocol,
         cfg.drives.mode.name.lower(),
         [mc.node_id for mc in cfg.drives.steer],
         [mc.node_id for mc in cfg.drives.drive],

@@ -6,10 +6,11 @@ A protocol speaks to the N = 2M motor controllers (steering motors, then drive m
 * out: the `send(cob_id, data)` callable given to the constructor (the only way to the bus);
 * in: `receive(msg)` (every non-error frame from the bus goes here).
 
-So protocol tests run on scripted frame exchanges without threads or a bus. Implementations:
-`hw.cia402.Cia402Protocol` (CiA 402 over CANopen) and `hw.elmo.ElmoProtocol` (Elmo Harmonica,
-binary interpreter on RPDO2/TPDO2: MO/UM/PM/AC/DC at start-up, JV + BG each cycle, the SR
-register mapped onto `MotorState`, steering homing; docs/elmo.md).
+So protocol tests run on scripted frame exchanges without threads or a bus. The
+implementations are listed in the registry `hw.protocols.PROTOCOLS` (this module imports none
+of them): `hw.cia402.Cia402Protocol` (CiA 402 over CANopen) and `hw.elmo.ElmoProtocol` (Elmo
+Harmonica, binary interpreter on RPDO2/TPDO2: MO/UM/PM/AC/DC at start-up, JV + BG each cycle,
+the SR register mapped onto `MotorState`, steering homing; docs/elmo.md).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
+from hw import protocols
 from hw.config import HwConfig
 from hw.types import EmcyRecord, Fault, FloatArray, MotorState
 
@@ -113,14 +115,9 @@ class DriveProtocol(abc.ABC):
 
 
 def make_protocol(config: HwConfig, send: SendFn, clock: ClockFn) -> DriveProtocol:
-    """The protocol implementation named by `config.drives.protocol`."""
-    from hw.cia402 import Cia402Protocol
-    from hw.config import DriveProtocolKind
-
-    if config.drives.protocol is DriveProtocolKind.CIA402:
-        return Cia402Protocol(config, send, clock)
-    if config.drives.protocol is DriveProtocolKind.ELMO:
-        from hw.elmo import ElmoProtocol
-
-        return ElmoProtocol(config, send, clock)
-    raise NotImplementedError(f"drives.protocol = {config.drives.protocol.value!r}")
+    """The protocol registered (`hw.protocols`) under `config.drives.protocol`."""
+    cls = protocols.resolve(protocols.entry(config.drives.protocol).protocol)
+    protocol = cls(config, send, clock)
+    if not isinstance(protocol, DriveProtocol):
+        raise TypeError(f"{cls!r} (drives.protocol = {config.drives.protocol!r}) is not a DriveProtocol")
+    return protocol

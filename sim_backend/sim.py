@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from hw import cia402_codec as c
+from hw import protocols
 from hw.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from hw.config import HwConfig
 from ppf_driver.errors import PpfError
@@ -199,35 +200,16 @@ class SimUndercarriage:
     def _make_drives(
         self, config: HwConfig, home_switch_steer: ArrayLike | None
     ) -> list[EmulatedDrive]:
-        """The drives the configured protocol speaks: CiA 402, or Elmo Harmonica."""
-        motors = config.drives.motors
-        if config.drives.elmo is None:
-            return [EmulatedDrive(mc.node_id, self._network) for mc in motors]
-        from sim_backend.elmo_drive import ElmoDrive
-
-        m, sc = config.num_wheels, config.motors
-        switch = homing_switch_steer(config) if home_switch_steer is None else home_switch_steer
-        # the physics' motor angles are sign * gear * true heading (absolute frame)
-        motor, _ = sc.motor_from_wheel(switch, np.zeros(m))
-        switch_counts = motor * self._cpr[:m]
-        search = np.sign(config.drives.elmo.homing_rate) * sc.steer_sign
-        width, _ = sc.motor_from_wheel(np.full(m, SWITCH_WIDTH_RAD), np.zeros(m))
-        width_counts = np.abs(width) * self._cpr[:m] * search
-        drives: list[EmulatedDrive] = []
-        for i, mc in enumerate(motors):
-            if i < m:
-                turn = mc.counts_per_rev * float(sc.steer_gear[i])
-                drives.append(
-                    ElmoDrive(
-                        mc.node_id,
-                        self._network,
-                        switch_counts=float(switch_counts[i]),
-                        counts_per_turn=turn,
-                        switch_width=float(width_counts[i]),
-                    )
-                )
-            else:
-                drives.append(ElmoDrive(mc.node_id, self._network))
+        """The drives of the configured protocol: its registry entry's emulator
+        (`hw.protocols`); an unregistered protocol is a ConfigError, never a CiA 402 stand-in."""
+        entry = protocols.entry(config.drives.protocol, where=f"{config.source}: drives.protocol")
+        factory = protocols.resolve(entry.emulator)
+        drives: list[EmulatedDrive] = factory(config, self._network, self._cpr, home_switch_steer)
+        nodes = [d.node_id for d in drives]
+        if nodes != [mc.node_id for mc in config.drives.motors]:
+            raise PpfError(
+                f"{entry.emulator}: made drives {nodes}, expected one per motor in motor order"
+            )
         return drives
 
     # ------------------------------------------------------------------ life cycle

@@ -162,7 +162,7 @@ class DriverConfig:
             "estop": self.estop.summary(),
             "arbitration": self.arbitration.to_dict(),
             "bus": self.hw.bus.spec if hasattr(self.hw.bus, "spec") else str(self.hw.bus),
-            "protocol": self.hw.drives.protocol.value,
+            "protocol": str(self.hw.drives.protocol),
             "zenoh": {
                 "prefix": self.zenoh.prefix,
                 "ros_topic": self.zenoh.ros_topic,
