@@ -15,6 +15,9 @@ import logging
 import struct
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar
 
 import can
 import canopen
@@ -46,8 +49,32 @@ BOOT_RETRY_S = 0.5
 BOOT_LOG_S = 2.0
 
 
+PdoEntries = tuple[tuple[int, int, int], ...]
+
+
+@dataclass(frozen=True)
+class PdoLayout:
+    """The feedback PDOs of a CiA 402 protocol: the seam a CiA 402 variant overrides.
+
+    tpdo1, tpdo2: the (index, subindex, bits) entries mapped at start-up (SDO) into TPDO1
+    (position and velocity actual) and TPDO2 (statusword). tpdo1_size, unpack_tpdo1: the
+    shortest TPDO1 payload and its decoder to (position counts, velocity counts/s). The set
+    point frame (RPDO1, `cia402_codec.RPDO1`) is the same for every variant.
+    """
+
+    tpdo1: PdoEntries = c.TPDO1_MAPPING
+    tpdo2: PdoEntries = c.TPDO2_MAPPING
+    tpdo1_size: int = c.TPDO1.size
+    unpack_tpdo1: Callable[[bytes], tuple[int, int]] = c.unpack_tpdo1
+
+
 class Cia402Protocol(DriveProtocol):
-    """CiA 402 (drive profile) velocity control of all motors; see `hw.protocol.DriveProtocol`."""
+    """CiA 402 (drive profile) velocity control of all motors; see `hw.protocol.DriveProtocol`.
+
+    A CiA 402 variant with other feedback PDOs subclasses this and sets `layout` only.
+    """
+
+    layout: ClassVar[PdoLayout] = PdoLayout()
 
     def __init__(self, config: HwConfig, send: SendFn, clock: ClockFn = time.monotonic):
         super().__init__(config, send, clock)
@@ -166,10 +193,10 @@ class Cia402Protocol(DriveProtocol):
 
     # ------------------------------------------------------------------ receive callbacks
     def _on_tpdo1(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
-        if len(data) < c.TPDO1.size:
+        if len(data) < self.layout.tpdo1_size:
             logger.warning("%s: TPDO1 0x%03X too short: %s", self._who(i), can_id, data.hex())
             return
-        pos, vel = c.unpack_tpdo1(data)
+        pos, vel = self.layout.unpack_tpdo1(data)
         with self._lock:
             if self._pos_count[i] == 0:
                 self._pos[i] = pos
@@ -357,8 +384,8 @@ class Cia402Protocol(DriveProtocol):
         w(c.QUICK_STOP_DECELERATION, 0, "<I", round(mc.quick_stop_decel))
         w(c.TARGET_VELOCITY, 0, "<i", 0)
         self._map_pdo(i, c.RPDO_COMM, c.RPDO_MAP, c.RPDO_BASE[0] + n, c.RPDO1_MAPPING)
-        self._map_pdo(i, c.TPDO_COMM, c.TPDO_MAP, c.TPDO_BASE[0] + n, c.TPDO1_MAPPING)
-        self._map_pdo(i, c.TPDO_COMM + 1, c.TPDO_MAP + 1, c.TPDO_BASE[1] + n, c.TPDO2_MAPPING)
+        self._map_pdo(i, c.TPDO_COMM, c.TPDO_MAP, c.TPDO_BASE[0] + n, self.layout.tpdo1)
+        self._map_pdo(i, c.TPDO_COMM + 1, c.TPDO_MAP + 1, c.TPDO_BASE[1] + n, self.layout.tpdo2)
         for k in (1, 2, 3):  # RPDO2..4 and TPDO3..4 off: no stray frames
             w(c.RPDO_COMM + k, 1, "<I", c.COB_ID_INVALID | (c.RPDO_BASE[k] + n))
         for k in (2, 3):
