@@ -349,9 +349,7 @@ def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
         state_timeout_s=t.number("state_timeout_s", 0.5),
         pdo_max_missed=t.integer("pdo_max_missed", 1, lo=1, hi=1000),
         pdo_answer_timeout_ms=t.number("pdo_answer_timeout_ms", 4.0),
-        options=(
-            None if entry.options is None else protocols.resolve(entry.options)(t, m, groups)
-        ),
+        options=(None if entry.options is None else protocols.resolve(entry.options)(t, m, groups)),
     )
     t.check_unknown()
     return drives

@@ -119,5 +119,7 @@ def make_protocol(config: HwConfig, send: SendFn, clock: ClockFn) -> DriveProtoc
     cls = protocols.resolve(protocols.entry(config.drives.protocol).protocol)
     protocol = cls(config, send, clock)
     if not isinstance(protocol, DriveProtocol):
-        raise TypeError(f"{cls!r} (drives.protocol = {config.drives.protocol!r}) is not a DriveProtocol")
+        raise TypeError(
+            f"{cls!r} (drives.protocol = {config.drives.protocol!r}) is not a DriveProtocol"
+        )
     return protocol

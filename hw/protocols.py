@@ -58,7 +58,11 @@ PROTOCOLS: dict[str, ProtocolEntry] = {
 
 def register(name: str, entry: ProtocolEntry) -> None:
     """Add a protocol under `name` (ValueError if the name is taken or not a plain name)."""
-    if not isinstance(name, str) or not name or not name.replace("-", "").replace("_", "").isalnum():
+    if (
+        not isinstance(name, str)
+        or not name
+        or not name.replace("-", "").replace("_", "").isalnum()
+    ):
         raise ValueError(f"protocol name {name!r}: expected letters, digits, '-' and '_'")
     if name in PROTOCOLS:
         raise ValueError(f"protocol {name!r} is already registered: {PROTOCOLS[name]}")

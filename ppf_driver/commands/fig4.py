@@ -102,11 +102,11 @@ def run(args: argparse.Namespace) -> int:
     except ImportError:
         print("ppf-driver fig4: needs matplotlib: pip install 'ppf-driver[plot]'", file=sys.stderr)
         return 2
+    from ppf_driver.config_file import load_undercarriage
+
     try:
         base = (
-            Undercarriage.care_o_bot_3()
-            if args.config is None
-            else Undercarriage.from_toml(Path(args.config))
+            Undercarriage.care_o_bot_3() if args.config is None else load_undercarriage(args.config)
         )
         if not (math.isfinite(args.speed) and args.speed > 0):
             raise ValueError(f"--speed: must be a finite number > 0, got {args.speed!r}")

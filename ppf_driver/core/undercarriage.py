@@ -1,24 +1,34 @@
 """The undercarriage: geometry and limits of a base with M steered and driven wheel modules.
 
-Every robot-specific number lives here (and in the TOML file it is loaded from), never in code.
-Units: m, rad, rad/s, rad/s^2. Wheel-level quantities only; motor-level scaling (signs, gear
-ratios) is `ppf_driver.core.motors.MotorScaling`.
+Every robot-specific number lives in a TOML file, never in code: `care_o_bot_3()` is the
+`[undercarriage]` table of the packaged profile ppf_driver/data/care-o-bot-3.toml. Units: m,
+rad, rad/s, rad/s^2. Wheel-level quantities only; motor-level scaling (signs, gear ratios) is
+`ppf_driver.core.motors.MotorScaling`. No file I/O here: `from_toml` takes TOML text; files
+are read by `ppf_driver.config_file`.
 """
 
 from __future__ import annotations
 
-import math
+import functools
+import importlib.resources
 import tomllib
-from dataclasses import MISSING, dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
+from ppf_driver.config_tables import (
+    check_fields,
+    check_known_keys,
+    missing_keys,
+    number,
+    positive,
+)
 from ppf_driver.core.toml_out import dumps_toml
 from ppf_driver.core.validation import FloatArray, as_finite_array
 
-_CARE_O_BOT_3_AXES = ((0.235, 0.185), (-0.235, 0.185), (-0.235, -0.185), (0.235, -0.185))
+#: The packaged profile whose [undercarriage] table `Undercarriage.care_o_bot_3()` is.
+CARE_O_BOT_3_RESOURCE = ("ppf_driver", "data/care-o-bot-3.toml")
 
 
 @dataclass(frozen=True)
@@ -36,20 +46,24 @@ class SteerServoGains:
     max_accel: float = 40.0
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(
-                    f"steer_servo.{f.name}: must be a finite number > 0, got {value!r}"
-                )
+        check_fields(self, "steer_servo", {f.name: positive for f in fields(self)})
 
 
-def _is_file(text: str) -> bool:
-    """Whether `text` names an existing file (False for text no path can be, e.g. too long)."""
-    try:
-        return Path(text).is_file()
-    except (OSError, ValueError):
-        return False
+_UNDERCARRIAGE_CHECKS = {
+    **dict.fromkeys(
+        (
+            "wheel_radius",
+            "max_steer_rate",
+            "max_drive_rate",
+            "d_max",
+            "max_linear_speed",
+            "max_angular_speed",
+            "max_drive_accel",
+        ),
+        positive,
+    ),
+    **dict.fromkeys(("wheel_offset", "steer_drive_coupling"), number()),
+}
 
 
 def _readonly(array: FloatArray) -> FloatArray:
@@ -93,24 +107,7 @@ class Undercarriage:
         neutral = as_finite_array(self.neutral_steer, "neutral_steer", (axes.shape[0],))
         object.__setattr__(self, "steer_axes", _readonly(axes))
         object.__setattr__(self, "neutral_steer", _readonly(neutral))
-        for key in (
-            "wheel_radius",
-            "max_steer_rate",
-            "max_drive_rate",
-            "d_max",
-            "max_linear_speed",
-            "max_angular_speed",
-            "max_drive_accel",
-        ):
-            value = getattr(self, key)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{key}: must be a finite number > 0, got {value!r}")
-            object.__setattr__(self, key, float(value))
-        for key in ("wheel_offset", "steer_drive_coupling"):
-            value = getattr(self, key)
-            if not (isinstance(value, int | float) and math.isfinite(value)):
-                raise ValueError(f"{key}: must be a finite number, got {value!r}")
-            object.__setattr__(self, key, float(value))
+        check_fields(self, "undercarriage", _UNDERCARRIAGE_CHECKS)
         if abs(self.wheel_offset) >= self.wheel_radius * 10:
             raise ValueError(f"wheel_offset: implausible {self.wheel_offset!r} m")
         if np.any(np.hypot(axes[:, 0], axes[:, 1]) < 1e-6):
@@ -133,20 +130,9 @@ class Undercarriage:
     # ------------------------------------------------------------------ profiles
     @classmethod
     def care_o_bot_3(cls) -> Undercarriage:
-        """Care-O-bot 3 (cob3-3 Platform.ini); d_max = 0.299 m (centre-to-axis distance)."""
-        return cls(
-            name="care-o-bot-3",
-            steer_axes=np.array(_CARE_O_BOT_3_AXES),
-            wheel_radius=0.075,
-            wheel_offset=0.022,
-            steer_drive_coupling=0.5,
-            neutral_steer=np.radians([180.0, 180.0, 0.0, 0.0]),
-            max_steer_rate=24.4,
-            max_drive_rate=12.267,
-            d_max=round(math.hypot(0.235, 0.185), 3),
-            max_linear_speed=1.1,
-            max_angular_speed=1.8,
-        )
+        """Care-O-bot 3 (cob3-3 Platform.ini; d_max = 0.299 m, the centre-to-axis distance):
+        the [undercarriage] table of the packaged profile (CARE_O_BOT_3_RESOURCE)."""
+        return _care_o_bot_3()
 
     # ------------------------------------------------------------------ TOML
     def to_toml_table(self) -> dict[str, Any]:
@@ -176,25 +162,15 @@ class Undercarriage:
         """Build from a parsed TOML table; errors name the key (prefixed by `where`)."""
         if not isinstance(table, dict):
             raise ValueError(f"{where}: expected a table, got {table!r}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-        missing = sorted(
-            f.name
-            for f in fields(cls)
-            if f.name not in table and f.default is MISSING and f.default_factory is MISSING
-        )
+        check_known_keys(table, {f.name for f in fields(cls)}, where)
+        missing = missing_keys(cls, table)
         if missing:
             raise ValueError(f"{where}: missing key(s) {missing}")
         kwargs = dict(table)
         servo = kwargs.pop("steer_servo", {})
         if not isinstance(servo, dict):
             raise ValueError(f"{where}.steer_servo: expected a table, got {servo!r}")
-        servo_known = {f.name for f in fields(SteerServoGains)}
-        bad = sorted(set(servo) - servo_known)
-        if bad:
-            raise ValueError(f"{where}.steer_servo: unknown key(s) {bad}")
+        check_known_keys(servo, {f.name for f in fields(SteerServoGains)}, f"{where}.steer_servo")
         for key, value in [*kwargs.items(), *((f"steer_servo.{k}", v) for k, v in servo.items())]:
             if _holds_bool(value):
                 raise ValueError(f"{where}.{key} = {value!r}: expected numbers, not true/false")
@@ -210,19 +186,11 @@ class Undercarriage:
         return dumps_toml({"undercarriage": self.to_toml_table()})
 
     @classmethod
-    def from_toml(cls, text_or_path: str | Path) -> Undercarriage:
-        """Load from TOML text or a file path holding an `[undercarriage]` table."""
-        where = "undercarriage"
-        if isinstance(text_or_path, Path) or (
-            "\n" not in str(text_or_path) and _is_file(str(text_or_path))
-        ):
-            path = Path(text_or_path)
-            text = path.read_text(encoding="utf-8")
-            where = f"{path}: undercarriage"
-        else:
-            text = str(text_or_path)
-            if "=" not in text:  # no TOML key/value at all: meant as a path
-                raise ValueError(f"{text!r}: no such file and not TOML text")
+    def from_toml(cls, text: str, *, where: str = "undercarriage") -> Undercarriage:
+        """From TOML text holding an `[undercarriage]` table (a file: `ppf_driver.config_file.
+        load_undercarriage`); `where` prefixes the errors (e.g. the file name)."""
+        if not isinstance(text, str):
+            raise ValueError(f"{where}: expected TOML text, got {type(text).__name__}")
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as err:
@@ -245,3 +213,12 @@ def _holds_bool(value: Any) -> bool:
     if isinstance(value, bool):
         return True
     return isinstance(value, list | tuple) and any(_holds_bool(v) for v in value)
+
+
+@functools.cache
+def _care_o_bot_3() -> Undercarriage:
+    """The packaged profile's [undercarriage] (read once: a resource of the package, not a
+    user's file; Undercarriage is frozen and its arrays read-only, so it can be shared)."""
+    package, name = CARE_O_BOT_3_RESOURCE
+    text = importlib.resources.files(package).joinpath(*name.split("/")).read_text(encoding="utf-8")
+    return Undercarriage.from_toml(text, where=f"{package}/{name}: undercarriage")

@@ -1,4 +1,6 @@
-"""The control core is pure: importing it loads numpy and the standard library only."""
+"""The control core is pure: importing it loads numpy and the standard library only (and, of
+the rest of ppf_driver, the error classes and the field validators `ppf_driver.config_tables`,
+which import nothing else)."""
 
 from __future__ import annotations
 
@@ -48,6 +50,10 @@ def test_core_import_loads_only_numpy_and_stdlib(loaded: dict[str, list[str]]) -
 
 def test_core_import_loads_no_service_modules(loaded: dict[str, list[str]]) -> None:
     ours = [m for m in loaded["new"] if m.startswith("ppf_driver.")]
-    outside = [m for m in ours if not m.startswith(("ppf_driver.core", "ppf_driver.errors"))]
+    outside = [
+        m
+        for m in ours
+        if not m.startswith(("ppf_driver.core", "ppf_driver.errors", "ppf_driver.config_tables"))
+    ]
     assert outside == [], f"ppf_driver.core imported service-side modules {outside}"
     assert "ppf_driver.core.kinematics" in ours  # the probe really imported the core

@@ -13,8 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ppf_driver.config_file import load_undercarriage, read_toml
 from ppf_driver.core import MotorScaling, SteerServoGains, Undercarriage
 from ppf_driver.core.toml_out import dumps_toml
+from ppf_driver.errors import ConfigError
 
 COB3 = Undercarriage.care_o_bot_3()
 
@@ -79,9 +81,9 @@ def test_toml_file_round_trip(tmp_path: Path) -> None:
     )
     path = tmp_path / "base.toml"
     path.write_text(other.to_toml(), encoding="utf-8")
-    assert Undercarriage.from_toml(path) == other
-    assert Undercarriage.from_toml(str(path)) == other
-    assert Undercarriage.from_toml(path) != COB3
+    assert load_undercarriage(path) == other
+    assert load_undercarriage(str(path)) == other
+    assert load_undercarriage(path) != COB3
 
 
 @settings(deadline=None, max_examples=30)
@@ -121,6 +123,14 @@ def test_toml_round_trip_of_random_bases(
     assert back == base
     np.testing.assert_array_equal(back.steer_axes, base.steer_axes)  # bit-exact floats
     assert back.name == name
+
+
+def test_care_o_bot_3_is_the_packaged_profile() -> None:
+    """One source for the geometry: the packaged TOML's [undercarriage] table."""
+    packaged = Path(__file__).resolve().parents[2] / "ppf_driver" / "data" / "care-o-bot-3.toml"
+    table = read_toml(packaged)["undercarriage"]
+    assert Undercarriage.care_o_bot_3() == Undercarriage.from_toml_table(table)
+    assert Undercarriage.care_o_bot_3().to_toml_table()["steer_axes"] == table["steer_axes"]
 
 
 def test_toml_on_one_line_longer_than_a_file_name() -> None:
@@ -196,11 +206,13 @@ def test_toml_text_errors(tmp_path: Path) -> None:
         Undercarriage.from_toml("[undercarriage\nname = 'x'\n")
     bad = tmp_path / "bad.toml"
     bad.write_text("[undercarriage]\nname = 'x'\n", encoding="utf-8")
-    with pytest.raises(ValueError, match=r"bad\.toml") as info:
-        Undercarriage.from_toml(bad)
+    with pytest.raises(ConfigError, match=r"bad\.toml") as info:
+        load_undercarriage(bad)
     assert "missing key" in str(info.value)
-    with pytest.raises(ValueError, match=r"nope\.toml"):
-        Undercarriage.from_toml(str(tmp_path / "nope.toml"))
+    with pytest.raises(ConfigError, match=r"nope\.toml"):
+        load_undercarriage(tmp_path / "nope.toml")
+    with pytest.raises(ValueError, match="expected TOML text"):
+        Undercarriage.from_toml(bad)  # type: ignore[arg-type]  # a path is not text
 
 
 def test_equality_and_hash_follow_the_values() -> None:

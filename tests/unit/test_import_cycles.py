@@ -24,9 +24,7 @@ def _module_name(path: Path) -> str:
 
 
 def _modules() -> dict[str, Path]:
-    return {
-        _module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))
-    }
+    return {_module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
 
 
 def _type_checking_nodes(tree: ast.AST) -> set[int]:
@@ -120,11 +118,7 @@ def _package_edges(graph: dict[str, set[str]]) -> dict[str, set[str]]:
     submodule to its parent packages: they are how Python loads a package, not a circle."""
     out: dict[str, set[str]] = {}
     for m, deps in graph.items():
-        out[m] = {
-            d
-            for d in deps
-            if not d.startswith(m + ".") and not m.startswith(d + ".")
-        }
+        out[m] = {d for d in deps if not d.startswith(m + ".") and not m.startswith(d + ".")}
     return out
 
 

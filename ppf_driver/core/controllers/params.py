@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+from ppf_driver.config_tables import Check, check_fields, check_known_keys, integer, number
+
 
 class ControllerKind(enum.Enum):
     """Which ICM controller drives (phi, theta)."""
@@ -81,37 +83,7 @@ class ControllerParams:
     rho_mass: float = 0.2
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in _INT_KEYS:
-                lo, hi = RANGES[f.name]
-                if isinstance(value, bool) or not isinstance(value, int):
-                    raise ValueError(
-                        f"{f.name}: must be an integer in [{lo:g}, {hi:g}], got {value!r}"
-                    )
-                if not lo <= value <= hi:
-                    raise ValueError(
-                        f"{f.name} = {value!r}: outside the tested range [{lo:g}, {hi:g}]"
-                    )
-                continue
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ValueError(f"{f.name}: must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"{f.name}: must be finite, got {value!r}")
-            if f.name in _NONNEGATIVE_KEYS:
-                if value < 0:
-                    raise ValueError(f"{f.name}: must be >= 0, got {value!r}")
-            elif value <= 0:
-                raise ValueError(f"{f.name}: must be > 0, got {value!r}")
-            if f.name in RANGES:
-                lo, hi = RANGES[f.name]
-                if value > hi or value < lo:
-                    raise ValueError(
-                        f"{f.name} = {value!r}: outside the tested range "
-                        f"{'(' if lo == 0 and f.name not in _NONNEGATIVE_KEYS else '['}"
-                        f"{lo:g}, {hi:g}]"
-                    )
-            object.__setattr__(self, f.name, float(value))
+        check_fields(self, "controller", _CHECKS)
 
     def replace(self, **changes: Any) -> ControllerParams:
         """A copy with some values changed (validated)."""
@@ -133,11 +105,24 @@ class ControllerParams:
         """
         if not isinstance(table, dict):
             raise ValueError(f"{where}: expected a table, got {table!r}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+        check_known_keys(table, {f.name for f in fields(cls)}, where)
         try:
             return cls(**table)
         except ValueError as err:
-            raise ValueError(f"{where}.{err}") from err
+            raise type(err)(str(err).replace("controller.", f"{where}.", 1)) from err
+
+
+def _check(name: str) -> Check:
+    """The check of one field: the tested range where there is one (RANGES), else > 0
+    (>= 0 for the weights and eta)."""
+    if name in _INT_KEYS:
+        lo, hi = RANGES[name]
+        return integer(int(lo), int(hi))
+    lo_open = name not in _NONNEGATIVE_KEYS
+    if name in RANGES:
+        lo, hi = RANGES[name]
+        return number(lo, hi, lo_open=lo_open and lo == 0, unit="(the tested range)")
+    return number(0.0, lo_open=lo_open)
+
+
+_CHECKS: dict[str, Check] = {f.name: _check(f.name) for f in fields(ControllerParams)}
