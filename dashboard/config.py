@@ -25,13 +25,20 @@ from __future__ import annotations
 
 import dataclasses
 import ipaddress
-import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ppf_driver.config_tables import dataclass_from_table
+from ppf_driver.config_tables import (
+    Check,
+    check_fields,
+    dataclass_from_table,
+    flag,
+    integer,
+    number,
+    text,
+)
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.zenoh_io import ZenohKeys
 
@@ -47,6 +54,20 @@ def check_token(token: str, where: str) -> str:
             f"{where}: expected 16-256 characters of A-Z a-z 0-9 - _ . ~, got {shown}"
         )
     return token
+
+
+_CHECKS: dict[str, Check] = {
+    "port": integer(0, 65535),
+    "teleop_enabled": flag,
+    "update_hz": number(0.5, 60.0),
+    "teleop_max_linear": number(0.0, 2.0),
+    "teleop_max_angular": number(0.0, 4.0),
+    "teleop_rate_hz": number(1.0, 100.0),
+    "trail_length": integer(2, 100_000),
+    "plot_window": integer(2, 100_000),
+    "token": text(empty=True),
+    "token_file": text(empty=True),
+}
 
 
 @dataclass(frozen=True)
@@ -79,45 +100,11 @@ class DashboardConfig:
                 raise ConfigError(
                     f"{where}.host: expected an IP address or 'localhost', got {self.host!r}"
                 ) from err
-        if isinstance(self.port, bool) or not isinstance(self.port, int):
-            raise ConfigError(f"{where}.port: expected an integer, got {self.port!r}")
-        if not 0 <= self.port <= 65535:
-            raise ConfigError(f"{where}.port: expected 0..65535, got {self.port!r}")
-        if not isinstance(self.teleop_enabled, bool):
-            raise ConfigError(
-                f"{where}.teleop_enabled: expected true or false, got {self.teleop_enabled!r}"
-            )
         try:
             ZenohKeys(prefix=self.prefix)
         except (ConfigError, TypeError, AttributeError) as err:
             raise ConfigError(f"{where}.prefix: {err}") from err
-        for key, low, high in (
-            ("update_hz", 0.5, 60.0),
-            ("teleop_max_linear", 0.0, 2.0),
-            ("teleop_max_angular", 0.0, 4.0),
-            ("teleop_rate_hz", 1.0, 100.0),
-        ):
-            value = getattr(self, key)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not math.isfinite(value)
-                or not low <= value <= high
-            ):
-                raise ConfigError(
-                    f"{where}.{key}: expected a number in [{low}, {high}], got {value!r}"
-                )
-            object.__setattr__(self, key, float(value))
-        for key, low in (("trail_length", 2), ("plot_window", 2)):
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= 100_000:
-                raise ConfigError(
-                    f"{where}.{key}: expected an integer in [{low}, 100000], got {value!r}"
-                )
-
-        for key in ("token", "token_file"):
-            if not isinstance(getattr(self, key), str):
-                raise ConfigError(f"{where}.{key}: expected a string, got {getattr(self, key)!r}")
+        check_fields(self, where, _CHECKS)
         if self.token:
             check_token(self.token, f"{where}.token")
         src = self.estop_source

@@ -15,13 +15,14 @@ import dataclasses
 import enum
 import logging
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from hw import protocols
+from ppf_driver.config_file import read_toml
+from ppf_driver.config_tables import renamed_keys
 from ppf_driver.core import MotorScaling, Undercarriage
 from ppf_driver.errors import ConfigError
 
@@ -136,8 +137,8 @@ class DrivesConfig:
     drive quick-stops (0x6007 = 3) when the host's heartbeat is missing for that long.
     sdo_timeout_s: one SDO exchange. state_timeout_s: one CiA 402 state transition.
     pdo_max_missed: consecutive cycles a drive may miss its TPDOs before a fault (1: the
-    answer to a SYNC must arrive before the next cycle). pdo_answer_timeout_ms: an answer
-    counts as missing only once this long has passed since its SYNC (a loop that catches up
+    answer to a SYNC must arrive before the next cycle). pdo_answer_timeout_s: an answer
+    counts as missing only once this long (s) has passed since its SYNC (a loop that catches up
     after a stall sends cycles back to back; those do not judge the previous SYNC).
     """
 
@@ -149,8 +150,13 @@ class DrivesConfig:
     sdo_timeout_s: float = 0.2
     state_timeout_s: float = 0.5
     pdo_max_missed: int = 1
-    pdo_answer_timeout_ms: float = 4.0
+    pdo_answer_timeout_s: float = 0.004
     options: object | None = None
+
+    @property
+    def pdo_answer_timeout_ms(self) -> float:
+        """pdo_answer_timeout_s in ms (the old name, for the callers not moved yet)."""
+        return self.pdo_answer_timeout_s * 1000.0
 
     @property
     def elmo(self) -> ElmoConfig | None:
@@ -287,6 +293,12 @@ def _host_node_id(t: ConfigTable) -> int:
     return int(t.integer("host_node_id", HOST_NODE_ID_DEFAULT, lo=1, hi=127))
 
 
+#: [drives] keys read under their old names for one release: {old: (new, scale)}.
+RENAMED_DRIVES_KEYS: dict[str, str | tuple[str, float]] = {
+    "pdo_answer_timeout_ms": ("pdo_answer_timeout_s", 1e-3),
+}
+
+
 def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
     protocol_name = t.get("protocol", "cia402")
     entry = protocols.entry(protocol_name, where=t.where("protocol"))
@@ -348,7 +360,7 @@ def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
         sdo_timeout_s=t.number("sdo_timeout_s", 0.2),
         state_timeout_s=t.number("state_timeout_s", 0.5),
         pdo_max_missed=t.integer("pdo_max_missed", 1, lo=1, hi=1000),
-        pdo_answer_timeout_ms=t.number("pdo_answer_timeout_ms", 4.0),
+        pdo_answer_timeout_s=t.number("pdo_answer_timeout_s", 0.004),
         options=(None if entry.options is None else protocols.resolve(entry.options)(t, m, groups)),
     )
     t.check_unknown()
@@ -419,7 +431,10 @@ def hw_config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Hw
             f"undercarriage has {m} wheel modules"
         )
     bus = _bus_from_table(ConfigTable(source, "bus", data["bus"]))
-    drives = _drives_from_table(ConfigTable(source, "drives", data["drives"]), m)
+    drives_table = data["drives"]
+    if isinstance(drives_table, Mapping):
+        drives_table = renamed_keys(drives_table, RENAMED_DRIVES_KEYS, f"{source}: drives")
+    drives = _drives_from_table(ConfigTable(source, "drives", drives_table), m)
     for mc in drives.motors:
         if bus.host_node_id == mc.node_id:
             raise ConfigError(
@@ -467,15 +482,7 @@ def load_hw_config(path_or_dict: str | Path | Mapping[str, Any]) -> HwConfig:
     if isinstance(path_or_dict, Mapping):
         return hw_config_from_dict(path_or_dict, "<dict>")
     path = Path(path_or_dict)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read the configuration: {err}") from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from err
-    cfg = hw_config_from_dict(data, str(path))
+    cfg = hw_config_from_dict(read_toml(path), str(path))
     logger.info(
         "%s: bus %s, %s drives (%s), nodes steer %s drive %s",
         path,

@@ -53,8 +53,10 @@ def number(
     *,
     lo_open: bool = False,
     unit: str = "",
+    as_float: bool = True,
 ) -> Check:
-    """A finite number (not true/false) within [lo, hi] ((lo, hi] with lo_open); -> float."""
+    """A finite number (not true/false) within [lo, hi] ((lo, hi] with lo_open); -> float
+    (as_float=False: the value as given, e.g. an int stays an int)."""
     expected = f"a finite number{_bounds(lo, hi, lo_open)}{f' {unit}' if unit else ''}"
 
     def check(value: Any, where: str) -> float:
@@ -66,13 +68,18 @@ def number(
             or (hi is not None and value > hi)
         ):
             raise _fail(where, value, expected)
+        if not as_float:
+            return value
+        if isinstance(value, int) and float(value) != value:
+            raise _fail(where, value, f"{expected} (this integer has no exact float)")
         return float(value)
 
     return check
 
 
-#: The commonest: a finite number > 0.
+#: The commonest: a finite number > 0 (as a float; `positive_as_given`: unconverted).
 positive = number(0.0, lo_open=True)
+positive_as_given = number(0.0, lo_open=True, as_float=False)
 
 
 def integer(lo: int | None = None, hi: int | None = None) -> Check:
@@ -153,7 +160,7 @@ def renamed_keys(
             value = value * scale
         message = (
             f"{where}.{old} is deprecated and will be removed in the next release: "
-            f"use {where}.{new}"
+            f"use {new}"
             + (f" (in its unit: {old} * {scale:g} = {value!r})" if scale is not None else "")
         )
         warnings.warn(message, DeprecationWarning, stacklevel=3)

@@ -176,14 +176,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"ppf-driver demo: endpoint {where}", flush=True)
         if args.headless:
             return
-        from dashboard.config import DashboardConfig
         from dashboard.process import DashboardProcess
 
-        table = {k: v for k, v in config.dashboard.items()}
-        table.update(host="127.0.0.1", port=args.port, prefix=config.zenoh.prefix)
-        if args.teleop:
-            table["teleop_enabled"] = True
-        dash_config = DashboardConfig.from_toml_table(table)
+        dash_config = config.dashboard.replace(
+            host="127.0.0.1",
+            port=args.port,
+            prefix=config.zenoh.prefix,
+            teleop_enabled=config.dashboard.teleop_enabled or args.teleop,
+        )
         # Its own process: the dashboard (viser's import, its server, its redraws) never
         # competes with the control loop and the simulated drives for this process's GIL.
         dashboard = DashboardProcess(dash_config, dash_zenoh).start()

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
-import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ppf_driver.config_file import read_toml
 from ppf_driver.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -56,10 +56,7 @@ def _load(path: Path | None) -> tuple[Undercarriage, ControllerParams]:
 
     if path is None:
         return Undercarriage.care_o_bot_3(), ControllerParams()
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"{path}: cannot read: {err}") from err
+    data = read_toml(path)
     try:
         uc = (
             Undercarriage.from_toml_table(data["undercarriage"], where=f"{path}: undercarriage")
@@ -77,7 +74,7 @@ def _load(path: Path | None) -> tuple[Undercarriage, ControllerParams]:
 def _sets_h(path: Path | None) -> bool:
     if path is None:
         return False
-    table = tomllib.loads(path.read_text(encoding="utf-8")).get("controller", {})
+    table = read_toml(path).get("controller", {})
     return isinstance(table, dict) and "h" in table
 
 

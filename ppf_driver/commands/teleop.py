@@ -10,7 +10,6 @@ import argparse
 import logging
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -48,14 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_tables(path: Path | None) -> dict[str, Any]:
     """The parsed TOML file (empty without one); ConfigError naming the file."""
-    if path is None:
-        return {}
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read: {err.strerror}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    from ppf_driver.config_file import read_tables
+
+    return read_tables(path)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ from ppf_driver.config_tables import (
     missing_keys,
     number,
     positive,
+    positive_as_given,
 )
 from ppf_driver.core.toml_out import dumps_toml
 from ppf_driver.core.validation import FloatArray, as_finite_array
@@ -46,7 +47,7 @@ class SteerServoGains:
     max_accel: float = 40.0
 
     def __post_init__(self) -> None:
-        check_fields(self, "steer_servo", {f.name: positive for f in fields(self)})
+        check_fields(self, "steer_servo", {f.name: positive_as_given for f in fields(self)})
 
 
 _UNDERCARRIAGE_CHECKS = {
@@ -109,7 +110,10 @@ class Undercarriage:
         object.__setattr__(self, "neutral_steer", _readonly(neutral))
         check_fields(self, "undercarriage", _UNDERCARRIAGE_CHECKS)
         if abs(self.wheel_offset) >= self.wheel_radius * 10:
-            raise ValueError(f"wheel_offset: implausible {self.wheel_offset!r} m")
+            raise ValueError(
+                f"wheel_offset: implausible {self.wheel_offset!r} m for wheel_radius = "
+                f"{self.wheel_radius!r} m (|wheel_offset| must stay below 10 wheel radii)"
+            )
         if np.any(np.hypot(axes[:, 0], axes[:, 1]) < 1e-6):
             raise ValueError("steer_axes: a steering axis at the robot centre is not supported")
 

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
+from ppf_driver.config_tables import renamed_keys
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.codecs import CommandEncoding
 
@@ -80,7 +81,7 @@ def _number(value: Any, where: str, *, positive: bool) -> float:
 class InputConfig:
     """One input: `encoding` (the key), optional `sources` it is narrowed to, priority, timeout.
 
-    priority: larger wins. timeout: s of silence after which the holder loses the input (and
+    priority: larger wins. timeout_s: s of silence after which the holder loses the input (and
     the input stops overriding lower ones). sources: JSON source names or rmw GIDs (32 hex
     digits); empty: every source of the encoding not claimed by another input.
     """
@@ -88,7 +89,7 @@ class InputConfig:
     name: str
     encoding: CommandEncoding
     priority: int
-    timeout: float = 0.5
+    timeout_s: float = 0.5
     sources: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -104,7 +105,7 @@ class InputConfig:
         p = self.priority
         if isinstance(p, bool) or not isinstance(p, int) or not -1000 <= p <= 1000:
             raise ConfigError(f"{where}.priority: expected an integer -1000..1000, got {p!r}")
-        _number(self.timeout, f"{where}.timeout", positive=True)
+        _number(self.timeout_s, f"{where}.timeout_s", positive=True)
         if self.sources and self.encoding is CommandEncoding.CDR_BRIDGE:
             raise ConfigError(
                 f"{where}.sources: the bridge's CDR carries no sender identity, so a "
@@ -132,26 +133,29 @@ DEFAULT_INPUTS: tuple[InputConfig, ...] = (
     InputConfig("bridge", CommandEncoding.CDR_BRIDGE, 10, 0.5),
 )
 
-_INPUT_KEYS = {"encoding", "priority", "timeout", "sources"}
+_INPUT_KEYS = {"encoding", "priority", "timeout_s", "sources"}
+#: Keys read under their old names for one release (with a deprecation warning).
+RENAMED_KEYS = {"log_interval": "log_interval_s"}
+RENAMED_INPUT_KEYS = {"timeout": "timeout_s"}
 
 
 @dataclass(frozen=True)
 class ArbitrationConfig:
-    """[arbitration]: enabled, log_interval (s), max_sources (per input), the inputs.
+    """[arbitration]: enabled, log_interval_s, max_sources (per input), the inputs.
 
     Every encoding has exactly one catch-all input (no `sources`); a source name belongs to
     at most one input of its encoding.
     """
 
     enabled: bool = True
-    log_interval: float = 1.0
+    log_interval_s: float = 1.0
     max_sources: int = 32
     inputs: tuple[InputConfig, ...] = DEFAULT_INPUTS
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise ConfigError(f"arbitration.enabled: expected true or false, got {self.enabled!r}")
-        _number(self.log_interval, "arbitration.log_interval", positive=True)
+        _number(self.log_interval_s, "arbitration.log_interval_s", positive=True)
         m = self.max_sources
         if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= 10_000:
             raise ConfigError(f"arbitration.max_sources: expected an integer 1..10000, got {m!r}")
@@ -196,11 +200,12 @@ class ArbitrationConfig:
             return cls()
         if not isinstance(table, Mapping):
             raise ConfigError(f"arbitration: expected a table, got {table!r}")
-        unknown = sorted(set(table) - {"enabled", "log_interval", "max_sources", "inputs"})
+        table = renamed_keys(table, RENAMED_KEYS, "arbitration")
+        unknown = sorted(set(table) - {"enabled", "log_interval_s", "max_sources", "inputs"})
         if unknown:
             raise ConfigError(
                 f"arbitration: unknown key(s) {unknown}; known: "
-                "['enabled', 'inputs', 'log_interval', 'max_sources']"
+                "['enabled', 'inputs', 'log_interval_s', 'max_sources']"
             )
         inputs = {i.name: i for i in DEFAULT_INPUTS}
         given = table.get("inputs", {})
@@ -209,7 +214,7 @@ class ArbitrationConfig:
         for name, entry in given.items():
             inputs[name] = _input_from(name, entry, inputs.get(name))
         values: dict[str, Any] = {
-            k: table[k] for k in ("enabled", "log_interval", "max_sources") if k in table
+            k: table[k] for k in ("enabled", "log_interval_s", "max_sources") if k in table
         }
         return cls(inputs=tuple(inputs.values()), **values)
 
@@ -217,13 +222,15 @@ class ArbitrationConfig:
         """JSON-ready, for ppf/status."""
         return {
             "enabled": self.enabled,
-            "log_interval": self.log_interval,
+            "log_interval_s": self.log_interval_s,
+            "log_interval": self.log_interval_s,  # the old name, kept for one release
             "max_sources": self.max_sources,
             "inputs": {
                 i.name: {
                     "encoding": i.encoding.value,
                     "priority": i.priority,
-                    "timeout": i.timeout,
+                    "timeout_s": i.timeout_s,
+                    "timeout": i.timeout_s,  # the old name, kept for one release
                     "sources": list(i.sources),
                 }
                 for i in self.inputs
@@ -235,6 +242,7 @@ def _input_from(name: str, entry: Any, base: InputConfig | None) -> InputConfig:
     where = f"arbitration.inputs.{name}"
     if not isinstance(entry, Mapping):
         raise ConfigError(f"{where}: expected a table, got {entry!r}")
+    entry = renamed_keys(entry, RENAMED_INPUT_KEYS, where)
     unknown = sorted(set(entry) - _INPUT_KEYS)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(_INPUT_KEYS)}")
@@ -257,9 +265,9 @@ def _input_from(name: str, entry: Any, base: InputConfig | None) -> InputConfig:
         name=name,
         encoding=encoding,
         priority=entry.get("priority", base.priority if base is not None else 0),
-        timeout=_number(
-            entry.get("timeout", base.timeout if base is not None else 0.5),
-            f"{where}.timeout",
+        timeout_s=_number(
+            entry.get("timeout_s", base.timeout_s if base is not None else 0.5),
+            f"{where}.timeout_s",
             positive=True,
         ),
         sources=tuple(sources),
@@ -336,8 +344,8 @@ class Arbiter:
         self._state = {i.name: _InputState() for i in self.config.inputs}
         self._counts: dict[str, dict[str, _SourceCount]] = {i.name: {} for i in self.config.inputs}
         self._logged: dict[str, set[str]] = {i.name: set() for i in self.config.inputs}
-        self._warn = _RateLimit(self.config.log_interval)
-        self._info = _RateLimit(self.config.log_interval)
+        self._warn = _RateLimit(self.config.log_interval_s)
+        self._info = _RateLimit(self.config.log_interval_s)
         self._driver: tuple[str, str] | None = None
         self._takeovers = 0
 
@@ -345,7 +353,7 @@ class Arbiter:
 
     def _active(self, name: str, now: float) -> bool:
         st = self._state[name]
-        return st.holder is not None and now - st.last_seen <= self._inputs[name].timeout
+        return st.holder is not None and now - st.last_seen <= self._inputs[name].timeout_s
 
     def offer(self, encoding: CommandEncoding, source: str, now: float) -> Decision:
         """Decide whether a command of `encoding` from `source`, arriving at `now`, drives."""
@@ -417,7 +425,8 @@ class Arbiter:
             st = self._state[name]
             inputs[name] = {
                 "priority": inp.priority,
-                "timeout": inp.timeout,
+                "timeout_s": inp.timeout_s,
+                "timeout": inp.timeout_s,  # the old name, kept for one release
                 "active": self._active(name, now),
                 "holder": st.holder,
                 "silent_for": None if st.holder is None else max(0.0, now - st.last_seen),
@@ -446,6 +455,6 @@ class Arbiter:
             now,
             f"input {name!r}: commands from {quoted(source)} rejected, "
             f"{quoted(holder or '')} holds the input (first sender holds it until silent "
-            f"for {self._inputs[name].timeout:g} s)",
+            f"for {self._inputs[name].timeout_s:g} s)",
             _log.warning,
         )

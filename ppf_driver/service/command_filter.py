@@ -12,7 +12,7 @@ Rules, in order:
 1a. Re-arm gate: after a release, or once a fault reset is accepted (`disarm`), the held
    command is dropped and a source's velocity commands are rejected (NOT_REARMED) until that
    source has sent a zero twist (which passes) or has gone stale (nothing from it for
-   stale_timeout, after the release or reset): a sender still streaming the old command does
+   stale_timeout_s, after the release or reset): a sender still streaming the old command does
    not restart the base.
 2. Validation of each velocity command: non-finite -> NON_FINITE; over the twist limits by a
    ratio r = max(|(vx, vy)|/max_linear_speed, |wz|/max_angular_speed):
@@ -24,7 +24,7 @@ Rules, in order:
    deg/s for rad/s) and is rejected, not driven at full speed.
    A rejected command is never passed on: the last valid command stays in force and ages.
 3. The latest valid command wins (latest arrival time).
-4. Stale: once the command is older than stale_timeout (default 0.5 s) the target is zero.
+4. Stale: once the command is older than stale_timeout_s (default 0.5 s) the target is zero.
 5. Ramp: the output moves towards the target by at most linear_accel*dt in (vx, vy) and
    angular_accel*dt in wz, with one common factor for all three components, so that a ramp
    from (or to) rest keeps the ICM where the command puts it.
@@ -37,13 +37,17 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from enum import Enum
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from ppf_driver.config_tables import dataclass_from_table
+from ppf_driver.config_tables import (
+    check_fields,
+    dataclass_from_table,
+    number,
+    positive_as_given,
+)
 from ppf_driver.errors import (
-    ConfigError,
     MalformedCommandError,
     NonFiniteCommandError,
     OversizeCommandError,
@@ -85,7 +89,7 @@ class CommandState(Enum):
 
     NO_COMMAND = "no_command"  # nothing valid received yet (or dropped by an e-stop)
     ACTIVE = "active"  # a fresh command
-    STALE = "stale"  # the latest command is older than stale_timeout: ramping to zero
+    STALE = "stale"  # the latest command is older than stale_timeout_s: ramping to zero
     ESTOP = "estop"  # e-stop held
 
 
@@ -95,28 +99,31 @@ class FilterConfig:
 
     max_linear_speed: float = 1.1
     max_angular_speed: float = 1.8
-    stale_timeout: float = 0.5
+    stale_timeout_s: float = 0.5
     clamp_margin: float = 1.0
     linear_accel: float = 1.0
     angular_accel: float = 2.0
     estop_linear_decel: float = 3.0
     estop_angular_decel: float = 6.0
-    log_interval: float = 1.0
+    log_interval_s: float = 1.0
+
+    #: Keys read under their old names for one release (with a deprecation warning).
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {
+        "stale_timeout": "stale_timeout_s",
+        "log_interval": "log_interval_s",
+    }
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            ok = isinstance(value, int | float) and not isinstance(value, bool)
-            ok = (
-                ok
-                and math.isfinite(value)
-                and (value >= 0 if f.name == "clamp_margin" else value > 0)
-            )
-            if not ok:
-                bound = ">= 0" if f.name == "clamp_margin" else "> 0"
-                raise ConfigError(
-                    f"command_filter.{f.name}: must be a finite number {bound}, got {value!r}"
-                )
+        check_fields(
+            self,
+            "command_filter",
+            {
+                f.name: number(0.0, as_float=False)
+                if f.name == "clamp_margin"
+                else positive_as_given
+                for f in fields(self)
+            },
+        )
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> FilterConfig:
@@ -292,7 +299,7 @@ class CommandFilter:
                 at,
             )
         zero = not any(command.as_tuple())
-        stale = at - max(previous, since) > self.config.stale_timeout
+        stale = at - max(previous, since) > self.config.stale_timeout_s
         if zero or stale:
             self._armed.add(command.source)
             if len(self._armed) > _MAX_SOURCES:
@@ -339,7 +346,7 @@ class CommandFilter:
             state = CommandState.ESTOP
         elif held is None:
             state = CommandState.NO_COMMAND
-        elif age > self.config.stale_timeout:
+        elif age > self.config.stale_timeout_s:
             state = CommandState.STALE
         else:
             state = CommandState.ACTIVE
@@ -390,7 +397,7 @@ class CommandFilter:
         if since is None:
             return
         last = max(self._last_from.values(), default=-math.inf)
-        if now - max(since, last) > self.config.stale_timeout:
+        if now - max(since, last) > self.config.stale_timeout_s:
             self._disarmed_at = None
             self._armed.clear()
 
@@ -405,7 +412,7 @@ class CommandFilter:
     ) -> RejectReason:
         self._counts[reason] += count
         log = self._logs[reason]
-        if now - log.last_logged >= self.config.log_interval:
+        if now - log.last_logged >= self.config.log_interval_s:
             more = f" (+{log.suppressed} more since the last report)" if log.suppressed else ""
             _log.warning(
                 "command rejected (%s, %d so far): %s%s",

@@ -10,20 +10,25 @@ Sections and who parses them:
                                               state_dir)
     [estop]                                   ppf_driver.service.estop.EstopSettings
     [zenoh]                                   ZenohSettings (prefix, ROS 2 topic, config file)
-    [dashboard] [teleop]                      kept as tables for the dashboard and teleop
+    [dashboard]                               dashboard.config.DashboardConfig
+    [teleop]                                  ppf_driver.teleop.config.TeleopConfig
 
-Every error names the file, the key and the value.
+`load_config` is the one loader: `ppf_driver.config_file.read_toml` reads the file, and each
+section goes to its typed `from_table` / `from_toml_table`; the field checks are the shared
+validators of `ppf_driver.config_tables`. Every error names the file, the section and the key
+(and the value). Deprecated key names are read for one release with a warning naming the new
+key (the `RENAMED_KEYS` of each table).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from ppf_driver.config_file import read_toml
 from ppf_driver.config_tables import check_known_keys
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
 from ppf_driver.core.controllers.params import RANGES, STUDY_ONLY
@@ -137,8 +142,8 @@ class DriverConfig:
     service: ServiceSettings
     estop: EstopSettings
     zenoh: ZenohSettings
-    dashboard: dict[str, Any]
-    teleop: dict[str, Any]
+    dashboard: Any  # dashboard.config.DashboardConfig (imported lazily, like hw)
+    teleop: Any  # ppf_driver.teleop.config.TeleopConfig
     arbitration: ArbitrationConfig = field(default_factory=ArbitrationConfig)
 
     @property
@@ -152,7 +157,15 @@ class DriverConfig:
             "undercarriage": self.hw.undercarriage.to_toml_table(),
             "controller": self.controller.to_toml_table(),
             "command_filter": {
-                f.name: getattr(self.command_filter, f.name) for f in fields(self.command_filter)
+                **{
+                    f.name: getattr(self.command_filter, f.name)
+                    for f in fields(self.command_filter)
+                },
+                # the old names, kept for one release
+                **{
+                    old: getattr(self.command_filter, new)
+                    for old, new in FilterConfig.RENAMED_KEYS.items()
+                },
             },
             "service": {
                 "rate_hz": self.service.rate_hz,
@@ -303,6 +316,20 @@ def _prediction_step(
         ) from err
 
 
+def _clients_from(doc: dict[str, Any], source: str) -> tuple[Any, Any]:
+    """[dashboard] and [teleop] as their typed configs (errors name the file)."""
+    from dashboard.config import DashboardConfig
+    from ppf_driver.teleop.config import TeleopConfig
+
+    try:
+        return (
+            DashboardConfig.from_toml_table(_table(doc, "dashboard", source)),
+            TeleopConfig.from_toml_table(_table(doc, "teleop", source)),
+        )
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from err
+
+
 def config_from_document(
     doc: dict[str, Any], source: str = "<config>", base: Path | None = None
 ) -> DriverConfig:
@@ -355,6 +382,7 @@ def config_from_document(
     controller = _prediction_step(controller, controller_table, service, source)
     estop = EstopSettings.from_table(_table(doc, "estop", source), f"{source}: estop")
     zenoh_settings = _zenoh_from(_table(doc, "zenoh", source), f"{source}: zenoh", base)
+    dashboard, teleop = _clients_from(doc, source)
     try:
         arbitration = ArbitrationConfig.from_mapping(_table(doc, "arbitration", source))
     except ConfigError as err:
@@ -368,8 +396,8 @@ def config_from_document(
         service=service,
         estop=estop,
         zenoh=zenoh_settings,
-        dashboard=_table(doc, "dashboard", source),
-        teleop=_table(doc, "teleop", source),
+        dashboard=dashboard,
+        teleop=teleop,
         arbitration=arbitration,
     )
 
@@ -377,12 +405,4 @@ def config_from_document(
 def load_config(path: str | Path | None = None) -> DriverConfig:
     """Load and validate a config file (default: the packaged Care-O-bot 3 profile)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read the config file: {err.strerror}") from err
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    return config_from_document(doc, str(p), p.parent)
+    return config_from_document(read_toml(p), str(p), p.parent)

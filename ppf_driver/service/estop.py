@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
+from ppf_driver.config_tables import renamed_keys
 from ppf_driver.errors import ConfigError
 from ppf_driver.service.codecs import ANONYMOUS_ESTOP, EstopCommand, log_safe, valid_source
 
@@ -63,18 +64,19 @@ class EstopSettings:
     release_stations: sources that may release a stop whoever engaged it.
     release_quiet_s: a release counts only this long (s) after the last engage message.
     deadman: stations whose silence engages the stop.
-    log_interval: s between two log lines of refused releases (the rest are counted).
+    log_interval_s: time between two log lines of refused releases (the rest are counted).
     """
 
     release_stations: tuple[str, ...] = ()
     release_quiet_s: float = 0.5
     deadman: tuple[DeadmanStation, ...] = ()
-    log_interval: float = 1.0
+    log_interval_s: float = 1.0
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], where: str = "estop") -> EstopSettings:
         """Build from the TOML table; every error names the key and the value."""
-        known = {"release_stations", "release_quiet_s", "deadman", "log_interval"}
+        table = renamed_keys(table, {"log_interval": "log_interval_s"}, where)
+        known = {"release_stations", "release_quiet_s", "deadman", "log_interval_s"}
         unknown = sorted(set(table) - known)
         if unknown:
             raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
@@ -85,7 +87,7 @@ class EstopSettings:
                 f"characters), got {stations!r}"
             )
         values: dict[str, float] = {}
-        for key in ("release_quiet_s", "log_interval"):
+        for key in ("release_quiet_s", "log_interval_s"):
             v = table.get(key, getattr(cls, key))
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ConfigError(f"{where}.{key}: expected a number > 0 (s), got {v!r}")
@@ -115,7 +117,7 @@ class EstopSettings:
                 )
             deadman.append(DeadmanStation(source, float(timeout)))
         return cls(
-            tuple(stations), values["release_quiet_s"], tuple(deadman), values["log_interval"]
+            tuple(stations), values["release_quiet_s"], tuple(deadman), values["log_interval_s"]
         )
 
     def summary(self) -> dict[str, Any]:
@@ -266,7 +268,7 @@ class EstopLatch:
     def _refuse(self, why: ReleaseRefusal, detail: str, now: float) -> None:
         self._refused[why] += 1
         log = self._refusal_logs[why]
-        if now - log.last_logged >= self.settings.log_interval:
+        if now - log.last_logged >= self.settings.log_interval_s:
             more = f" (+{log.suppressed} more since the last report)" if log.suppressed else ""
             _log.warning(
                 "e-stop release refused (%s, %d so far): %s%s",

@@ -14,7 +14,7 @@ invert_vx = true          # stick up reads negative on Linux: invert so up = for
 invert_vy = true          # stick left reads negative: invert so left = +vy
 invert_wz = true          # stick left reads negative: invert so left = +wz (CCW)
 deadzone = 0.1            # fraction of full deflection read as zero (0 .. 0.9)
-key_hold = 0.6            # s a key press keeps driving without a key repeat
+key_hold_s = 0.6          # s a key press keeps driving without a key repeat
 key_linear = 0.25         # m/s per key (w/s/a/d, arrows)
 key_angular = 0.5         # rad/s per key (q/e)
 """
@@ -22,12 +22,19 @@ key_angular = 0.5         # rad/s per key (q/e)
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
-from ppf_driver.config_tables import dataclass_from_table
+from ppf_driver.config_tables import (
+    Check,
+    check_fields,
+    dataclass_from_table,
+    flag,
+    integer,
+    number,
+    text,
+)
 from ppf_driver.errors import ConfigError
 
 
@@ -48,47 +55,16 @@ class TeleopConfig:
     invert_vy: bool = True
     invert_wz: bool = True
     deadzone: float = 0.1
-    key_hold: float = 0.6
+    key_hold_s: float = 0.6
     key_linear: float = 0.25
     key_angular: float = 0.5
 
+    #: Keys read under their old names for one release (with a deprecation warning).
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"key_hold": "key_hold_s"}
+
     def __post_init__(self) -> None:
         where = "teleop"
-        ranges = {
-            "rate_hz": (1.0, 200.0),
-            "max_linear": (0.0, 3.0),
-            "max_angular": (0.0, 6.0),
-            "deadzone": (0.0, 0.9),
-            "key_hold": (0.05, 5.0),
-            "key_linear": (0.0, 3.0),
-            "key_angular": (0.0, 6.0),
-        }
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in ranges:
-                low, high = ranges[f.name]
-                if (
-                    isinstance(value, bool)
-                    or not isinstance(value, int | float)
-                    or not math.isfinite(value)
-                    or not low <= value <= high
-                ):
-                    raise ConfigError(
-                        f"{where}.{f.name}: expected a number in [{low}, {high}], got {value!r}"
-                    )
-                object.__setattr__(self, f.name, float(value))
-            elif f.name.startswith("invert_"):
-                if not isinstance(value, bool):
-                    raise ConfigError(f"{where}.{f.name}: expected true or false, got {value!r}")
-            elif f.name == "device":
-                if not isinstance(value, str) or not value:
-                    raise ConfigError(f"{where}.device: expected a device path, got {value!r}")
-            else:  # integer indices and counts
-                low = 0
-                if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= 255:
-                    raise ConfigError(
-                        f"{where}.{f.name}: expected an integer in [0, 255], got {value!r}"
-                    )
+        check_fields(self, where, _CHECKS)
         if self.key_linear > self.max_linear or self.key_angular > self.max_angular:
             raise ConfigError(
                 f"{where}: key_linear {self.key_linear!r} / key_angular {self.key_angular!r} "
@@ -105,3 +81,23 @@ class TeleopConfig:
     ) -> TeleopConfig:
         """From a parsed ``[teleop]`` table (None: defaults); ConfigError naming key and value."""
         return dataclass_from_table(cls, table, where)
+
+
+_CHECKS: dict[str, Check] = {
+    "rate_hz": number(1.0, 200.0),
+    "max_linear": number(0.0, 3.0),
+    "max_angular": number(0.0, 6.0),
+    "stop_repeats": integer(0, 255),
+    "device": text(what="a device path"),
+    "deadman_button": integer(0, 255),
+    "axis_vx": integer(0, 255),
+    "axis_vy": integer(0, 255),
+    "axis_wz": integer(0, 255),
+    "invert_vx": flag,
+    "invert_vy": flag,
+    "invert_wz": flag,
+    "deadzone": number(0.0, 0.9),
+    "key_hold_s": number(0.05, 5.0),
+    "key_linear": number(0.0, 3.0),
+    "key_angular": number(0.0, 6.0),
+}

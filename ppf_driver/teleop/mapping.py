@@ -140,7 +140,7 @@ _KEY_AXES: Mapping[Key, tuple[float, float, float]] = {
 
 
 class KeyboardMapper:
-    """Keys -> twist. A terminal sends no key-up: a key counts as held until `key_hold` s pass
+    """Keys -> twist. A terminal sends no key-up: a key counts as held until `key_hold_s` s pass
     without a repeat of it. Keys combine (w + q: forward while turning). STOP releases all."""
 
     def __init__(self, config: TeleopConfig) -> None:
@@ -167,8 +167,8 @@ class KeyboardMapper:
             self._pressed[key] = now
 
     def twist(self, now: float) -> tuple[Twist, bool]:
-        """(twist, active) at time `now` (s); keys older than key_hold are released."""
-        hold = self.config.key_hold
+        """(twist, active) at time `now` (s); keys older than key_hold_s are released."""
+        hold = self.config.key_hold_s
         self._pressed = {k: t for k, t in self._pressed.items() if now - t <= hold}
         if not self._pressed:
             return ZERO, False

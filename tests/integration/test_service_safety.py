@@ -54,7 +54,7 @@ def test_silence_ramps_the_base_to_a_stop(rig: Rig) -> None:
     last_put = rig.drive(CRUISE, 0.3)
     stopped_at = _first_time(rig, lambda: _still(rig))
     ramp = math.hypot(CRUISE[0], CRUISE[1]) / cf.linear_accel
-    bound = cf.stale_timeout + ramp + STALE_MARGIN
+    bound = cf.stale_timeout_s + ramp + STALE_MARGIN
     took = stopped_at - last_put
     assert took <= bound, f"stopped {took:.3f} s after the last command (bound {bound:.3f} s)"
     # It was the stale timeout that stopped it, and it stays stopped.

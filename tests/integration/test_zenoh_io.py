@@ -359,7 +359,7 @@ def test_garbage_is_counted_and_never_passed_on(service: ZenohIO, client: PpfCli
 
 
 def test_json_command_through_filter_goes_stale(service: ZenohIO, client: PpfClient) -> None:
-    f = CommandFilter(FilterConfig(stale_timeout=0.5, linear_accel=1e6))
+    f = CommandFilter(FilterConfig(stale_timeout_s=0.5, linear_accel=1e6))
     command, at = receive_twist(service, lambda: client.send_twist(0.3, 0.0, 0.0))
     f.offer_twist(command, at)
     assert f.step(at + 0.1, 0.02).state is CommandState.ACTIVE

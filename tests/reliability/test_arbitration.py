@@ -83,7 +83,7 @@ def test_a_higher_input_overrides_a_lower_one_and_releases_it(rig: Rig) -> None:
 def test_a_rejected_sender_never_refreshes_the_stale_timer(make_rig: Callable[..., Rig]) -> None:
     """With the json input's timeout (2 s) above the stale timeout (0.5 s): the holder stops,
     bravo streams on; the base must stop on the stale timer and stand until the input is free."""
-    rig = make_rig(arbitration={"inputs": {"json": {"timeout": 2.0}}})
+    rig = make_rig(arbitration={"inputs": {"json": {"timeout_s": 2.0}}})
     first, second = (0.3, 0.0, 0.0), (0.0, 0.3, 0.0)
     a = ap.Sender(rig, "alpha", first)
     b = ap.Sender(rig, "bravo", second)

@@ -121,7 +121,7 @@ def test_source_counters_are_bounded() -> None:
 
 
 def test_timeout_and_priority_come_from_the_config() -> None:
-    arb = arbiter(json={"timeout": 2.0}, rmw={"priority": 60})
+    arb = arbiter(json={"timeout_s": 2.0}, rmw={"priority": 60})
     assert arb.offer(JSON, "a", 0.0).verdict is A
     assert arb.offer(JSON, "b", 1.9).verdict is C
     assert arb.offer(JSON, "b", 2.1).verdict is A
@@ -149,7 +149,7 @@ SENDERS = [
     (BRIDGE, "cdr-bridge"),
 ]
 PROPERTY_CONFIG = ArbitrationConfig(
-    inputs=tuple(replace(i, timeout=TIMEOUT) for i in DEFAULT_INPUTS)
+    inputs=tuple(replace(i, timeout_s=TIMEOUT) for i in DEFAULT_INPUTS)
 )
 
 
@@ -197,7 +197,7 @@ def test_properties(steps: list[tuple[int, int]]) -> None:
 
 def test_defaults_cover_every_input_of_the_service() -> None:
     cfg = ArbitrationConfig.from_mapping(None)
-    names = {i.name: (i.encoding, i.priority, i.timeout) for i in cfg.inputs}
+    names = {i.name: (i.encoding, i.priority, i.timeout_s) for i in cfg.inputs}
     assert names == {
         "teleop": (JSON, 100, 0.5),
         "json": (JSON, 50, 0.5),
@@ -213,14 +213,14 @@ def test_defaults_cover_every_input_of_the_service() -> None:
     ("table", "message"),
     [
         ({"enabled": "yes"}, "arbitration.enabled"),
-        ({"log_interval": 0}, "arbitration.log_interval"),
+        ({"log_interval_s": 0}, "arbitration.log_interval_s"),
         ({"max_sources": 0}, "arbitration.max_sources"),
         ({"colour": 1}, "unknown key(s) ['colour']"),
         ({"inputs": []}, "arbitration.inputs: expected a table"),
         ({"inputs": {"json": {"priority": "high"}}}, "arbitration.inputs.json.priority"),
         ({"inputs": {"json": {"priority": True}}}, "arbitration.inputs.json.priority"),
-        ({"inputs": {"json": {"timeout": -1}}}, "arbitration.inputs.json.timeout"),
-        ({"inputs": {"json": {"timeout": float("nan")}}}, "arbitration.inputs.json.timeout"),
+        ({"inputs": {"json": {"timeout_s": -1}}}, "arbitration.inputs.json.timeout"),
+        ({"inputs": {"json": {"timeout_s": float("nan")}}}, "arbitration.inputs.json.timeout"),
         ({"inputs": {"json": {"speed": 1}}}, "unknown key(s) ['speed']"),
         ({"inputs": {"json": {"encoding": "xml"}}}, "arbitration.inputs.json.encoding"),
         ({"inputs": {"new": {"priority": 3}}}, "needs `encoding` and `priority`"),
@@ -270,7 +270,7 @@ def test_the_service_config_reads_the_section() -> None:
 def test_a_conflict_is_logged_once_per_new_source_and_sanitised(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    arb = Arbiter(ArbitrationConfig(log_interval=1.0))
+    arb = Arbiter(ArbitrationConfig(log_interval_s=1.0))
     caplog.set_level(logging.INFO, logger="ppf_driver.service.arbitration")
     for k in range(100):  # a holds the input; b conflicts again and again
         arb.offer(JSON, "a", 0.02 * k)
@@ -336,7 +336,7 @@ _toml_values = st.recursive(
     max_leaves=10,
 )
 _input_tables = st.dictionaries(
-    st.sampled_from(["encoding", "priority", "timeout", "sources", "x"]),
+    st.sampled_from(["encoding", "priority", "timeout_s", "sources", "x"]),
     _toml_values | st.sampled_from(["json", "cdr-rmw", "cdr-bridge", 5, 0.5, ["a"]]),
     max_size=4,
 )
@@ -345,7 +345,7 @@ _input_tables = st.dictionaries(
 @settings(max_examples=300, deadline=None)
 @given(
     st.dictionaries(
-        st.sampled_from(["enabled", "log_interval", "max_sources", "inputs", "y"]),
+        st.sampled_from(["enabled", "log_interval_s", "max_sources", "inputs", "y"]),
         _toml_values
         | st.dictionaries(st.sampled_from(["json", "rmw", "new", ""]), _input_tables, max_size=3),
         max_size=4,

@@ -74,7 +74,7 @@ def test_latest_arrival_wins_regardless_of_offer_order() -> None:
 
 
 def test_stale_command_ramps_to_zero_after_timeout() -> None:
-    cfg = FilterConfig(stale_timeout=0.5, linear_accel=1.0)
+    cfg = FilterConfig(stale_timeout_s=0.5, linear_accel=1.0)
     f = CommandFilter(cfg)
     f.offer_twist(twist(0.4), 0.0)
     t, outs = run_until(f, 0.0, 0.48)  # ramp up at 1 m/s^2: 0.4 m/s after 0.4 s
@@ -92,7 +92,7 @@ def test_stale_command_ramps_to_zero_after_timeout() -> None:
 
 
 def test_configurable_stale_timeout() -> None:
-    f = CommandFilter(FilterConfig(stale_timeout=2.0, linear_accel=1e6))
+    f = CommandFilter(FilterConfig(stale_timeout_s=2.0, linear_accel=1e6))
     f.offer_twist(twist(0.2), 0.0)
     assert f.step(1.9, DT).state is CommandState.ACTIVE
     assert f.step(2.1, DT).state is CommandState.STALE
@@ -245,7 +245,7 @@ def test_reason_for_decoder_errors() -> None:
 
 
 def test_rejection_log_is_rate_limited(caplog: pytest.LogCaptureFixture) -> None:
-    f = CommandFilter(FilterConfig(log_interval=1.0))
+    f = CommandFilter(FilterConfig(log_interval_s=1.0))
     with caplog.at_level(logging.WARNING, logger="ppf_driver.service.command_filter"):
         for i in range(100):
             f.offer_twist(twist(math.nan), 10.0 + i * 0.001)
@@ -265,11 +265,11 @@ def test_step_needs_a_positive_dt() -> None:
 @pytest.mark.parametrize(
     "kwargs",
     [
-        {"stale_timeout": 0.0},
+        {"stale_timeout_s": 0.0},
         {"max_linear_speed": -1.0},
         {"linear_accel": math.nan},
         {"clamp_margin": -0.1},
-        {"stale_timeout": True},
+        {"stale_timeout_s": True},
     ],
 )
 def test_config_validation_names_the_key(kwargs: dict) -> None:
@@ -279,7 +279,7 @@ def test_config_validation_names_the_key(kwargs: dict) -> None:
 
 
 def test_config_from_mapping() -> None:
-    assert FilterConfig.from_mapping({"stale_timeout": 1.0}).stale_timeout == 1.0
+    assert FilterConfig.from_mapping({"stale_timeout_s": 1.0}).stale_timeout_s == 1.0
     with pytest.raises(ConfigError, match="stale_timout"):
         FilterConfig.from_mapping({"stale_timout": 1.0})
 

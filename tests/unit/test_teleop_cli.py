@@ -127,7 +127,7 @@ def test_keyboard_teleop_in_a_pty_drives_and_quits_with_zero(tmp_path: Path) -> 
     sub = listener.declare_subscriber("ppf/cmd_vel", on_sample)
     zfile = zenoh_loopback_file(tmp_path, free_port(), connect=[port])
     cfg = tmp_path / "teleop.toml"
-    cfg.write_text("[teleop]\nkey_linear = 0.2\nkey_angular = 0.4\nkey_hold = 0.5\n")
+    cfg.write_text("[teleop]\nkey_linear = 0.2\nkey_angular = 0.4\nkey_hold_s = 0.5\n")
     master, slave = pty.openpty()
     proc = subprocess.Popen(
         [

@@ -79,7 +79,7 @@ def test_keys_from_bytes() -> None:
 
 
 def test_keyboard_hold_and_release() -> None:
-    kb = KeyboardMapper(TeleopConfig(key_linear=0.2, key_angular=0.5, key_hold=0.5))
+    kb = KeyboardMapper(TeleopConfig(key_linear=0.2, key_angular=0.5, key_hold_s=0.5))
     assert kb.twist(0.0) == (ZERO, False)
     kb.press(Key.FORWARD, 0.0)
     kb.press(Key.ROTATE_LEFT, 0.1)

@@ -38,7 +38,7 @@ def write_config(tmp_path: Path, channel: str) -> Path:
     doc = tomllib.loads(DEFAULT_CONFIG_PATH.read_text())
     doc["bus"]["channel"] = f"socketcan:{channel}"
     doc["drives"].update(
-        pdo_answer_timeout_ms=300.0,
+        pdo_answer_timeout_s=0.3,
         pdo_max_missed=3,
         sdo_timeout_s=3.0,
         state_timeout_s=10.0,

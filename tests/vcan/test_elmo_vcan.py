@@ -49,7 +49,7 @@ def test_elmo_start_homing_cycle_fault_and_recovery_on_vcan0(vcan_channel: str) 
             "drive_heartbeat_timeout_ms": 3000,
             "host_heartbeat_timeout_ms": 3000,
             "pdo_max_missed": 20,
-            "pdo_answer_timeout_ms": 50.0,
+            "pdo_answer_timeout_s": 0.05,
         }
     )
     cfg = hw_config_from_dict(data, "vcan-elmo.toml")

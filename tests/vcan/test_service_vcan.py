@@ -129,7 +129,7 @@ def _service_overrides() -> dict[str, dict[str, object]]:
             "drive_heartbeat_timeout_ms": max(4000, round(5000 * PERIOD_S)),
             "pdo_max_missed": 3,
             # below the period: only the previous SYNC's answers are judged, once this old
-            "pdo_answer_timeout_ms": round(750.0 * PERIOD_S),
+            "pdo_answer_timeout_s": round(750.0 * PERIOD_S) / 1000.0,
         }
         service |= {"telemetry_divisor": 2}
         scale = max(1.0, PERIOD_S / 0.02)
