@@ -29,6 +29,7 @@ from hw import cia402_codec as c
 from hw import elmo_codec as e
 from hw.cia402 import Cia402Protocol
 from hw.config import ElmoConfig, HwConfig
+from hw.pacing import Deadlines
 from hw.protocol import ClockFn, IntArray, SendFn
 from hw.types import MotorState
 from ppf_driver.core import drive_rates_from_rolling
@@ -417,6 +418,8 @@ class ElmoProtocol(Cia402Protocol):
             ]
         searching = set(wheels)
         logger.info("homing steers %s at %.2f rad/s", [w + 1 for w in wheels], el.homing_rate)
+        # every homing cycle on absolute deadlines of HOMING_PERIOD_S (hw/pacing.py)
+        tick = Deadlines(HOMING_PERIOD_S, self.clock).wait
         try:
             # turn first, arm afterwards: a steer that starts on its switch leaves it, so the
             # event is the switch's edge in the search direction (CanCtrlPltfCOb3::initDrives)
@@ -425,7 +428,7 @@ class ElmoProtocol(Cia402Protocol):
             escape_until = self.clock() + el.homing_escape_s
             while self.clock() < escape_until:
                 self._homing_cycle(steer)
-                time.sleep(HOMING_PERIOD_S)
+                tick()
             for w in wheels:
                 self._raise_refused(w, posted[w], seq0)
             with self._lock:
@@ -438,7 +441,7 @@ class ElmoProtocol(Cia402Protocol):
                 self._homing_cycle(steer)
                 for w in sorted(searching):
                     self.send(self._cmd_ids[w], e.pack_query("HM", e.HomingIndex.ARM))
-                time.sleep(HOMING_PERIOD_S)
+                tick()
                 for w in sorted(searching):
                     self._raise_refused(w, posted[w], armed_at)
                 with self._lock:
@@ -457,8 +460,8 @@ class ElmoProtocol(Cia402Protocol):
             # the TPDOs after the event carry the new position: let two SYNCs pass
             for _ in range(3):
                 self._homing_cycle(np.zeros(m))
-                time.sleep(HOMING_PERIOD_S)
-            self._steer_to_zero(wheels, until, t0)
+                tick()
+            self._steer_to_zero(wheels, until, t0, tick)
         finally:
             for _ in range(2):
                 self._homing_cycle(np.zeros(m))
@@ -467,7 +470,9 @@ class ElmoProtocol(Cia402Protocol):
         self.homing_s = self.clock() - t0
         logger.info("homing done in %.2f s", self.homing_s)
 
-    def _steer_to_zero(self, wheels: list[int], until: float, t0: float) -> None:
+    def _steer_to_zero(
+        self, wheels: list[int], until: float, t0: float, tick: Callable[[], float]
+    ) -> None:
         """P-controller: rate = -gain * angle, but at most a third of the way to zero per cycle
         of the last cycle's duration (on a slow machine or bus the loop stays stable).
 
@@ -489,7 +494,7 @@ class ElmoProtocol(Cia402Protocol):
             if not rate.any():
                 for _ in range(SETTLE_CYCLES):
                     self._homing_cycle(np.zeros(m))
-                    time.sleep(HOMING_PERIOD_S)
+                    tick()
                 settled = self._steer_angles()
                 if all(abs(settled[w]) < el.homing_dead_band for w in wheels):
                     return
@@ -507,7 +512,7 @@ class ElmoProtocol(Cia402Protocol):
                 )
             t_cycle = self.clock()
             fresh = self._homing_cycle(rate)
-            time.sleep(HOMING_PERIOD_S)
+            tick()
             dt = max(HOMING_PERIOD_S, self.clock() - t_cycle)
             while not fresh and self.clock() <= until:  # stale positions: hold the steers
                 fresh = self._homing_cycle(np.zeros(m))
