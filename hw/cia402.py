@@ -71,10 +71,25 @@ class PdoLayout:
 class Cia402Protocol(DriveProtocol):
     """CiA 402 (drive profile) velocity control of all motors; see `hw.protocol.DriveProtocol`.
 
-    A CiA 402 variant with other feedback PDOs subclasses this and sets `layout` only.
+    A CiA 402 variant with other feedback PDOs subclasses this and sets `layout` only. A
+    protocol that shares the CANopen machinery (NMT, SDO, heartbeats, EMCY, the feedback
+    arrays) but speaks otherwise, like `hw.elmo.ElmoProtocol`, overrides the public
+    `DriveProtocol` methods and at most the `SUBCLASS_HOOKS` below; everything else here is
+    not an extension point (tests/unit/test_protocol_seam.py holds every registered subclass
+    to this).
     """
 
     layout: ClassVar[PdoLayout] = PdoLayout()
+
+    #: The private methods a subclass may override, each with its contract:
+    #: _configure(i): SDO set-up of motor i (before NMT start);
+    #: _on_tpdo1 / _on_tpdo2(i, can_id, data, timestamp): a feedback frame of motor i;
+    #: _on_heartbeat(i, state): a heartbeat of motor i (NMT state byte);
+    #: _motor_states(): the (N,) MotorState of the latest feedback (lock held);
+    #: _recover(deadline): the fault reset behind `recover` (supervision already off).
+    SUBCLASS_HOOKS: ClassVar[frozenset[str]] = frozenset(
+        {"_configure", "_on_tpdo1", "_on_tpdo2", "_on_heartbeat", "_motor_states", "_recover"}
+    )
 
     def __init__(self, config: HwConfig, send: SendFn, clock: ClockFn = time.monotonic):
         super().__init__(config, send, clock)
