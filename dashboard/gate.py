@@ -1,4 +1,6 @@
-"""Who may open the dashboard: the Host and Origin check and the optional token (issue 16).
+"""Who may open the dashboard: the Host and Origin check and the optional token.
+
+See docs/security.md, "The dashboard".
 
 Every HTTP request and websocket handshake to the dashboard's port passes `decide` first:
 

@@ -82,9 +82,9 @@ positive = number(0.0, lo_open=True)
 positive_as_given = number(0.0, lo_open=True, as_float=False)
 
 
-def integer(lo: int | None = None, hi: int | None = None) -> Check:
+def integer(lo: int | None = None, hi: int | None = None, *, unit: str = "") -> Check:
     """An integer (not true/false) within [lo, hi]."""
-    expected = f"an integer{_bounds(lo, hi, False)}"
+    expected = f"an integer{_bounds(lo, hi, False)}{f' {unit}' if unit else ''}"
 
     def check(value: Any, where: str) -> int:
         if (

@@ -52,7 +52,7 @@ __all__ = [
     "wrap_angle",
 ]
 
-# The controllers and the control chain (issue 3).
+# The controllers and the control chain (docs/controllers.md).
 from ppf_driver.core.base_controller import (
     BaseController,
     CycleCommand,

@@ -1,4 +1,6 @@
-"""The convergence matrix of issue 14: fig5 with one knob changed at a time.
+"""The convergence matrix (docs/controllers.md, "Convergence for every configuration").
+
+fig5 with one knob changed at a time.
 
 Each case runs the closed-loop fig5 study (3 s holds) with the horizon, the iteration count or
 the loop rate changed from the defaults; at a rate other than 50 Hz the prediction step follows

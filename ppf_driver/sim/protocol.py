@@ -1,4 +1,6 @@
-"""The tuning/evaluation protocol of the controller comparison (issue 14).
+"""The tuning/evaluation protocol of the controller comparison.
+
+See docs/controllers.md, "Tuning and the held-out comparison".
 
 Sequences: seeded random sequences of held (phi, theta) targets, each outside every zone
 (elliptic distance >= r_0 from every singular point, so every controller can reach it exactly),

@@ -38,7 +38,8 @@ def test_status_answers_configuration_health_and_drives(rig: Rig) -> None:
     assert cfg["bus"] == f"virtual:{rig.channel}"
     assert cfg["protocol"] == rig.protocol
     assert cfg["undercarriage"]["name"] == "care-o-bot-3"
-    assert cfg["command_filter"]["stale_timeout"] == 0.5
+    assert cfg["command_filter"]["stale_timeout_s"] == 0.5
+    assert cfg["command_filter"]["stale_timeout"] == 0.5  # the old name, for one release
     assert cfg["zenoh"]["prefix"] == "ppf"
 
     health = status["health"]

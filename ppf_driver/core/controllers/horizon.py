@@ -1,4 +1,6 @@
-"""The prediction model shared by MPC and PPF, and the receding-horizon descent (spec 3.2/3.3).
+"""The prediction model shared by MPC and PPF, and the receding-horizon descent.
+
+See docs/controllers.md.
 
 Explicit Euler over N steps of width h with virtual mass m, for p = (phi, theta):
 

@@ -1,4 +1,6 @@
-"""MPC: gradient descent on the PMP costates of a cost with a velocity penalty (spec 3.2).
+"""MPC: gradient descent on the PMP costates of a cost with a velocity penalty.
+
+See docs/controllers.md.
 
     L[k] = 1/2 k_p|dp[k]|^2 + 1/2 k_v|v[k]|^2 + 1/2 r|u[k]|^2 + sum_j U_j(p[k])
            + 1/2 k_v_star max(0, |v[k]| - v_max)^2                      (k = 0..N-1)

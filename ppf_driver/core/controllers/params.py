@@ -117,7 +117,7 @@ def _check(name: str) -> Check:
     (>= 0 for the weights and eta)."""
     if name in _INT_KEYS:
         lo, hi = RANGES[name]
-        return integer(int(lo), int(hi))
+        return integer(int(lo), int(hi), unit="(the tested range)")
     lo_open = name not in _NONNEGATIVE_KEYS
     if name in RANGES:
         lo, hi = RANGES[name]

@@ -1,6 +1,6 @@
-"""PF: the earlier potential-field controllers (spec 3.1 and the paper's eqs. 26-27).
+"""PF: the earlier potential-field controllers (the paper's eqs. 26-27; docs/controllers.md).
 
-PF (`pf`, spec 3.1): attraction and repulsion clipped together,
+PF (`pf`): attraction and repulsion clipped together,
 
     v_eq = F(p)/k_v;  v_bar = min(1, v_max/|v_eq|)*v_eq;  u = k_v*(v_bar - v)
 

@@ -1,4 +1,6 @@
-"""PPF: predictive potential fields with costate enforcement (spec 3.3, paper eqs. 37-43).
+"""PPF: predictive potential fields with costate enforcement (paper eqs. 37-43).
+
+See docs/controllers.md.
 
 The position costates get no source; each velocity costate servoes the predicted velocity
 towards the clipped equilibrium velocity of the predicted position:
