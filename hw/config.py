@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from hw import protocols
+from ppf_driver import config_tables as checks
 from ppf_driver.config_file import read_toml
 from ppf_driver.config_tables import renamed_keys
 from ppf_driver.core import MotorScaling, Undercarriage
@@ -226,22 +227,16 @@ class ConfigTable:
             raise ConfigError(f"{self.where(key)}: missing")
         return default
 
-    def integer(self, key: str, default: Any = dataclasses.MISSING, lo: int = 0, hi: int = 2**31):
-        value = self.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-            raise self.fail(key, value, f"expected an integer in [{lo}, {hi}]")
+    def integer(
+        self, key: str, default: Any = dataclasses.MISSING, lo: int = 0, hi: int = 2**31
+    ) -> int:
+        value: int = checks.integer(lo, hi)(self.get(key, default), self.where(key))
         return value
 
-    def number(self, key: str, default: Any = dataclasses.MISSING, positive: bool = True) -> float:
-        value = self.get(key, default)
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-            or (positive and value <= 0)
-        ):
-            raise self.fail(key, value, "expected a finite number > 0")
-        return float(value)
+    def number(self, key: str, default: Any = dataclasses.MISSING) -> float:
+        """A finite number > 0 (the shared validator `config_tables.positive`)."""
+        value: float = checks.positive(self.get(key, default), self.where(key))
+        return value
 
     def per_motor(self, key: str, m: int, kind: type, default: Any = dataclasses.MISSING) -> list:
         """A list of m values (one per wheel module) or one scalar for all."""

@@ -23,13 +23,12 @@ key (the `RENAMED_KEYS` of each table).
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from ppf_driver.config_file import read_toml
-from ppf_driver.config_tables import check_known_keys
+from ppf_driver.config_tables import Check, check_fields, check_known_keys, flag, integer, number
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
 from ppf_driver.core.controllers.params import RANGES, STUDY_ONLY
 from ppf_driver.core.stability import unstable_laws
@@ -60,6 +59,26 @@ _KNOWN_SECTIONS = {
 }
 
 
+_SERVICE_CHECKS: dict[str, Check] = {
+    "rate_hz": number(1.0, 1000.0, unit="Hz"),
+    "telemetry_divisor": integer(1),
+    "shutdown_zero_cycles": integer(1),
+    "start_timeout_s": number(0.0, lo_open=True, unit="s"),
+    "shutdown_max_s": number(0.0, lo_open=True, unit="s"),
+    "reset_timeout_s": number(0.0, lo_open=True, unit="s"),
+    "dashboard": flag,
+}
+
+
+def _state_dir(value: Any, where: str) -> str | None:
+    if value is not None and (not isinstance(value, str) or not value):
+        raise ConfigError(f"{where} = {value!r}: expected a directory path")
+    return value
+
+
+_SERVICE_CHECKS["state_dir"] = _state_dir
+
+
 @dataclass(frozen=True)
 class ServiceSettings:
     """[service]: the control loop and what it publishes.
@@ -84,6 +103,9 @@ class ServiceSettings:
     dashboard: bool = False
     state_dir: str | None = None
     reset_timeout_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        check_fields(self, "service", _SERVICE_CHECKS)
 
     @property
     def period_s(self) -> float:
@@ -198,14 +220,6 @@ def _table(doc: dict[str, Any], name: str, source: str) -> dict[str, Any]:
 def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSettings:
     check_known_keys(table, {f.name for f in fields(ServiceSettings)}, where)
     values = dict(table)
-    rate = values.get("rate_hz", ServiceSettings.rate_hz)
-    if (
-        isinstance(rate, bool)
-        or not isinstance(rate, int | float)
-        or not (math.isfinite(rate) and 1.0 <= rate <= 1000.0)
-    ):
-        raise ConfigError(f"{where}.rate_hz: expected a number in [1, 1000] Hz, got {rate!r}")
-    values["rate_hz"] = float(rate)
     kind = values.get("controller", ControllerKind.PPF.value)
     try:
         values["controller"] = (
@@ -220,26 +234,10 @@ def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSet
             "(ppf-driver simulate, benchmarks/), the service refuses it: it is not safe on "
             "arbitrary commands (docs/controllers.md); use 'ppf' or 'pf'"
         )
-    for key in ("telemetry_divisor", "shutdown_zero_cycles"):
-        v = values.get(key, getattr(ServiceSettings, key))
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"{where}.{key}: expected an integer >= 1, got {v!r}")
-    for key in ("start_timeout_s", "shutdown_max_s", "reset_timeout_s"):
-        v = values.get(key, getattr(ServiceSettings, key))
-        if (
-            isinstance(v, bool)
-            or not isinstance(v, int | float)
-            or not (math.isfinite(v) and v > 0)
-        ):
-            raise ConfigError(f"{where}.{key}: expected a number > 0 (s), got {v!r}")
-        values[key] = float(v)
-    dash = values.get("dashboard", False)
-    if not isinstance(dash, bool):
-        raise ConfigError(f"{where}.dashboard: expected true or false, got {dash!r}")
-    state_dir = values.get("state_dir")
-    if state_dir is not None and (not isinstance(state_dir, str) or not state_dir):
-        raise ConfigError(f"{where}.state_dir: expected a directory path, got {state_dir!r}")
-    return ServiceSettings(**values)
+    try:
+        return ServiceSettings(**values)
+    except ConfigError as err:
+        raise ConfigError(str(err).replace("service.", f"{where}.", 1)) from err
 
 
 def _zenoh_from(table: dict[str, Any], where: str, base: Path | None) -> ZenohSettings:
