@@ -118,6 +118,8 @@ class Cia402Protocol(DriveProtocol):
         self.malformed_frames = 0
         self._malformed_by_cob: dict[int, int] = {}
         self._rpdo_ids = [c.RPDO_BASE[0] + mc.node_id for mc in self.motors]
+        self._tpdo1_size = self.layout.tpdo1_size  # bound once: the receive path is hot
+        self._unpack_tpdo1 = self.layout.unpack_tpdo1
         self._sync_frame = b""
         self._hb_frame = bytes([c.NmtState.OPERATIONAL])
         self._hb_id = c.HEARTBEAT_BASE + config.bus.host_node_id
@@ -208,10 +210,10 @@ class Cia402Protocol(DriveProtocol):
 
     # ------------------------------------------------------------------ receive callbacks
     def _on_tpdo1(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
-        if len(data) < self.layout.tpdo1_size:
+        if len(data) < self._tpdo1_size:
             logger.warning("%s: TPDO1 0x%03X too short: %s", self._who(i), can_id, data.hex())
             return
-        pos, vel = self.layout.unpack_tpdo1(data)
+        pos, vel = self._unpack_tpdo1(data)
         with self._lock:
             if self._pos_count[i] == 0:
                 self._pos[i] = pos
