@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ppf_driver.config_file import read_toml
 from ppf_driver.config_tables import Check, check_fields, check_known_keys, flag, integer, number
@@ -36,6 +36,10 @@ from ppf_driver.errors import ConfigError
 from ppf_driver.service.arbitration import ArbitrationConfig
 from ppf_driver.service.command_filter import FilterConfig
 from ppf_driver.service.estop import EstopSettings
+
+if TYPE_CHECKING:
+    from dashboard.config import DashboardConfig
+    from ppf_driver.teleop.config import TeleopConfig
 
 log = logging.getLogger(__name__)
 
@@ -164,8 +168,8 @@ class DriverConfig:
     service: ServiceSettings
     estop: EstopSettings
     zenoh: ZenohSettings
-    dashboard: Any  # dashboard.config.DashboardConfig (imported lazily, like hw)
-    teleop: Any  # ppf_driver.teleop.config.TeleopConfig
+    dashboard: DashboardConfig  # imported when the config is built, like hw
+    teleop: TeleopConfig
     arbitration: ArbitrationConfig = field(default_factory=ArbitrationConfig)
 
     @property
@@ -314,7 +318,7 @@ def _prediction_step(
         ) from err
 
 
-def _clients_from(doc: dict[str, Any], source: str) -> tuple[Any, Any]:
+def _clients_from(doc: dict[str, Any], source: str) -> tuple[DashboardConfig, TeleopConfig]:
     """[dashboard] and [teleop] as their typed configs (errors name the file)."""
     from dashboard.config import DashboardConfig
     from ppf_driver.teleop.config import TeleopConfig
