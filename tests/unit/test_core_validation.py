@@ -133,8 +133,11 @@ def test_bad_argument_raises_value_error_naming_it(name: str, call: Callable[[],
     with pytest.raises(ValueError) as info:
         call()
     message = str(info.value)
-    assert re.match(rf"(.*: )?{re.escape(name)}\b", message) or re.search(
-        rf"\b{re.escape(name)}:", message
+    # "name: ...", "where: name ...", or the config validators' "table.name = value: ..."
+    assert (
+        re.match(rf"(.*: )?{re.escape(name)}\b", message)
+        or re.search(rf"\b{re.escape(name)}:", message)
+        or re.search(rf"\b{re.escape(name)} = ", message)
     ), message
 
 
