@@ -48,3 +48,13 @@ def load_undercarriage(path: str | Path) -> Any:
         raise
     except ValueError as err:
         raise ConfigError(str(err)) from err
+
+
+def table_of(path: str | Path | None, doc: dict[str, Any], section: str, parse: Any) -> Any:
+    """`parse(doc[section])` (None when absent), a ConfigError prefixed with the file's name."""
+    try:
+        return parse(doc.get(section))
+    except ConfigError as err:
+        if path is None:
+            raise
+        raise ConfigError(f"{path}: {err}") from err

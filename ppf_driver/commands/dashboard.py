@@ -54,9 +54,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
     """The DashboardConfig of the file's [dashboard] table with the options applied."""
     from dashboard.config import DashboardConfig
     from ppf_driver.commands.teleop import load_tables
+    from ppf_driver.config_file import table_of
 
     tables = load_tables(args.config)
-    config = DashboardConfig.from_toml_table(tables.get("dashboard"))
+    config = table_of(args.config, tables, "dashboard", DashboardConfig.from_toml_table)
     changes: dict[str, Any] = {}
     if args.host is not None:
         changes["host"] = args.host

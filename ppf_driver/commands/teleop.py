@@ -53,6 +53,7 @@ def load_tables(path: Path | None) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ppf_driver.config_file import table_of
     from ppf_driver.service.client import PpfClient
     from ppf_driver.service.zenoh_io import ZenohKeys
     from ppf_driver.teleop.config import TeleopConfig
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         tables = load_tables(args.config)
-        config = TeleopConfig.from_toml_table(tables.get("teleop"))
+        config = table_of(args.config, tables, "teleop", TeleopConfig.from_toml_table)
         prefix = args.prefix or (tables.get("dashboard") or {}).get("prefix", "ppf")
         keys = ZenohKeys(prefix=prefix)
         zconf = client_config(
