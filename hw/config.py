@@ -15,20 +15,24 @@ import dataclasses
 import enum
 import logging
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from hw import protocols
+from ppf_driver import config_tables as checks
+from ppf_driver.config_file import read_toml
+from ppf_driver.config_tables import renamed_keys
 from ppf_driver.core import MotorScaling, Undercarriage
 from ppf_driver.errors import ConfigError
 
 logger = logging.getLogger(__name__)
 
 
-class DriveProtocolKind(enum.Enum):
-    """Which drive protocol the motor controllers speak."""
+class DriveProtocolKind(enum.StrEnum):
+    """The drive protocols shipped with ppf-driver (each a `hw.protocols.PROTOCOLS` entry;
+    `DrivesConfig.protocol` is one of these, or the name of a protocol registered later)."""
 
     CIA402 = "cia402"
     ELMO = "elmo"
@@ -134,12 +138,12 @@ class DrivesConfig:
     drive quick-stops (0x6007 = 3) when the host's heartbeat is missing for that long.
     sdo_timeout_s: one SDO exchange. state_timeout_s: one CiA 402 state transition.
     pdo_max_missed: consecutive cycles a drive may miss its TPDOs before a fault (1: the
-    answer to a SYNC must arrive before the next cycle). pdo_answer_timeout_ms: an answer
-    counts as missing only once this long has passed since its SYNC (a loop that catches up
+    answer to a SYNC must arrive before the next cycle). pdo_answer_timeout_s: an answer
+    counts as missing only once this long (s) has passed since its SYNC (a loop that catches up
     after a stall sends cycles back to back; those do not judge the previous SYNC).
     """
 
-    protocol: DriveProtocolKind
+    protocol: str
     mode: OperationMode
     steer: tuple[MotorConfig, ...]
     drive: tuple[MotorConfig, ...]
@@ -147,8 +151,18 @@ class DrivesConfig:
     sdo_timeout_s: float = 0.2
     state_timeout_s: float = 0.5
     pdo_max_missed: int = 1
-    pdo_answer_timeout_ms: float = 4.0
-    elmo: ElmoConfig | None = None
+    pdo_answer_timeout_s: float = 0.004
+    options: object | None = None
+
+    @property
+    def pdo_answer_timeout_ms(self) -> float:
+        """pdo_answer_timeout_s in ms (the old name, for the callers not moved yet)."""
+        return self.pdo_answer_timeout_s * 1000.0
+
+    @property
+    def elmo(self) -> ElmoConfig | None:
+        """The Elmo options (protocol = "elmo"), else None."""
+        return self.options if isinstance(self.options, ElmoConfig) else None
 
     @property
     def motors(self) -> tuple[MotorConfig, ...]:
@@ -189,8 +203,9 @@ def parse_bus_spec(spec: object, *, where: str = "bus.channel") -> tuple[str, st
     return interface, channel
 
 
-class _Table:
-    """A TOML table with key access that raises ConfigError naming file, key and value."""
+class ConfigTable:
+    """A TOML table with key access that raises ConfigError naming file, key and value (the
+    reader a protocol's options parser gets, see `hw.protocols`)."""
 
     def __init__(self, source: str, name: str, data: Any):
         if not isinstance(data, dict):
@@ -212,22 +227,16 @@ class _Table:
             raise ConfigError(f"{self.where(key)}: missing")
         return default
 
-    def integer(self, key: str, default: Any = dataclasses.MISSING, lo: int = 0, hi: int = 2**31):
-        value = self.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-            raise self.fail(key, value, f"expected an integer in [{lo}, {hi}]")
+    def integer(
+        self, key: str, default: Any = dataclasses.MISSING, lo: int = 0, hi: int = 2**31
+    ) -> int:
+        value: int = checks.integer(lo, hi)(self.get(key, default), self.where(key))
         return value
 
-    def number(self, key: str, default: Any = dataclasses.MISSING, positive: bool = True) -> float:
-        value = self.get(key, default)
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-            or (positive and value <= 0)
-        ):
-            raise self.fail(key, value, "expected a finite number > 0")
-        return float(value)
+    def number(self, key: str, default: Any = dataclasses.MISSING) -> float:
+        """A finite number > 0 (the shared validator `config_tables.positive`)."""
+        value: float = checks.positive(self.get(key, default), self.where(key))
+        return value
 
     def per_motor(self, key: str, m: int, kind: type, default: Any = dataclasses.MISSING) -> list:
         """A list of m values (one per wheel module) or one scalar for all."""
@@ -254,7 +263,7 @@ class _Table:
             )
 
 
-def _bus_from_table(t: _Table) -> BusConfig:
+def _bus_from_table(t: ConfigTable) -> BusConfig:
     interface, channel = parse_bus_spec(t.get("channel"), where=t.where("channel"))
     bus = BusConfig(
         interface=interface,
@@ -266,7 +275,7 @@ def _bus_from_table(t: _Table) -> BusConfig:
     return bus
 
 
-def _host_node_id(t: _Table) -> int:
+def _host_node_id(t: ConfigTable) -> int:
     value = t.get("host_node_id", HOST_NODE_ID_DEFAULT)
     if value == 0 and not isinstance(value, bool):
         raise t.fail(
@@ -279,13 +288,20 @@ def _host_node_id(t: _Table) -> int:
     return int(t.integer("host_node_id", HOST_NODE_ID_DEFAULT, lo=1, hi=127))
 
 
-def _drives_from_table(t: _Table, m: int) -> DrivesConfig:
+#: [drives] keys read under their old names for one release: {old: (new, scale)}.
+RENAMED_DRIVES_KEYS: dict[str, str | tuple[str, float]] = {
+    "pdo_answer_timeout_ms": ("pdo_answer_timeout_s", 1e-3),
+}
+
+
+def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
     protocol_name = t.get("protocol", "cia402")
-    try:
-        protocol = DriveProtocolKind(protocol_name)
-    except ValueError:
-        known = [p.value for p in DriveProtocolKind]
-        raise t.fail("protocol", protocol_name, f"expected one of {known}") from None
+    entry = protocols.entry(protocol_name, where=t.where("protocol"))
+    protocol: str = (
+        DriveProtocolKind(protocol_name)
+        if protocol_name in {k.value for k in DriveProtocolKind}
+        else protocol_name
+    )
     mode_name = t.get("mode", "profile_velocity")
     try:
         mode = OperationMode[str(mode_name).upper()]
@@ -339,14 +355,16 @@ def _drives_from_table(t: _Table, m: int) -> DrivesConfig:
         sdo_timeout_s=t.number("sdo_timeout_s", 0.2),
         state_timeout_s=t.number("state_timeout_s", 0.5),
         pdo_max_missed=t.integer("pdo_max_missed", 1, lo=1, hi=1000),
-        pdo_answer_timeout_ms=t.number("pdo_answer_timeout_ms", 4.0),
-        elmo=_elmo_from_table(t, m, groups) if protocol is DriveProtocolKind.ELMO else None,
+        pdo_answer_timeout_s=t.number("pdo_answer_timeout_s", 0.004),
+        options=(None if entry.options is None else protocols.resolve(entry.options)(t, m, groups)),
     )
     t.check_unknown()
     return drives
 
 
-def _elmo_from_table(t: _Table, m: int, groups: dict[MotorKind, list[MotorConfig]]) -> ElmoConfig:
+def elmo_options_from_table(
+    t: ConfigTable, m: int, groups: dict[MotorKind, list[MotorConfig]]
+) -> ElmoConfig:
     """The Elmo-only keys of [drives] (only read when protocol = "elmo")."""
     homing = t.get("homing", True)
     if not isinstance(homing, bool):
@@ -407,8 +425,11 @@ def hw_config_from_dict(data: Mapping[str, Any], source: str = "<config>") -> Hw
             f"{source}: motors.steer_sign has {motors.num_wheels} entries, "
             f"undercarriage has {m} wheel modules"
         )
-    bus = _bus_from_table(_Table(source, "bus", data["bus"]))
-    drives = _drives_from_table(_Table(source, "drives", data["drives"]), m)
+    bus = _bus_from_table(ConfigTable(source, "bus", data["bus"]))
+    drives_table = data["drives"]
+    if isinstance(drives_table, Mapping):
+        drives_table = renamed_keys(drives_table, RENAMED_DRIVES_KEYS, f"{source}: drives")
+    drives = _drives_from_table(ConfigTable(source, "drives", drives_table), m)
     for mc in drives.motors:
         if bus.host_node_id == mc.node_id:
             raise ConfigError(
@@ -456,20 +477,12 @@ def load_hw_config(path_or_dict: str | Path | Mapping[str, Any]) -> HwConfig:
     if isinstance(path_or_dict, Mapping):
         return hw_config_from_dict(path_or_dict, "<dict>")
     path = Path(path_or_dict)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read the configuration: {err}") from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from err
-    cfg = hw_config_from_dict(data, str(path))
+    cfg = hw_config_from_dict(read_toml(path), str(path))
     logger.info(
         "%s: bus %s, %s drives (%s), nodes steer %s drive %s",
         path,
         cfg.bus.spec,
-        cfg.drives.protocol.value,
+        cfg.drives.protocol,
         cfg.drives.mode.name.lower(),
         [mc.node_id for mc in cfg.drives.steer],
         [mc.node_id for mc in cfg.drives.drive],

@@ -1,5 +1,7 @@
-"""The tuning/evaluation protocol of the controller comparison (issue 14), used by
+"""The tuning/evaluation protocol of the controller comparison, used by
 benchmarks/tune_controllers.py and tests/unit/test_protocol.py (so in testkit, not shipped).
+
+See docs/controllers.md, "Tuning and the held-out comparison".
 
 Sequences: seeded random sequences of held (phi, theta) targets, each outside every zone
 (elliptic distance >= r_0 from every singular point, so every controller can reach it exactly),

@@ -10,7 +10,6 @@ import argparse
 import logging
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -48,17 +47,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_tables(path: Path | None) -> dict[str, Any]:
     """The parsed TOML file (empty without one); ConfigError naming the file."""
-    if path is None:
-        return {}
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read: {err.strerror}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    from ppf_driver.config_file import read_tables
+
+    return read_tables(path)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ppf_driver.config_file import table_of
     from ppf_driver.service.client import PpfClient
     from ppf_driver.service.zenoh_io import ZenohKeys
     from ppf_driver.teleop.config import TeleopConfig
@@ -66,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         tables = load_tables(args.config)
-        config = TeleopConfig.from_toml_table(tables.get("teleop"))
+        config = table_of(args.config, tables, "teleop", TeleopConfig.from_toml_table)
         prefix = args.prefix or (tables.get("dashboard") or {}).get("prefix", "ppf")
         keys = ZenohKeys(prefix=prefix)
         zconf = client_config(

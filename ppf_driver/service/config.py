@@ -10,21 +10,25 @@ Sections and who parses them:
                                               state_dir)
     [estop]                                   ppf_driver.service.estop.EstopSettings
     [zenoh]                                   ZenohSettings (prefix, ROS 2 topic, config file)
-    [dashboard] [teleop]                      kept as tables for the dashboard and teleop
+    [dashboard]                               dashboard.config.DashboardConfig
+    [teleop]                                  ppf_driver.teleop.config.TeleopConfig
 
-Every error names the file, the key and the value.
+`load_config` is the one loader: `ppf_driver.config_file.read_toml` reads the file, and each
+section goes to its typed `from_table` / `from_toml_table`; the field checks are the shared
+validators of `ppf_driver.config_tables`. Every error names the file, the section and the key
+(and the value). Deprecated key names are read for one release with a warning naming the new
+key (the `RENAMED_KEYS` of each table).
 """
 
 from __future__ import annotations
 
 import logging
-import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ppf_driver.config_tables import check_known_keys
+from ppf_driver.config_file import read_toml
+from ppf_driver.config_tables import Check, check_fields, check_known_keys, flag, integer, number
 from ppf_driver.core.controllers import ControllerKind, ControllerParams
 from ppf_driver.core.controllers.params import RANGES, STUDY_ONLY
 from ppf_driver.core.stability import unstable_laws
@@ -32,6 +36,10 @@ from ppf_driver.errors import ConfigError
 from ppf_driver.service.arbitration import ArbitrationConfig
 from ppf_driver.service.command_filter import FilterConfig
 from ppf_driver.service.estop import EstopSettings
+
+if TYPE_CHECKING:
+    from dashboard.config import DashboardConfig
+    from ppf_driver.teleop.config import TeleopConfig
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +61,26 @@ _KNOWN_SECTIONS = {
     "teleop",
     "sim",
 }
+
+
+_SERVICE_CHECKS: dict[str, Check] = {
+    "rate_hz": number(1.0, 1000.0, unit="Hz"),
+    "telemetry_divisor": integer(1),
+    "shutdown_zero_cycles": integer(1),
+    "start_timeout_s": number(0.0, lo_open=True, unit="s"),
+    "shutdown_max_s": number(0.0, lo_open=True, unit="s"),
+    "reset_timeout_s": number(0.0, lo_open=True, unit="s"),
+    "dashboard": flag,
+}
+
+
+def _state_dir(value: Any, where: str) -> str | None:
+    if value is not None and (not isinstance(value, str) or not value):
+        raise ConfigError(f"{where} = {value!r}: expected a directory path")
+    return value
+
+
+_SERVICE_CHECKS["state_dir"] = _state_dir
 
 
 @dataclass(frozen=True)
@@ -79,6 +107,9 @@ class ServiceSettings:
     dashboard: bool = False
     state_dir: str | None = None
     reset_timeout_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        check_fields(self, "service", _SERVICE_CHECKS)
 
     @property
     def period_s(self) -> float:
@@ -137,8 +168,8 @@ class DriverConfig:
     service: ServiceSettings
     estop: EstopSettings
     zenoh: ZenohSettings
-    dashboard: dict[str, Any]
-    teleop: dict[str, Any]
+    dashboard: DashboardConfig  # imported when the config is built, like hw
+    teleop: TeleopConfig
     arbitration: ArbitrationConfig = field(default_factory=ArbitrationConfig)
 
     @property
@@ -152,7 +183,15 @@ class DriverConfig:
             "undercarriage": self.hw.undercarriage.to_toml_table(),
             "controller": self.controller.to_toml_table(),
             "command_filter": {
-                f.name: getattr(self.command_filter, f.name) for f in fields(self.command_filter)
+                **{
+                    f.name: getattr(self.command_filter, f.name)
+                    for f in fields(self.command_filter)
+                },
+                # the old names, kept for one release
+                **{
+                    old: getattr(self.command_filter, new)
+                    for old, new in FilterConfig.RENAMED_KEYS.items()
+                },
             },
             "service": {
                 "rate_hz": self.service.rate_hz,
@@ -162,7 +201,7 @@ class DriverConfig:
             "estop": self.estop.summary(),
             "arbitration": self.arbitration.to_dict(),
             "bus": self.hw.bus.spec if hasattr(self.hw.bus, "spec") else str(self.hw.bus),
-            "protocol": self.hw.drives.protocol.value,
+            "protocol": str(self.hw.drives.protocol),
             "zenoh": {
                 "prefix": self.zenoh.prefix,
                 "ros_topic": self.zenoh.ros_topic,
@@ -185,14 +224,6 @@ def _table(doc: dict[str, Any], name: str, source: str) -> dict[str, Any]:
 def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSettings:
     check_known_keys(table, {f.name for f in fields(ServiceSettings)}, where)
     values = dict(table)
-    rate = values.get("rate_hz", ServiceSettings.rate_hz)
-    if (
-        isinstance(rate, bool)
-        or not isinstance(rate, int | float)
-        or not (math.isfinite(rate) and 1.0 <= rate <= 1000.0)
-    ):
-        raise ConfigError(f"{where}.rate_hz: expected a number in [1, 1000] Hz, got {rate!r}")
-    values["rate_hz"] = float(rate)
     kind = values.get("controller", ControllerKind.PPF.value)
     try:
         values["controller"] = (
@@ -207,26 +238,10 @@ def service_settings_from_table(table: dict[str, Any], where: str) -> ServiceSet
             "(ppf-driver simulate, benchmarks/), the service refuses it: it is not safe on "
             "arbitrary commands (docs/controllers.md); use 'ppf' or 'pf'"
         )
-    for key in ("telemetry_divisor", "shutdown_zero_cycles"):
-        v = values.get(key, getattr(ServiceSettings, key))
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"{where}.{key}: expected an integer >= 1, got {v!r}")
-    for key in ("start_timeout_s", "shutdown_max_s", "reset_timeout_s"):
-        v = values.get(key, getattr(ServiceSettings, key))
-        if (
-            isinstance(v, bool)
-            or not isinstance(v, int | float)
-            or not (math.isfinite(v) and v > 0)
-        ):
-            raise ConfigError(f"{where}.{key}: expected a number > 0 (s), got {v!r}")
-        values[key] = float(v)
-    dash = values.get("dashboard", False)
-    if not isinstance(dash, bool):
-        raise ConfigError(f"{where}.dashboard: expected true or false, got {dash!r}")
-    state_dir = values.get("state_dir")
-    if state_dir is not None and (not isinstance(state_dir, str) or not state_dir):
-        raise ConfigError(f"{where}.state_dir: expected a directory path, got {state_dir!r}")
-    return ServiceSettings(**values)
+    try:
+        return ServiceSettings(**values)
+    except ConfigError as err:
+        raise ConfigError(str(err).replace("service.", f"{where}.", 1)) from err
 
 
 def _zenoh_from(table: dict[str, Any], where: str, base: Path | None) -> ZenohSettings:
@@ -303,6 +318,20 @@ def _prediction_step(
         ) from err
 
 
+def _clients_from(doc: dict[str, Any], source: str) -> tuple[DashboardConfig, TeleopConfig]:
+    """[dashboard] and [teleop] as their typed configs (errors name the file)."""
+    from dashboard.config import DashboardConfig
+    from ppf_driver.teleop.config import TeleopConfig
+
+    try:
+        return (
+            DashboardConfig.from_toml_table(_table(doc, "dashboard", source)),
+            TeleopConfig.from_toml_table(_table(doc, "teleop", source)),
+        )
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from err
+
+
 def config_from_document(
     doc: dict[str, Any], source: str = "<config>", base: Path | None = None
 ) -> DriverConfig:
@@ -356,6 +385,7 @@ def config_from_document(
     controller = _prediction_step(controller, controller_table, service, source)
     estop = EstopSettings.from_table(_table(doc, "estop", source), f"{source}: estop")
     zenoh_settings = _zenoh_from(_table(doc, "zenoh", source), f"{source}: zenoh", base)
+    dashboard, teleop = _clients_from(doc, source)
     try:
         arbitration = ArbitrationConfig.from_mapping(_table(doc, "arbitration", source))
     except ConfigError as err:
@@ -369,8 +399,8 @@ def config_from_document(
         service=service,
         estop=estop,
         zenoh=zenoh_settings,
-        dashboard=_table(doc, "dashboard", source),
-        teleop=_table(doc, "teleop", source),
+        dashboard=dashboard,
+        teleop=teleop,
         arbitration=arbitration,
     )
 
@@ -378,12 +408,4 @@ def config_from_document(
 def load_config(path: str | Path | None = None) -> DriverConfig:
     """Load and validate a config file (default: the packaged Care-O-bot 3 profile)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read the config file: {err.strerror}") from err
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    return config_from_document(doc, str(p), p.parent)
+    return config_from_document(read_toml(p), str(p), p.parent)

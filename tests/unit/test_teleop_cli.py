@@ -210,7 +210,7 @@ def _drain(fd: int, output: bytearray) -> None:
 def keyboard(tmp_path: Path, listen: Callable[[str], tuple[Received, Path]]) -> Iterator[Keyboard]:
     received, zfile = listen("ppf/cmd_vel")
     cfg = tmp_path / "teleop.toml"
-    cfg.write_text("[teleop]\nkey_linear = 0.2\nkey_angular = 0.4\nkey_hold = 0.5\n")
+    cfg.write_text("[teleop]\nkey_linear = 0.2\nkey_angular = 0.4\nkey_hold_s = 0.5\n")
     master, slave = pty.openpty()
     args = ["--keyboard", "--config", str(cfg), "--zenoh-config", str(zfile), "--duration", "60"]
     proc = subprocess.Popen(

@@ -50,7 +50,7 @@ def _config(channel: str) -> HwConfig:
             "drive_heartbeat_timeout_ms": 3000,
             "host_heartbeat_timeout_ms": 3000,
             "pdo_max_missed": 20,
-            "pdo_answer_timeout_ms": 50.0,
+            "pdo_answer_timeout_s": 0.05,
         }
     )
     return hw_config_from_dict(data, "vcan-elmo.toml")
