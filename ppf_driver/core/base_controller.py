@@ -14,6 +14,11 @@
 
 `limits=None` with `unlimited=True` runs the chain without the limits (for comparisons).
 
+Backend (`params.backend`, `ppf_driver.core.backend`): numpy runs the functions named above;
+compiled runs their numba twins (`ppf_driver.core.compiled`: the PPF step, the Jacobian, the
+limits block, the wheel-module block, the disagreement), compiled or loaded from numba's
+cache in the constructor (`startup_compile_s`), so no cycle waits for a compiler.
+
 Pure: no clock, no I/O; dt is passed in. Angles rad, rates rad/s, rho and twist m/s (wz rad/s).
 The steering targets come from the ICM direction (rho = +1), so a reversal (rho changing
 sign through zero, the antipode) and a stop (rho = 0) keep every wheel where it is.
@@ -24,12 +29,15 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.backend import resolve_backend
 from ppf_driver.core.controllers import (
+    ControllerBackend,
     ControllerKind,
     ControllerParams,
     IcmController,
@@ -167,6 +175,24 @@ class BaseController:
         self.limits: MotionLimits | None = (
             None if unlimited else (limits or MotionLimits.from_undercarriage(undercarriage))
         )
+        #: NUMPY or COMPILED (`params.backend` resolved); compile time at start-up (s).
+        self.backend = resolve_backend(params.backend)
+        self.startup_compile_s = 0.0
+        # the compiled module and its constant holders (compiled backend only)
+        self._k: Any = None
+        self._climits: Any = None
+        self._cwheels: Any = None
+        if self.backend is ControllerBackend.COMPILED:
+            from ppf_driver.core import compiled
+
+            self.startup_compile_s = compiled.warm_up(undercarriage, params)
+            self._k = compiled
+            if kind is ControllerKind.PPF:
+                self.controller = compiled.CompiledPpfController(self.zones, params)
+            self._climits = (
+                None if self.limits is None else compiled.CompiledLimits(undercarriage, self.limits)
+            )
+            self._cwheels = compiled.CompiledWheels(undercarriage)
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
         # After a reset from angles that agree on no ICM the wheels stay where they are until
@@ -244,7 +270,10 @@ class BaseController:
         it and its antipode (a zero-rho target keeps the ICM). Without it the target is taken
         as given (the paper's Fig. 5 study steers (phi, theta) directly)."""
         uc = self.undercarriage
+        k = self._k
         meas = as_finite_array(steer_measured, "steer_measured", (uc.num_wheels,))
+        if k is not None:  # the kernels' type: a writable contiguous float64 array
+            meas = np.array(meas, dtype=np.float64)
         step_dt = as_positive_float(dt, "dt")
         target = as_finite_array(target_icm, "target_icm", (3,))
         target = target.copy()
@@ -286,23 +315,46 @@ class BaseController:
             cap = LATERAL_SLIP_ALLOWED / max(self._side_slip_per_rho, 1e-12)
             rho_cmd = float(np.clip(target[0], -cap, cap))
             agreement = 1.0 if target[0] == 0.0 else abs(rho_cmd / target[0])
-            rho, rho_rate = self.rho_law.step(
-                rho_cmd,
-                step_dt,
-                max_rate=rho_rate_limit(uc, lim, p_new),
-                max_jerk=lim.rho_jerk,
+            max_rate = (
+                rho_rate_limit(uc, lim, p_new)
+                if k is None
+                else self._climits.rho_rate_limit(float(p_new[0]), float(p_new[1]))
             )
-        jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+            rho, rho_rate = self.rho_law.step(
+                rho_cmd, step_dt, max_rate=max_rate, max_jerk=lim.rho_jerk
+            )
+        if k is None:
+            jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+        else:
+            jac = k.steer_rate_jacobian_k(uc.steer_axes, uc.d_max, p_new[0], p_new[1])
         limited = False
         if lim is not None:
-            bounds = icm_velocity_bounds(uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt)
-            speed = float(np.hypot(v_new[0], v_new[1]))
-            cap = curvature_speed_cap(uc, lim, p_new, v_new)
-            v_want = v_new * (cap / speed) if speed > cap else v_new
-            v_lim, _ = project_velocity(bounds, v_want)
+            if k is None:
+                bounds = icm_velocity_bounds(
+                    uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt
+                )
+                speed = float(np.hypot(v_new[0], v_new[1]))
+                cap = curvature_speed_cap(uc, lim, p_new, v_new)
+                v_want = v_new * (cap / speed) if speed > cap else v_new
+                v_lim, _ = project_velocity(bounds, v_want)
+            else:
+                v_lim = self._climits.velocity(
+                    float(p_new[0]),
+                    float(p_new[1]),
+                    jac,
+                    self._demand,
+                    rho,
+                    rho_rate,
+                    step_dt,
+                    v_new,
+                )
             limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
             v_new = v_lim
         self._p, self._v = p_new, v_new
+        if k is not None:
+            return self._finish_compiled(
+                target, meas, step_dt, result, p_new, v_new, jac, rho, rho_rate, agreement, limited
+            )
 
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
         direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
@@ -375,6 +427,94 @@ class BaseController:
             icm_measured=icm_meas,
             steer_inconsistency=float(inconsistency),
             icm_disagreement=float(icm_disagreement(p_new, icm_meas)),
+            limited=limited,
+        )
+
+    def _finish_compiled(
+        self,
+        target: FloatArray,
+        meas: FloatArray,
+        step_dt: float,
+        result: IcmStep,
+        p_new: FloatArray,
+        v_new: FloatArray,
+        jac: FloatArray,
+        rho: float,
+        rho_rate: float,
+        agreement: float,
+        limited: bool,
+    ) -> CycleCommand:
+        """The rest of `step_icm` (wheels from the ICM direction on) with the compiled
+        kernels: the same steps in the same order."""
+        uc = self.undercarriage
+        k = self._k
+        lim = self.limits
+        direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
+        hold = bool(self._hold_wheels and target[0] == 0.0 and rho == 0.0)
+        if not hold:
+            self._hold_wheels = False
+        demand = k.demand_k(jac, float(v_new[0]), float(v_new[1]))
+        if lim is None:
+            now = meas
+            ff = ff_prev = np.zeros_like(meas)
+            mid_twist = np.zeros(3)
+        else:
+            now = meas + lim.measurement_lead * self._steer_rate_cmd
+            ff, ff_prev = demand, self._demand
+            mid = np.array([rho + 0.5 * step_dt * rho_rate, *(p_new + 0.5 * step_dt * v_new)])
+            mid_twist = twist_from_icm(mid, uc.d_max)
+        steer_target, unit_rolling, servo, rolling, self._side_slip_per_rho = self._cwheels.step(
+            direction,
+            self._steer_target,
+            meas,
+            now,
+            self._steer_rate_cmd,
+            ff,
+            ff_prev,
+            step_dt,
+            hold,
+            mid_twist,
+        )
+        if self._hold_wheels:
+            rolling = np.zeros_like(meas)
+        elif lim is None:
+            rolling = rho * unit_rolling
+        scale = desaturation_scale(uc, rolling)
+        if scale < 1.0 and lim is not None:
+            rho = float(mid[0]) * scale
+            rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
+            self.rho_law.rho, self.rho_law.rate = rho, rho_rate
+            rolling = rolling * scale
+        elif scale < 1.0:
+            self.rho_law.scale(scale)
+            rho, rho_rate = self.rho_law.rho, self.rho_law.rate
+            rolling = rolling * scale
+        icm = np.array([rho, p_new[0], p_new[1]])
+        self._steer_target = steer_target
+        self._steer_rate_cmd = servo
+        self._demand = demand
+        icm_meas, inconsistency = icm_fit(uc, meas)
+        predicted = result.predicted.copy()
+        predicted[:, 0] = wrap_angle(predicted[:, 0])
+        return CycleCommand(
+            target_icm=target,
+            icm=icm,
+            icm_rate=np.array([rho_rate, v_new[0], v_new[1]]),
+            twist=twist_from_icm(icm, uc.d_max),
+            predicted=predicted,
+            steer_target=steer_target.copy(),
+            steer_rate_demand=demand,
+            steer_rate_cmd=servo.copy(),
+            rolling_cmd=rolling,
+            drive_rate_cmd=drive_rates_from_rolling(uc, rolling, servo),
+            desaturation=float(scale),
+            steer_error=wrap_angle(steer_target - meas),
+            agreement_scale=float(agreement),
+            icm_measured=icm_meas,
+            steer_inconsistency=float(inconsistency),
+            icm_disagreement=k.icm_disagreement_k(
+                float(p_new[0]), float(p_new[1]), float(icm_meas[0]), float(icm_meas[1])
+            ),
             limited=limited,
         )
 

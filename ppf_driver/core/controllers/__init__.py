@@ -14,7 +14,11 @@ from ppf_driver.core.controllers.horizon import (
     reversed_cumsum,
 )
 from ppf_driver.core.controllers.mpc import MpcController, mpc_cost, mpc_gradient
-from ppf_driver.core.controllers.params import ControllerKind, ControllerParams
+from ppf_driver.core.controllers.params import (
+    ControllerBackend,
+    ControllerKind,
+    ControllerParams,
+)
 from ppf_driver.core.controllers.pf import ClassicPfController, PfController
 from ppf_driver.core.controllers.ppf import PpfController, ppf_direction
 from ppf_driver.core.controllers.rho import RhoLaw
@@ -39,6 +43,7 @@ def make_controller(
 
 __all__ = [
     "ClassicPfController",
+    "ControllerBackend",
     "ControllerKind",
     "ControllerParams",
     "DescentMonitor",

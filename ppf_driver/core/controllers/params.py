@@ -23,6 +23,16 @@ class ControllerKind(enum.Enum):
     PPF = "ppf"
 
 
+class ControllerBackend(enum.Enum):
+    """How the cycle's hot recurrences run: `numpy` (the reference), `compiled` (numba
+    twins of the same math, `ppf_driver.core.compiled`; needs numba) or `auto` (compiled
+    where numba imports, else numpy). See `ppf_driver.core.backend`."""
+
+    AUTO = "auto"
+    NUMPY = "numpy"
+    COMPILED = "compiled"
+
+
 _INT_KEYS = frozenset({"horizon", "iterations"})
 _NONNEGATIVE_KEYS = frozenset({"r", "mpc_r", "k_v_star", "eta"})
 
@@ -57,7 +67,8 @@ class ControllerParams:
     (elliptic distance with axes a, b in rad; potential eta*(1/r - 1/r_0)^2 inside r_0).
     MPC and PPF: horizon (steps), iterations (descent steps per control step), h (prediction
     step, s). PPF: alpha (step width), r (input weight). MPC: mpc_alpha, mpc_r and k_v_star (the
-    penalty on |v| above v_max). rho law: rho_stiffness, rho_damping, rho_mass.
+    penalty on |v| above v_max). rho law: rho_stiffness, rho_damping, rho_mass. backend: how
+    the cycle runs (`ControllerBackend`; TOML: "auto", "numpy" or "compiled").
     """
 
     k_p: float = 16.0
@@ -79,10 +90,22 @@ class ControllerParams:
     rho_stiffness: float = 16.0
     rho_damping: float = 4.0
     rho_mass: float = 0.2
+    backend: ControllerBackend = ControllerBackend.AUTO
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "backend":
+                if not isinstance(value, ControllerBackend):
+                    try:
+                        value = ControllerBackend(value)
+                    except ValueError:
+                        choices = [b.value for b in ControllerBackend]
+                        raise ValueError(
+                            f"backend: expected one of {choices}, got {value!r}"
+                        ) from None
+                object.__setattr__(self, f.name, value)
+                continue
             if f.name in _INT_KEYS:
                 lo, hi = RANGES[f.name]
                 if isinstance(value, bool) or not isinstance(value, int):
@@ -120,8 +143,11 @@ class ControllerParams:
         return ControllerParams(**table)
 
     def to_toml_table(self) -> dict[str, Any]:
-        """Plain TOML values: ints for horizon/iterations, floats for the rest."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """Plain TOML values: ints for horizon/iterations, the backend's name, floats for the
+        rest."""
+        table = {f.name: getattr(self, f.name) for f in fields(self)}
+        table["backend"] = self.backend.value
+        return table
 
     @classmethod
     def from_toml_table(
