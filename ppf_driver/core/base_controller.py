@@ -463,7 +463,8 @@ class BaseController:
             ff, ff_prev = demand, self._demand
             mid = np.array([rho + 0.5 * step_dt * rho_rate, *(p_new + 0.5 * step_dt * v_new)])
             mid_twist = twist_from_icm(mid, uc.d_max)
-        steer_target, unit_rolling, servo, rolling, self._side_slip_per_rho = self._cwheels.step(
+        wheels = self._cwheels
+        steer_target, unit_rolling, servo, rolling, steer_error, side = wheels.step(
             direction,
             self._steer_target,
             meas,
@@ -475,11 +476,12 @@ class BaseController:
             hold,
             mid_twist,
         )
+        self._side_slip_per_rho = side
         if self._hold_wheels:
             rolling = np.zeros_like(meas)
         elif lim is None:
             rolling = rho * unit_rolling
-        scale = desaturation_scale(uc, rolling)
+        scale = k.desaturation_k(rolling, uc.max_drive_rate)
         if scale < 1.0 and lim is not None:
             rho = float(mid[0]) * scale
             rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
@@ -493,22 +495,20 @@ class BaseController:
         self._steer_target = steer_target
         self._steer_rate_cmd = servo
         self._demand = demand
-        icm_meas, inconsistency = icm_fit(uc, meas)
-        predicted = result.predicted.copy()
-        predicted[:, 0] = wrap_angle(predicted[:, 0])
+        icm_meas, inconsistency = wheels.icm_fit(meas)
         return CycleCommand(
             target_icm=target,
             icm=icm,
             icm_rate=np.array([rho_rate, v_new[0], v_new[1]]),
             twist=twist_from_icm(icm, uc.d_max),
-            predicted=predicted,
+            predicted=k.wrap_column_k(result.predicted),
             steer_target=steer_target.copy(),
             steer_rate_demand=demand,
             steer_rate_cmd=servo.copy(),
             rolling_cmd=rolling,
-            drive_rate_cmd=drive_rates_from_rolling(uc, rolling, servo),
+            drive_rate_cmd=k.drive_rates_k(rolling, servo, uc.drive_coupling_factor),
             desaturation=float(scale),
-            steer_error=wrap_angle(steer_target - meas),
+            steer_error=steer_error,
             agreement_scale=float(agreement),
             icm_measured=icm_meas,
             steer_inconsistency=float(inconsistency),

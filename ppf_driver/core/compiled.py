@@ -24,6 +24,10 @@ they are read from the numpy objects, so a change to how they are built reaches 
                              wheel_modules.steer_servo_step (with feed-forward),
                              lateral_slip, rolling_for_headings, desaturation_scale
     icm_disagreement_k       slip.icm_disagreement (one pair)
+    icm_rows_k, icm_fit_k    slip.icm_fit of one set of angles, before and after numpy's SVD
+    wrap_column_k            angles.wrap_angle of the plan's phi column
+    desaturation_k           wheel_modules.desaturation_scale
+    drive_rates_k            wheel_modules.drive_rates_from_rolling
     demand_k                 the eq. 4 demand of BaseController.step_icm
 
 `CompiledPpfController` is `PpfController` with `ppf_iterate`/`ppf_finish_terms` as its
@@ -730,7 +734,8 @@ def wheels_k(
     those headings under the twist `mid` (rolling_for_headings), desaturated
     (desaturation_scale) with the drive rates (drive_rates_from_rolling).
 
-    out (5, M): steer_target, unit_rolling, servo, rolling for the headings, heading.
+    out (6, M): steer_target, unit_rolling, servo, rolling for the headings, heading, and
+    the steering error wrap(steer_target - meas).
     Returns the largest side slip per m/s of rho."""
     m = axes.shape[0]
     t0, t1, t2 = direction[0], direction[1], direction[2]
@@ -771,6 +776,7 @@ def wheels_k(
         mx = mid[0] - mid[2] * axes[i, 1]
         my = mid[1] + mid[2] * axes[i, 0]
         out[3, i] = (mx * math.cos(heading) + my * math.sin(heading) + mid[2] * offset) / radius
+        out[5, i] = _wrap(out[0, i] - meas[i])
     return side
 
 
@@ -778,13 +784,89 @@ def wheels_k(
 def icm_disagreement_k(a0: float, a1: float, b0: float, b1: float) -> float:
     """slip.icm_disagreement of one pair of (phi, theta)."""
     ca = math.cos(a1)
+    ax = ca * math.cos(a0)
+    ay = ca * math.sin(a0)
+    az = math.sin(a1)
     cb = math.cos(b1)
-    dot = abs(
-        ca * math.cos(a0) * (cb * math.cos(b0))
-        + ca * math.sin(a0) * (cb * math.sin(b0))
-        + math.sin(a1) * math.sin(b1)
-    )
-    return math.acos(min(max(dot, 0.0), 1.0))
+    bx = cb * math.cos(b0)
+    by = cb * math.sin(b0)
+    bz = math.sin(b1)
+    dot = abs(ax * bx + ay * by + az * bz)
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), dot)
+
+
+@_jit
+def icm_rows_k(axes: FloatArray, d_max: float, steer: FloatArray) -> FloatArray:
+    """The (M, 3) rows of slip.icm_fit (one heading equation per wheel)."""
+    m = axes.shape[0]
+    rows = np.empty((m, 3))
+    for i in range(m):
+        c = math.cos(steer[i])
+        sn = math.sin(steer[i])
+        rows[i, 0] = sn
+        rows[i, 1] = -c
+        rows[i, 2] = (-axes[i, 1] * sn - axes[i, 0] * c) / d_max
+    return rows
+
+
+@_jit
+def icm_fit_k(
+    axes: FloatArray, d_max: float, steer: FloatArray, null: FloatArray, out: FloatArray
+) -> None:
+    """The rest of slip.icm_fit from the SVD null vector `null` (3,) of `icm_rows_k`:
+    out = (phi, theta, largest angle error of a moving wheel)."""
+    m = axes.shape[0]
+    t0 = null[0] * 1.0
+    t1 = null[1] * 1.0
+    t2 = null[2] * (1.0 / d_max)
+    speed = np.empty(m)
+    top = 0.0
+    for i in range(m):
+        speed[i] = math.hypot(t0 - t2 * axes[i, 1], t1 + t2 * axes[i, 0])
+        top = max(top, speed[i])
+    floor = 1e-6 * max(top, 1e-300)
+    err = 0.0
+    for i in range(m):
+        if speed[i] > floor:
+            vx = t0 - t2 * axes[i, 1]
+            vy = t1 + t2 * axes[i, 0]
+            ratio = abs(vx * math.sin(steer[i]) - vy * math.cos(steer[i])) / speed[i]
+            err = max(err, math.asin(min(max(ratio, 0.0), 1.0)))
+    out[0] = math.atan2(t1, t0)
+    out[1] = math.atan2(t2 * d_max, math.hypot(t0, t1))
+    out[2] = err
+
+
+@_jit
+def wrap_column_k(plan: FloatArray) -> FloatArray:
+    """A copy of plan (K, 2) with column 0 wrapped (angles.wrap_angle)."""
+    out = plan.copy()
+    for k in range(plan.shape[0]):
+        out[k, 0] = _wrap(plan[k, 0])
+    return out
+
+
+@_jit
+def desaturation_k(rolling: FloatArray, max_drive_rate: float) -> float:
+    """wheel_modules.desaturation_scale."""
+    peak = 0.0
+    for i in range(rolling.shape[0]):
+        peak = max(peak, abs(rolling[i]))
+    if peak <= max_drive_rate:
+        return 1.0
+    return max_drive_rate / peak
+
+
+@_jit
+def drive_rates_k(rolling: FloatArray, steer_rate: FloatArray, coupling: float) -> FloatArray:
+    """wheel_modules.drive_rates_from_rolling."""
+    out = np.empty(rolling.shape[0])
+    for i in range(rolling.shape[0]):
+        out[i] = rolling[i] + coupling * steer_rate[i]
+    return out
 
 
 class CompiledWheels:
@@ -807,7 +889,8 @@ class CompiledWheels:
             float(uc.max_drive_rate),
             float(measured_weight),
         )
-        self.out = np.empty((5, uc.num_wheels))
+        self.out = np.empty((6, uc.num_wheels))
+        self._fit = np.empty(3)
 
     def step(
         self,
@@ -821,9 +904,9 @@ class CompiledWheels:
         dt: float,
         hold: bool,
         mid: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
-        """(steer_target, unit_rolling, servo, rolling for the headings, side slip per rho):
-        new arrays."""
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, float]:
+        """(steer_target, unit_rolling, servo, rolling for the headings, steering error,
+        side slip per rho): new arrays."""
         out = self.out
         side = wheels_k(
             self.axes,
@@ -840,7 +923,23 @@ class CompiledWheels:
             mid,
             out,
         )
-        return out[0].copy(), out[1].copy(), out[2].copy(), out[3].copy(), float(side)
+        return (
+            out[0].copy(),
+            out[1].copy(),
+            out[2].copy(),
+            out[3].copy(),
+            out[5].copy(),
+            float(side),
+        )
+
+    def icm_fit(self, steer: FloatArray) -> tuple[FloatArray, float]:
+        """slip.icm_fit of one set of angles: ((phi, theta), inconsistency); the SVD is
+        numpy's (LAPACK), the rest compiled."""
+        d_max = self.consts[0]
+        rows = icm_rows_k(self.axes, d_max, steer)
+        _, _, vt = np.linalg.svd(rows)
+        icm_fit_k(self.axes, d_max, steer, vt[-1], self._fit)
+        return self._fit[:2].copy(), float(self._fit[2])
 
 
 def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
@@ -859,6 +958,10 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     z = np.zeros(m)
     wheels.step(np.array([1.0, 0.0, 0.0]), z, z, z, z, z, z, 0.01, False, np.zeros(3))
     icm_disagreement_k(0.0, 0.0, 0.1, 0.1)
+    wheels.icm_fit(np.array([0.1, 0.2, 0.3, 0.4]))
+    wrap_column_k(np.zeros((params.horizon, 2)))
+    desaturation_k(z, 1.0)
+    drive_rates_k(z, z, 1.0)
     demand_k(jac, 0.1, 0.1)
     return time.perf_counter() - start
 
@@ -868,7 +971,11 @@ __all__ = [
     "CompiledPpfController",
     "CompiledWheels",
     "demand_k",
+    "desaturation_k",
+    "drive_rates_k",
     "icm_disagreement_k",
+    "icm_fit_k",
+    "icm_rows_k",
     "limit_velocity_k",
     "ppf_finish_terms",
     "ppf_iterate",
@@ -877,6 +984,7 @@ __all__ = [
     "unit_rolling_speeds_k",
     "warm_up",
     "wheels_k",
+    "wrap_column_k",
 ]
 
 

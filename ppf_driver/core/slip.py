@@ -94,13 +94,27 @@ def steer_inconsistency(undercarriage: Undercarriage, steer: ArrayLike) -> Float
 
 def icm_disagreement(phi_theta_a: ArrayLike, phi_theta_b: ArrayLike) -> FloatArray:
     """Angle (rad, in [0, pi/2]) between two ICM directions on the unit sphere, modulo the
-    antipode: (rho, phi, theta) and (-rho, phi + pi, -theta) are the same ICM."""
+    antipode: (rho, phi, theta) and (-rho, phi + pi, -theta) are the same ICM.
+
+    atan2(|ua x ub|, |ua . ub|): accurate to rounding at every angle (an arccos of the dot
+    product loses half the digits near 0, where the wheels agree)."""
     a = np.asarray(phi_theta_a, dtype=np.float64)
     b = np.asarray(phi_theta_b, dtype=np.float64)
-    ua = _unit(a)
-    ub = _unit(b)
-    dot = np.abs(np.sum(ua * ub, axis=-1))
-    return np.asarray(np.arccos(np.clip(dot, 0.0, 1.0)), dtype=np.float64)
+    ax, ay, az = _unit_components(a)
+    bx, by, bz = _unit_components(b)
+    dot = np.abs(ax * bx + ay * by + az * bz)
+    cx = ay * bz - az * by
+    cy = az * bx - ax * bz
+    cz = ax * by - ay * bx
+    return np.asarray(np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), dot), dtype=np.float64)
+
+
+def _unit_components(pt: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    if pt.ndim == 0 or pt.shape[-1] != 2:
+        raise ValueError(f"phi_theta: expected shape (..., 2), got shape {pt.shape}")
+    phi, theta = pt[..., 0], pt[..., 1]
+    ct = np.cos(theta)
+    return ct * np.cos(phi), ct * np.sin(phi), np.sin(theta)
 
 
 def great_circle(phi_theta_a: ArrayLike, phi_theta_b: ArrayLike) -> FloatArray:
