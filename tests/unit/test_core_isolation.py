@@ -1,7 +1,9 @@
-"""The control core is pure: importing it loads numpy and the standard library only."""
+"""The control core is pure: importing it loads numpy and the standard library only; numba
+is imported by ppf_driver.core.compiled alone, and only when a compiled backend is built."""
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
@@ -51,3 +53,56 @@ def test_core_import_loads_no_service_modules(loaded: dict[str, list[str]]) -> N
     outside = [m for m in ours if not m.startswith(("ppf_driver.core", "ppf_driver.errors"))]
     assert outside == [], f"ppf_driver.core imported service-side modules {outside}"
     assert "ppf_driver.core.kinematics" in ours  # the probe really imported the core
+
+
+CORE = Path(__file__).resolve().parents[2] / "ppf_driver" / "core"
+
+
+def _imported_roots(path: Path) -> set[str]:
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            roots |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            roots.add(node.module.split(".")[0])
+    return roots
+
+
+def test_only_the_compiled_module_imports_numba() -> None:
+    sources = sorted(CORE.rglob("*.py"))
+    assert CORE / "compiled.py" in sources
+    importers = [p.relative_to(CORE).as_posix() for p in sources if "numba" in _imported_roots(p)]
+    assert importers == ["compiled.py"]
+    allowed = set(sys.stdlib_module_names) | {"numpy", "ppf_driver", "numba"}
+    for path in sources:
+        foreign = _imported_roots(path) - allowed
+        assert foreign == set(), f"{path.name} imports {sorted(foreign)}"
+
+
+_PROBE_BACKEND = """
+import json, sys
+from ppf_driver.core.base_controller import BaseController
+from ppf_driver.core.controllers import ControllerBackend, ControllerParams
+from ppf_driver.core.undercarriage import Undercarriage
+BaseController(Undercarriage.care_o_bot_3(), ControllerParams(backend=ControllerBackend.{b}))
+print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}})))
+"""
+
+
+@pytest.mark.parametrize(("backend", "loads_numba"), [("NUMPY", False), ("COMPILED", True)])
+def test_numba_is_loaded_only_for_the_compiled_backend(
+    tmp_path: Path, backend: str, loads_numba: bool
+) -> None:
+    if loads_numba:
+        pytest.importorskip("numba")
+    proc = subprocess.run(
+        [sys.executable, "-I", "-c", _PROBE_BACKEND.format(b=backend)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    roots = set(json.loads(proc.stdout.strip().splitlines()[-1]))
+    assert ("numba" in roots) is loads_numba

@@ -1,0 +1,311 @@
+"""The compiled backend (ppf_driver.core.compiled) computes what the numpy functions do, to
+1e-10, on random states and on the edge cases (the ICM on or next to a steering axis, theta
+at +-pi/2, phi across the seam, rho 0, a wheel held). A change to the numpy math that is not
+made in its compiled twin fails here."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+pytest.importorskip("numba")
+
+from ppf_driver.core import compiled  # noqa: E402
+from ppf_driver.core.angles import wrap_angle  # noqa: E402
+from ppf_driver.core.base_controller import BaseController  # noqa: E402
+from ppf_driver.core.controllers import (  # noqa: E402
+    ControllerBackend,
+    ControllerKind,
+    ControllerParams,
+    PpfController,
+    ZoneField,
+)
+from ppf_driver.core.controllers.limits import (  # noqa: E402
+    MotionLimits,
+    curvature_speed_cap,
+    icm_velocity_bounds,
+    project_velocity,
+    rho_rate_limit,
+)
+from ppf_driver.core.icm import singular_points  # noqa: E402
+from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist  # noqa: E402
+from ppf_driver.core.slip import icm_disagreement, icm_fit  # noqa: E402
+from ppf_driver.core.undercarriage import Undercarriage  # noqa: E402
+from ppf_driver.core.wheel_modules import (  # noqa: E402
+    desaturation_scale,
+    drive_rates_from_rolling,
+    lateral_slip,
+    rolling_for_headings,
+    steer_servo_step,
+)
+
+UC = Undercarriage.care_o_bot_3()
+M = UC.num_wheels
+TOL = 1e-10
+SINGULAR = singular_points(UC)
+PARAMS = ControllerParams(h=0.005)
+ZONES = ZoneField.for_undercarriage(UC, PARAMS)
+LIMITS = MotionLimits.from_undercarriage(UC, measurement_lead=0.01)
+SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compiled() -> None:
+    compiled.warm_up(UC, PARAMS)
+
+
+def close(a: Any, b: Any, what: str) -> None:
+    """|a - b| <= 1e-10 * max(1, |a|) elementwise (inf only where both are inf)."""
+    x = np.asarray(a, dtype=np.float64)
+    y = np.asarray(b, dtype=np.float64)
+    assert x.shape == y.shape, what
+    inf = np.isinf(x) | np.isinf(y)
+    assert np.array_equal(x[inf], y[inf]), f"{what}: {x} vs {y}"
+    err = np.abs(x[~inf] - y[~inf])
+    scale = np.maximum(1.0, np.abs(x[~inf]))
+    assert np.all(err <= TOL * scale), f"{what}: largest difference {err.max():.3g}: {x} vs {y}"
+
+
+angle = st.floats(-math.pi, math.pi)
+theta_st = st.one_of(
+    st.floats(-math.pi / 2, math.pi / 2), st.sampled_from([-math.pi / 2, math.pi / 2, 0.0])
+)
+rate = st.floats(-2 * math.pi, 2 * math.pi)
+
+
+@st.composite
+def icm_point(draw: st.DrawFn) -> tuple[float, float]:
+    """(phi, theta) anywhere, on a singular point, next to one, at theta = +-pi/2, or on
+    the phi seam."""
+    kind = draw(st.sampled_from(["any", "singular", "near", "pole", "seam"]))
+    if kind == "any":
+        return draw(angle), draw(theta_st)
+    if kind == "pole":
+        return draw(angle), draw(st.sampled_from([-math.pi / 2, math.pi / 2]))
+    if kind == "seam":
+        return draw(st.sampled_from([-math.pi, math.pi])), draw(theta_st)
+    j = draw(st.integers(0, SINGULAR.shape[0] - 1))
+    phi, theta = (float(x) for x in SINGULAR[j])
+    if kind == "near":
+        phi += draw(st.floats(-1e-3, 1e-3))
+        theta += draw(st.floats(-1e-3, 1e-3))
+    return phi, theta
+
+
+def vec(draw: st.DrawFn, elements: st.SearchStrategy[float], n: int) -> np.ndarray:
+    return np.array(draw(st.lists(elements, min_size=n, max_size=n)), dtype=np.float64)
+
+
+# ----------------------------------------------------------------------------- PPF step
+@SETTINGS
+@given(st.data())
+def test_ppf_step_agrees(data: st.DataObject) -> None:
+    p = np.array(data.draw(icm_point()))
+    v = vec(data.draw, rate, 2)
+    p_cmd = np.array(data.draw(icm_point()))
+    warm = data.draw(st.sampled_from(["zero", "random"]))
+    u0 = (
+        np.zeros((PARAMS.horizon, 2))
+        if warm == "zero"
+        else np.array(data.draw(st.lists(vec_pair(), min_size=PARAMS.horizon, max_size=32)))
+    )
+    ref = PpfController(ZONES, PARAMS)
+    com = compiled.CompiledPpfController(ZONES, PARAMS)
+    for ctl in (ref, com):
+        ctl._u = u0.copy()
+    for _ in range(3):  # the warm start carries over
+        a = ref.step(p, v, p_cmd)
+        b = com.step(p, v, p_cmd)
+        assert a.state is b.state
+        close(a.force, b.force, "force")
+        close(a.predicted, b.predicted, "predicted")
+        close(ref._u, com._u, "warm start")
+        assert ref.monitor.counters() == com.monitor.counters()
+        v = v + PARAMS.h / PARAMS.m * a.force
+        p = p + PARAMS.h * v
+
+
+def vec_pair() -> st.SearchStrategy[list[float]]:
+    return st.lists(st.floats(-50.0, 50.0), min_size=2, max_size=2)
+
+
+# ----------------------------------------------------------------------------- limits
+@SETTINGS
+@given(st.data())
+def test_limits_agree(data: st.DataObject) -> None:
+    p = np.array(data.draw(icm_point()))
+    v = vec(data.draw, rate, 2)
+    demand_prev = vec(data.draw, st.floats(-12.0, 12.0), M)
+    rho = data.draw(st.one_of(st.just(0.0), st.floats(-1.2, 1.2)))
+    rho_rate = data.draw(st.one_of(st.just(0.0), st.floats(-3.0, 3.0)))
+    dt = data.draw(st.sampled_from([0.002, 0.005, 0.02, 0.04]))
+    lim = compiled.CompiledLimits(UC, LIMITS)
+    jac = steer_rate_jacobian(UC, p[0], p[1])
+    close(jac, lim.jacobian(float(p[0]), float(p[1])), "jacobian")
+    close(rho_rate_limit(UC, LIMITS, p), lim.rho_rate_limit(float(p[0]), float(p[1])), "rho'")
+    # On a steering axis to the last bits (|J| ~ 1e15, finite) the rounding of J v is as large
+    # as the bounds themselves: which candidate passes is rounding noise in either backend.
+    # Within 1e-3 rad of an axis (|J| up to ~1e4) and exactly on it (J inf) they agree.
+    finite = np.isfinite(jac)
+    assume(not np.any(np.abs(jac[finite]) > 1e8))
+    bounds = icm_velocity_bounds(UC, LIMITS, p, jac, demand_prev, rho, rho_rate, dt)
+    speed = float(np.hypot(v[0], v[1]))
+    cap = curvature_speed_cap(UC, LIMITS, p, v)
+    want = v * (cap / speed) if speed > cap else v
+    ref, _ = project_velocity(bounds, want)
+    got = lim.velocity(float(p[0]), float(p[1]), jac, demand_prev, rho, rho_rate, dt, v)
+    close(ref, got, "limited velocity")
+
+
+# ----------------------------------------------------------------------------- wheels
+@SETTINGS
+@given(st.data())
+def test_wheel_block_agrees(data: st.DataObject) -> None:
+    phi, theta = data.draw(icm_point())
+    direction = np.array(
+        [math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi), math.sin(theta)]
+    ) / np.array([1.0, 1.0, UC.d_max])
+    if data.draw(st.booleans()):
+        direction = np.zeros(3)  # a stop: every wheel keeps its angle
+    steer_prev = vec(data.draw, st.floats(-8.0, 8.0), M)
+    meas = steer_prev + vec(data.draw, st.floats(-1.0, 1.0), M)
+    now = meas + vec(data.draw, st.floats(-0.05, 0.05), M)
+    u_prev = vec(data.draw, st.floats(-10.0, 10.0), M)
+    ff = vec(data.draw, st.floats(-12.0, 12.0), M)
+    ff_prev = vec(data.draw, st.floats(-12.0, 12.0), M)
+    mid = vec(data.draw, st.floats(-1.2, 1.2), 3)
+    dt = data.draw(st.sampled_from([0.002, 0.005, 0.02]))
+    hold = data.draw(st.booleans())
+    wheels = compiled.CompiledWheels(UC)
+    target, unit, servo, rolling, error, side = wheels.step(
+        direction, steer_prev, meas, now, u_prev, ff, ff_prev, dt, hold, mid
+    )
+    if hold:
+        ref_target, ref_unit = meas.copy(), np.zeros(M)
+    else:
+        ref_target, ref_unit = wheel_states_from_twist(UC, direction, steer_prev, meas)
+    close(ref_target, target, "steer target")
+    close(ref_unit, unit, "unit rolling")
+    ref_servo = steer_servo_step(UC, ref_target, now, u_prev, dt, ff, ff_prev)
+    close(ref_servo, servo, "servo")
+    heading = now + 0.5 * dt * ref_servo
+    close(float(np.max(lateral_slip(UC, direction, heading))), side, "side slip")
+    close(rolling_for_headings(UC, mid, heading), rolling, "rolling")
+    close(wrap_angle(ref_target - meas), error, "steer error")
+    close(
+        desaturation_scale(UC, 20 * rolling),
+        compiled.desaturation_k(20 * rolling, 12.267),
+        "desaturation",
+    )
+    close(
+        drive_rates_from_rolling(UC, rolling, servo),
+        compiled.drive_rates_k(rolling, servo, UC.drive_coupling_factor),
+        "drive rates",
+    )
+
+
+@SETTINGS
+@given(st.data())
+def test_agreement_monitor_agrees(data: st.DataObject) -> None:
+    kind = data.draw(st.sampled_from(["random", "one icm", "parallel"]))
+    if kind == "random":
+        steer = vec(data.draw, st.floats(-8.0, 8.0), M)
+    else:
+        phi, theta = data.draw(icm_point())
+        if kind == "parallel":
+            theta = 0.0
+        twist = np.array(
+            [math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi), math.sin(theta)]
+        ) / np.array([1.0, 1.0, UC.d_max])
+        steer, _ = wheel_states_from_twist(UC, twist, UC.neutral_steer)
+        steer = steer + vec(data.draw, st.floats(-1e-3, 1e-3), M)
+    wheels = compiled.CompiledWheels(UC)
+    ref_icm, ref_err = icm_fit(UC, steer)
+    got_icm, got_err = wheels.icm_fit(steer)
+    close(ref_icm, got_icm, "measured icm")
+    close(ref_err, got_err, "inconsistency")
+    a = np.array(data.draw(icm_point()))
+    close(
+        icm_disagreement(a, ref_icm),
+        compiled.icm_disagreement_k(float(a[0]), float(a[1]), *(float(x) for x in ref_icm)),
+        "disagreement",
+    )
+
+
+# ----------------------------------------------------------------------------- whole cycle
+def both(kind: ControllerKind, unlimited: bool) -> tuple[BaseController, BaseController]:
+    make = [
+        BaseController(UC, PARAMS.replace(backend=b), kind, LIMITS, unlimited=unlimited)
+        for b in ("numpy", "compiled")
+    ]
+    assert make[0].backend is ControllerBackend.NUMPY
+    assert make[1].backend is ControllerBackend.COMPILED
+    return make[0], make[1]
+
+
+def same_command(a: Any, b: Any) -> None:
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, bool):
+            assert x == y, name
+        else:
+            close(x, y, name)
+
+
+twist_st = st.one_of(
+    st.just((0.0, 0.0, 0.0)),  # rho 0
+    st.tuples(st.floats(-1.1, 1.1), st.floats(-1.1, 1.1), st.floats(-1.8, 1.8)),
+    st.tuples(st.just(0.0), st.just(0.0), st.floats(-1.8, 1.8)),  # theta +-pi/2
+)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    sections=st.lists(st.tuples(twist_st, st.integers(1, 40)), min_size=1, max_size=6),
+    start=st.lists(st.floats(-4.0, 4.0), min_size=M, max_size=M),
+    kind=st.sampled_from([ControllerKind.PPF, ControllerKind.PF]),
+    unlimited=st.booleans(),
+)
+def test_base_controller_cycles_agree(
+    sections: list[tuple[tuple[float, float, float], int]],
+    start: list[float],
+    kind: ControllerKind,
+    unlimited: bool,
+) -> None:
+    ref, com = both(kind, unlimited)
+    meas = np.array(start)
+    for ctl in (ref, com):
+        ctl.reset(meas)
+    dt = PARAMS.h
+    for twist, steps in sections:
+        for _ in range(steps):
+            a = ref.step(np.array(twist), meas, dt)
+            b = com.step(np.array(twist), meas, dt)
+            same_command(a, b)
+            meas = meas + dt * a.steer_rate_cmd
+
+
+@pytest.mark.parametrize("j", range(SINGULAR.shape[0]))
+def test_step_icm_onto_a_steering_axis_agrees(j: int) -> None:
+    """Targets exactly on each singular point, taken as given (no antipode choice)."""
+    ref, com = both(ControllerKind.PPF, False)
+    meas = UC.neutral_steer.copy()
+    for ctl in (ref, com):
+        ctl.reset(meas)
+    target = np.array([0.5, *SINGULAR[j]])
+    for _ in range(60):
+        a = ref.step_icm(target, meas, PARAMS.h, choose_antipode=False)
+        b = com.step_icm(target, meas, PARAMS.h, choose_antipode=False)
+        same_command(a, b)
+        meas = meas + PARAMS.h * a.steer_rate_cmd
+
+
+def test_the_comparison_can_fail() -> None:
+    """The tolerance check itself rejects a difference above 1e-10."""
+    with pytest.raises(AssertionError):
+        close(np.array([1.0, 2.0]), np.array([1.0, 2.0 + 1e-8]), "x")
