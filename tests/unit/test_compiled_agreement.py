@@ -15,28 +15,28 @@ from hypothesis import strategies as st
 
 pytest.importorskip("numba")
 
-from ppf_driver.core import compiled  # noqa: E402
-from ppf_driver.core.angles import wrap_angle  # noqa: E402
-from ppf_driver.core.base_controller import BaseController  # noqa: E402
-from ppf_driver.core.controllers import (  # noqa: E402
+from ppf_driver.core import compiled
+from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.base_controller import BaseController
+from ppf_driver.core.controllers import (
     ControllerBackend,
     ControllerKind,
     ControllerParams,
     PpfController,
     ZoneField,
 )
-from ppf_driver.core.controllers.limits import (  # noqa: E402
+from ppf_driver.core.controllers.limits import (
     MotionLimits,
     curvature_speed_cap,
     icm_velocity_bounds,
     project_velocity,
     rho_rate_limit,
 )
-from ppf_driver.core.icm import singular_points  # noqa: E402
-from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist  # noqa: E402
-from ppf_driver.core.slip import icm_disagreement, icm_fit  # noqa: E402
-from ppf_driver.core.undercarriage import Undercarriage  # noqa: E402
-from ppf_driver.core.wheel_modules import (  # noqa: E402
+from ppf_driver.core.icm import singular_points
+from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
+from ppf_driver.core.slip import icm_disagreement, icm_fit
+from ppf_driver.core.undercarriage import Undercarriage
+from ppf_driver.core.wheel_modules import (
     desaturation_scale,
     drive_rates_from_rolling,
     lateral_slip,
