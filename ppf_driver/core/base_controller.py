@@ -143,6 +143,14 @@ def icm_from_steer_angles(
     return np.asarray(icm_from_twist(t, undercarriage.d_max)[1:], dtype=np.float64)
 
 
+def _kernels() -> Any:
+    """The compiled module (imported once a compiled BaseController exists; a module
+    function rather than an attribute, so that a BaseController can be deep-copied)."""
+    from ppf_driver.core import compiled
+
+    return compiled
+
+
 class BaseController:
     """The whole control chain of one base (pure; not thread-safe: one caller per instance).
 
@@ -179,14 +187,14 @@ class BaseController:
         self.backend = resolve_backend(params.backend)
         self.startup_compile_s = 0.0
         # the compiled module and its constant holders (compiled backend only)
-        self._k: Any = None
+        self._compiled = False
         self._climits: Any = None
         self._cwheels: Any = None
         if self.backend is ControllerBackend.COMPILED:
             from ppf_driver.core import compiled
 
             self.startup_compile_s = compiled.warm_up(undercarriage, params)
-            self._k = compiled
+            self._compiled = True
             if kind is ControllerKind.PPF:
                 self.controller = compiled.CompiledPpfController(self.zones, params)
             self._climits = (
@@ -270,7 +278,7 @@ class BaseController:
         it and its antipode (a zero-rho target keeps the ICM). Without it the target is taken
         as given (the paper's Fig. 5 study steers (phi, theta) directly)."""
         uc = self.undercarriage
-        k = self._k
+        k = _kernels() if self._compiled else None
         meas = as_finite_array(steer_measured, "steer_measured", (uc.num_wheels,))
         if k is not None:  # the kernels' type: a writable contiguous float64 array
             meas = np.array(meas, dtype=np.float64)
@@ -447,7 +455,7 @@ class BaseController:
         """The rest of `step_icm` (wheels from the ICM direction on) with the compiled
         kernels: the same steps in the same order."""
         uc = self.undercarriage
-        k = self._k
+        k = _kernels()
         lim = self.limits
         direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
         hold = bool(self._hold_wheels and target[0] == 0.0 and rho == 0.0)
