@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.angles import wrap_angle, wrap_float
 from ppf_driver.core.backend import resolve_backend
 from ppf_driver.core.controllers import (
     ControllerBackend,
@@ -53,7 +53,12 @@ from ppf_driver.core.controllers.limits import (
     project_velocity,
     rho_rate_limit,
 )
-from ppf_driver.core.icm import icm_from_twist, nearer_antipode, twist_from_icm
+from ppf_driver.core.icm import (
+    icm_from_twist,
+    nearer_antipode,
+    twist_from_icm,
+    twist_from_icm_floats,
+)
 from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
 from ppf_driver.core.slip import icm_disagreement, icm_fit
 from ppf_driver.core.undercarriage import Undercarriage
@@ -285,7 +290,7 @@ class BaseController:
         step_dt = as_positive_float(dt, "dt")
         target = as_finite_array(target_icm, "target_icm", (3,))
         target = target.copy()
-        target[1] = wrap_angle(target[1])
+        target[1] = wrap_float(float(target[1]))
         if choose_antipode:
             target = nearer_antipode(target, self._p)
 
@@ -307,7 +312,7 @@ class BaseController:
             result = IcmStep(force, np.repeat(self._p[None, :], result.predicted.shape[0], 0))
         p_new = self._p + step_dt * self._v
         v_new = self._v + (step_dt / self.params.m) * force
-        p_new[0] = wrap_angle(p_new[0])
+        p_new[0] = wrap_float(float(p_new[0]))
         # Keep theta on its chart: |theta| <= pi/2, no motion further out.
         if abs(p_new[1]) >= math.pi / 2:
             p_new[1] = math.copysign(math.pi / 2, p_new[1])
@@ -321,7 +326,7 @@ class BaseController:
             # Supervision: while the wheels lag their targets (last cycle's side slip per m/s
             # of rho), the speed target is capped; rho follows within the drive ramps.
             cap = LATERAL_SLIP_ALLOWED / max(self._side_slip_per_rho, 1e-12)
-            rho_cmd = float(np.clip(target[0], -cap, cap))
+            rho_cmd = min(max(float(target[0]), -cap), cap)
             agreement = 1.0 if target[0] == 0.0 else abs(rho_cmd / target[0])
             max_rate = (
                 rho_rate_limit(uc, lim, p_new)
@@ -356,7 +361,7 @@ class BaseController:
                     step_dt,
                     v_new,
                 )
-            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            limited = bool(abs(v_lim[0] - v_new[0]) > 1e-12 or abs(v_lim[1] - v_new[1]) > 1e-12)
             v_new = v_lim
         self._p, self._v = p_new, v_new
         if k is not None:
@@ -457,7 +462,8 @@ class BaseController:
         uc = self.undercarriage
         k = _kernels()
         lim = self.limits
-        direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
+        phi, theta = float(p_new[0]), float(p_new[1])
+        direction = twist_from_icm_floats(1.0, phi, theta, uc.d_max)
         hold = bool(self._hold_wheels and target[0] == 0.0 and rho == 0.0)
         if not hold:
             self._hold_wheels = False
@@ -469,8 +475,11 @@ class BaseController:
         else:
             now = meas + lim.measurement_lead * self._steer_rate_cmd
             ff, ff_prev = demand, self._demand
-            mid = np.array([rho + 0.5 * step_dt * rho_rate, *(p_new + 0.5 * step_dt * v_new)])
-            mid_twist = twist_from_icm(mid, uc.d_max)
+            half = 0.5 * step_dt
+            mid_rho = rho + half * rho_rate
+            mid_twist = twist_from_icm_floats(
+                mid_rho, phi + half * float(v_new[0]), theta + half * float(v_new[1]), uc.d_max
+            )
         wheels = self._cwheels
         steer_target, unit_rolling, servo, rolling, steer_error, side = wheels.step(
             direction,
@@ -491,7 +500,7 @@ class BaseController:
             rolling = rho * unit_rolling
         scale = k.desaturation_k(rolling, uc.max_drive_rate)
         if scale < 1.0 and lim is not None:
-            rho = float(mid[0]) * scale
+            rho = mid_rho * scale
             rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
             self.rho_law.rho, self.rho_law.rate = rho, rho_rate
             rolling = rolling * scale
@@ -499,7 +508,7 @@ class BaseController:
             self.rho_law.scale(scale)
             rho, rho_rate = self.rho_law.rho, self.rho_law.rate
             rolling = rolling * scale
-        icm = np.array([rho, p_new[0], p_new[1]])
+        icm = np.array([rho, phi, theta])
         self._steer_target = steer_target
         self._steer_rate_cmd = servo
         self._demand = demand
@@ -508,7 +517,7 @@ class BaseController:
             target_icm=target,
             icm=icm,
             icm_rate=np.array([rho_rate, v_new[0], v_new[1]]),
-            twist=twist_from_icm(icm, uc.d_max),
+            twist=twist_from_icm_floats(rho, phi, theta, uc.d_max),
             predicted=k.wrap_column_k(result.predicted),
             steer_target=steer_target.copy(),
             steer_rate_demand=demand,

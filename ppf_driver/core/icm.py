@@ -89,14 +89,21 @@ def twist_from_icm(icm: ArrayLike, d_max: float) -> FloatArray:
     one = _finite_floats(icm, 3)
     if one is not None:
         d = as_positive_float(d_max, "d_max")
-        r, ph, th = one
-        ct = math.cos(th)
-        return np.array([r * ct * math.cos(ph), r * ct * math.sin(ph), r * math.sin(th) / d])
+        return twist_from_icm_floats(one[0], one[1], one[2], d)
     s = _as_triples(icm, "icm")
     d = as_positive_float(d_max, "d_max")
     rho, phi, theta = s[..., 0], s[..., 1], s[..., 2]
     c = np.cos(theta)
     return np.stack([rho * c * np.cos(phi), rho * c * np.sin(phi), rho * np.sin(theta) / d], -1)
+
+
+def twist_from_icm_floats(rho: float, phi: float, theta: float, d_max: float) -> FloatArray:
+    """`twist_from_icm` of one finite (rho, phi, theta) given as floats (d_max > 0; not
+    checked: for callers that made the values themselves)."""
+    ct = math.cos(theta)
+    return np.array(
+        [rho * ct * math.cos(phi), rho * ct * math.sin(phi), rho * math.sin(theta) / d_max]
+    )
 
 
 def antipode(icm: ArrayLike) -> FloatArray:
