@@ -60,7 +60,7 @@ from ppf_driver.core.icm import (
     twist_from_icm_floats,
 )
 from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
-from ppf_driver.core.slip import icm_disagreement, icm_fit
+from ppf_driver.core.slip import icm_disagreement, icm_fit, slip_fit
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray, as_finite_array, as_positive_float
 from ppf_driver.core.wheel_modules import (
@@ -441,6 +441,27 @@ class BaseController:
             steer_inconsistency=float(inconsistency),
             icm_disagreement=float(icm_disagreement(p_new, icm_meas)),
             limited=limited,
+        )
+
+    def slip_residual(
+        self, steer: ArrayLike, steer_rate: ArrayLike, drive_rate: ArrayLike
+    ) -> float:
+        """The slip residual (m/s) of measured wheel states (M,) each: `slip.slip_fit`'s RMS
+        (compiled on the compiled backend), for the wheel-agreement monitor."""
+        if not self._compiled:
+            return float(slip_fit(self.undercarriage, steer, steer_rate, drive_rate)[1])
+        uc = self.undercarriage
+        m = uc.num_wheels
+        return float(
+            _kernels().slip_residual_k(
+                uc.steer_axes,
+                uc.wheel_offset,
+                uc.wheel_radius,
+                uc.drive_coupling_factor,
+                np.array(as_finite_array(steer, "steer", (m,))),
+                np.array(as_finite_array(steer_rate, "steer_rate", (m,))),
+                np.array(as_finite_array(drive_rate, "drive_rate", (m,))),
+            )
         )
 
     def _finish_compiled(

@@ -28,6 +28,7 @@ they are read from the numpy objects, so a change to how they are built reaches 
     wrap_column_k            angles.wrap_angle of the plan's phi column
     desaturation_k           wheel_modules.desaturation_scale
     drive_rates_k            wheel_modules.drive_rates_from_rolling
+    slip_residual_k          the RMS residual of slip.slip_fit (one set of wheel states)
     demand_k                 the eq. 4 demand of BaseController.step_icm
 
 `CompiledPpfController` is `PpfController` with `ppf_iterate`/`ppf_finish_terms` as its
@@ -942,6 +943,66 @@ class CompiledWheels:
         return self._fit[:2].copy(), float(self._fit[2])
 
 
+# ----------------------------------------------------------------------------- slip
+@_jit
+def slip_residual_k(
+    axes: FloatArray,
+    offset: float,
+    radius: float,
+    coupling: float,
+    steer: FloatArray,
+    steer_rate: FloatArray,
+    drive_rate: FloatArray,
+) -> float:
+    """The RMS residual (m/s) of slip.slip_fit for one set of measured wheel states: the
+    same 2M no-slip rows, least squares by the normal equations (Gaussian elimination with
+    partial pivoting on the 3x3 normal matrix)."""
+    m = axes.shape[0]
+    rows = np.empty((2 * m, 3))
+    b = np.zeros(2 * m)
+    for i in range(m):
+        x = axes[i, 0]
+        y = axes[i, 1]
+        c = math.cos(steer[i])
+        sn = math.sin(steer[i])
+        rows[i, 0] = c
+        rows[i, 1] = sn
+        rows[i, 2] = -c * y + sn * x + offset
+        rows[m + i, 0] = -sn
+        rows[m + i, 1] = c
+        rows[m + i, 2] = sn * y + c * x
+        b[i] = (drive_rate[i] - coupling * steer_rate[i]) * radius
+    g = np.zeros((3, 4))  # [a'a | a'b]
+    for r in range(2 * m):
+        for j in range(3):
+            for k in range(3):
+                g[j, k] += rows[r, j] * rows[r, k]
+            g[j, 3] += rows[r, j] * b[r]
+    for col in range(3):
+        piv = col
+        for r in range(col + 1, 3):
+            if abs(g[r, col]) > abs(g[piv, col]):
+                piv = r
+        if piv != col:
+            for k in range(4):
+                g[col, k], g[piv, k] = g[piv, k], g[col, k]
+        for r in range(col + 1, 3):
+            f = g[r, col] / g[col, col]
+            for k in range(col, 4):
+                g[r, k] -= f * g[col, k]
+    t = np.empty(3)
+    for j in range(2, -1, -1):
+        s = g[j, 3]
+        for k in range(j + 1, 3):
+            s -= g[j, k] * t[k]
+        t[j] = s / g[j, j]
+    total = 0.0
+    for r in range(2 * m):
+        e = rows[r, 0] * t[0] + rows[r, 1] * t[1] + rows[r, 2] * t[2] - b[r]
+        total += e * e
+    return math.sqrt(total / (2 * m))
+
+
 def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     """Compile (or load from numba's cache) every kernel for the types the loop passes;
     returns the seconds it took. Called before a control loop's first cycle."""
@@ -962,6 +1023,7 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     wrap_column_k(np.zeros((params.horizon, 2)))
     desaturation_k(z, 1.0)
     drive_rates_k(z, z, 1.0)
+    slip_residual_k(wheels.axes, 0.0, 1.0, 0.0, z, z, z)
     demand_k(jac, 0.1, 0.1)
     return time.perf_counter() - start
 
@@ -980,6 +1042,7 @@ __all__ = [
     "ppf_finish_terms",
     "ppf_iterate",
     "rho_rate_limit_k",
+    "slip_residual_k",
     "steer_rate_jacobian_k",
     "unit_rolling_speeds_k",
     "warm_up",

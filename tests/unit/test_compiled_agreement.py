@@ -34,7 +34,7 @@ from ppf_driver.core.controllers.limits import (
 )
 from ppf_driver.core.icm import singular_points
 from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
-from ppf_driver.core.slip import icm_disagreement, icm_fit
+from ppf_driver.core.slip import icm_disagreement, icm_fit, slip_fit
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.wheel_modules import (
     desaturation_scale,
@@ -235,6 +235,25 @@ def test_agreement_monitor_agrees(data: st.DataObject) -> None:
         compiled.icm_disagreement_k(float(a[0]), float(a[1]), *(float(x) for x in ref_icm)),
         "disagreement",
     )
+
+
+@SETTINGS
+@given(st.data())
+def test_slip_residual_agrees(data: st.DataObject) -> None:
+    steer = vec(data.draw, st.floats(-8.0, 8.0), M)
+    steer_rate = vec(data.draw, st.floats(-10.0, 10.0), M)
+    if data.draw(st.booleans()):  # wheels that agree: a residual of (nearly) zero
+        phi, theta = data.draw(icm_point())
+        twist = np.array(
+            [math.cos(theta) * math.cos(phi), math.cos(theta) * math.sin(phi), math.sin(theta)]
+        ) / np.array([1.0, 1.0, UC.d_max])
+        steer, rolling = wheel_states_from_twist(UC, twist, UC.neutral_steer)
+        drive = drive_rates_from_rolling(UC, rolling, steer_rate)
+    else:
+        drive = vec(data.draw, st.floats(-12.0, 12.0), M)
+    ref = float(slip_fit(UC, steer, steer_rate, drive)[1])
+    for ctl in both(ControllerKind.PPF, False):
+        close(ref, ctl.slip_residual(steer, steer_rate, drive), "slip residual")
 
 
 # ----------------------------------------------------------------------------- whole cycle
