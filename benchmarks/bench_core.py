@@ -337,6 +337,17 @@ def main() -> int:
     for name, v in rows:
         print(f"{name:<38} {stats(v)}  {v.mean() / floor:6.2f}")
     print(f"cycle speed-up compiled/numpy: {whole['numpy'].mean() / whole['compiled'].mean():.2f}x")
+    # the wheel-agreement monitor's slip residual (the service calls it once per cycle)
+    rng = np.random.default_rng(3)
+    states = rng.uniform(-3.0, 3.0, size=(2000, 3, uc.num_wheels))
+    for backend in (ControllerBackend.NUMPY, ControllerBackend.COMPILED):
+        ctl = make_controller(uc, args.rate, backend)
+        times = np.empty(len(states))
+        for i, (s, sr, dr) in enumerate(states):
+            t0 = time.thread_time_ns()
+            ctl.slip_residual(s, sr, dr)
+            times[i] = (time.thread_time_ns() - t0) / 1e3
+        print(f"{'slip residual, ' + backend.value:<38} {stats(times[200:])}")
     if not args.no_startup:
         with tempfile.TemporaryDirectory() as cache:
             s = startup(cache)
