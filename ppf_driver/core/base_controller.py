@@ -199,6 +199,10 @@ class BaseController:
             from ppf_driver.core import compiled
 
             self.startup_compile_s = compiled.warm_up(undercarriage, params)
+            logger.info(
+                "compiled controller kernels ready in %.2f s (compiled or loaded from the cache)",
+                self.startup_compile_s,
+            )
             self._compiled = True
             if kind is ControllerKind.PPF:
                 self.controller = compiled.CompiledPpfController(self.zones, params)
