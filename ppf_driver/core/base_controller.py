@@ -14,6 +14,11 @@
 
 `limits=None` with `unlimited=True` runs the chain without the limits (for comparisons).
 
+Backend (`params.backend`, `ppf_driver.core.backend`): numpy runs the functions named above;
+compiled runs their numba twins (`ppf_driver.core.compiled`: the PPF step, the Jacobian, the
+limits block, the wheel-module block, the disagreement), compiled or loaded from numba's
+cache in the constructor (`startup_compile_s`), so no cycle waits for a compiler.
+
 Pure: no clock, no I/O; dt is passed in. Angles rad, rates rad/s, rho and twist m/s (wz rad/s).
 The steering targets come from the ICM direction (rho = +1), so a reversal (rho changing
 sign through zero, the antipode) and a stop (rho = 0) keep every wheel where it is.
@@ -24,12 +29,15 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ppf_driver.core.angles import wrap_angle
+from ppf_driver.core.angles import wrap_angle, wrap_float
+from ppf_driver.core.backend import resolve_backend
 from ppf_driver.core.controllers import (
+    ControllerBackend,
     ControllerKind,
     ControllerParams,
     IcmController,
@@ -45,9 +53,14 @@ from ppf_driver.core.controllers.limits import (
     project_velocity,
     rho_rate_limit,
 )
-from ppf_driver.core.icm import icm_from_twist, nearer_antipode, twist_from_icm
+from ppf_driver.core.icm import (
+    icm_from_twist,
+    nearer_antipode,
+    twist_from_icm,
+    twist_from_icm_floats,
+)
 from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
-from ppf_driver.core.slip import icm_disagreement, icm_fit
+from ppf_driver.core.slip import icm_disagreement, icm_fit, slip_fit
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray, as_finite_array, as_positive_float
 from ppf_driver.core.wheel_modules import (
@@ -135,6 +148,14 @@ def icm_from_steer_angles(
     return np.asarray(icm_from_twist(t, undercarriage.d_max)[1:], dtype=np.float64)
 
 
+def _kernels() -> Any:
+    """The compiled module (imported once a compiled BaseController exists; a module
+    function rather than an attribute, so that a BaseController can be deep-copied)."""
+    from ppf_driver.core import compiled
+
+    return compiled
+
+
 class BaseController:
     """The whole control chain of one base (pure; not thread-safe: one caller per instance).
 
@@ -167,6 +188,28 @@ class BaseController:
         self.limits: MotionLimits | None = (
             None if unlimited else (limits or MotionLimits.from_undercarriage(undercarriage))
         )
+        #: NUMPY or COMPILED (`params.backend` resolved); compile time at start-up (s).
+        self.backend = resolve_backend(params.backend)
+        self.startup_compile_s = 0.0
+        # the compiled module and its constant holders (compiled backend only)
+        self._compiled = False
+        self._climits: Any = None
+        self._cwheels: Any = None
+        if self.backend is ControllerBackend.COMPILED:
+            from ppf_driver.core import compiled
+
+            self.startup_compile_s = compiled.warm_up(undercarriage, params)
+            logger.info(
+                "compiled controller kernels ready in %.2f s (compiled or loaded from the cache)",
+                self.startup_compile_s,
+            )
+            self._compiled = True
+            if kind is ControllerKind.PPF:
+                self.controller = compiled.CompiledPpfController(self.zones, params)
+            self._climits = (
+                None if self.limits is None else compiled.CompiledLimits(undercarriage, self.limits)
+            )
+            self._cwheels = compiled.CompiledWheels(undercarriage)
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
         # After a reset from angles that agree on no ICM the wheels stay where they are until
@@ -244,11 +287,14 @@ class BaseController:
         it and its antipode (a zero-rho target keeps the ICM). Without it the target is taken
         as given (the paper's Fig. 5 study steers (phi, theta) directly)."""
         uc = self.undercarriage
+        k = _kernels() if self._compiled else None
         meas = as_finite_array(steer_measured, "steer_measured", (uc.num_wheels,))
+        if k is not None:  # the kernels' type: a writable contiguous float64 array
+            meas = np.array(meas, dtype=np.float64)
         step_dt = as_positive_float(dt, "dt")
         target = as_finite_array(target_icm, "target_icm", (3,))
         target = target.copy()
-        target[1] = wrap_angle(target[1])
+        target[1] = wrap_float(float(target[1]))
         if choose_antipode:
             target = nearer_antipode(target, self._p)
 
@@ -270,7 +316,7 @@ class BaseController:
             result = IcmStep(force, np.repeat(self._p[None, :], result.predicted.shape[0], 0))
         p_new = self._p + step_dt * self._v
         v_new = self._v + (step_dt / self.params.m) * force
-        p_new[0] = wrap_angle(p_new[0])
+        p_new[0] = wrap_float(float(p_new[0]))
         # Keep theta on its chart: |theta| <= pi/2, no motion further out.
         if abs(p_new[1]) >= math.pi / 2:
             p_new[1] = math.copysign(math.pi / 2, p_new[1])
@@ -284,25 +330,48 @@ class BaseController:
             # Supervision: while the wheels lag their targets (last cycle's side slip per m/s
             # of rho), the speed target is capped; rho follows within the drive ramps.
             cap = LATERAL_SLIP_ALLOWED / max(self._side_slip_per_rho, 1e-12)
-            rho_cmd = float(np.clip(target[0], -cap, cap))
+            rho_cmd = min(max(float(target[0]), -cap), cap)
             agreement = 1.0 if target[0] == 0.0 else abs(rho_cmd / target[0])
-            rho, rho_rate = self.rho_law.step(
-                rho_cmd,
-                step_dt,
-                max_rate=rho_rate_limit(uc, lim, p_new),
-                max_jerk=lim.rho_jerk,
+            max_rate = (
+                rho_rate_limit(uc, lim, p_new)
+                if k is None
+                else self._climits.rho_rate_limit(float(p_new[0]), float(p_new[1]))
             )
-        jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+            rho, rho_rate = self.rho_law.step(
+                rho_cmd, step_dt, max_rate=max_rate, max_jerk=lim.rho_jerk
+            )
+        if k is None:
+            jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+        else:
+            jac = k.steer_rate_jacobian_k(uc.steer_axes, uc.d_max, p_new[0], p_new[1])
         limited = False
         if lim is not None:
-            bounds = icm_velocity_bounds(uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt)
-            speed = float(np.hypot(v_new[0], v_new[1]))
-            cap = curvature_speed_cap(uc, lim, p_new, v_new)
-            v_want = v_new * (cap / speed) if speed > cap else v_new
-            v_lim, _ = project_velocity(bounds, v_want)
-            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            if k is None:
+                bounds = icm_velocity_bounds(
+                    uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt
+                )
+                speed = float(np.hypot(v_new[0], v_new[1]))
+                cap = curvature_speed_cap(uc, lim, p_new, v_new)
+                v_want = v_new * (cap / speed) if speed > cap else v_new
+                v_lim, _ = project_velocity(bounds, v_want)
+            else:
+                v_lim = self._climits.velocity(
+                    float(p_new[0]),
+                    float(p_new[1]),
+                    jac,
+                    self._demand,
+                    rho,
+                    rho_rate,
+                    step_dt,
+                    v_new,
+                )
+            limited = bool(abs(v_lim[0] - v_new[0]) > 1e-12 or abs(v_lim[1] - v_new[1]) > 1e-12)
             v_new = v_lim
         self._p, self._v = p_new, v_new
+        if k is not None:
+            return self._finish_compiled(
+                target, meas, step_dt, result, p_new, v_new, jac, rho, rho_rate, agreement, limited
+            )
 
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
         direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
@@ -375,6 +444,119 @@ class BaseController:
             icm_measured=icm_meas,
             steer_inconsistency=float(inconsistency),
             icm_disagreement=float(icm_disagreement(p_new, icm_meas)),
+            limited=limited,
+        )
+
+    def slip_residual(
+        self, steer: ArrayLike, steer_rate: ArrayLike, drive_rate: ArrayLike
+    ) -> float:
+        """The slip residual (m/s) of measured wheel states (M,) each: `slip.slip_fit`'s RMS
+        (compiled on the compiled backend), for the wheel-agreement monitor."""
+        if not self._compiled:
+            return float(slip_fit(self.undercarriage, steer, steer_rate, drive_rate)[1])
+        uc = self.undercarriage
+        m = uc.num_wheels
+        return float(
+            _kernels().slip_residual_k(
+                uc.steer_axes,
+                uc.wheel_offset,
+                uc.wheel_radius,
+                uc.drive_coupling_factor,
+                np.array(as_finite_array(steer, "steer", (m,))),
+                np.array(as_finite_array(steer_rate, "steer_rate", (m,))),
+                np.array(as_finite_array(drive_rate, "drive_rate", (m,))),
+            )
+        )
+
+    def _finish_compiled(
+        self,
+        target: FloatArray,
+        meas: FloatArray,
+        step_dt: float,
+        result: IcmStep,
+        p_new: FloatArray,
+        v_new: FloatArray,
+        jac: FloatArray,
+        rho: float,
+        rho_rate: float,
+        agreement: float,
+        limited: bool,
+    ) -> CycleCommand:
+        """The rest of `step_icm` (wheels from the ICM direction on) with the compiled
+        kernels: the same steps in the same order."""
+        uc = self.undercarriage
+        k = _kernels()
+        lim = self.limits
+        phi, theta = float(p_new[0]), float(p_new[1])
+        direction = twist_from_icm_floats(1.0, phi, theta, uc.d_max)
+        hold = bool(self._hold_wheels and target[0] == 0.0 and rho == 0.0)
+        if not hold:
+            self._hold_wheels = False
+        demand = k.demand_k(jac, float(v_new[0]), float(v_new[1]))
+        if lim is None:
+            now = meas
+            ff = ff_prev = np.zeros_like(meas)
+            mid_twist = np.zeros(3)
+        else:
+            now = meas + lim.measurement_lead * self._steer_rate_cmd
+            ff, ff_prev = demand, self._demand
+            half = 0.5 * step_dt
+            mid_rho = rho + half * rho_rate
+            mid_twist = twist_from_icm_floats(
+                mid_rho, phi + half * float(v_new[0]), theta + half * float(v_new[1]), uc.d_max
+            )
+        wheels = self._cwheels
+        steer_target, unit_rolling, servo, rolling, steer_error, side = wheels.step(
+            direction,
+            self._steer_target,
+            meas,
+            now,
+            self._steer_rate_cmd,
+            ff,
+            ff_prev,
+            step_dt,
+            hold,
+            mid_twist,
+        )
+        self._side_slip_per_rho = side
+        if self._hold_wheels:
+            rolling = np.zeros_like(meas)
+        elif lim is None:
+            rolling = rho * unit_rolling
+        scale = k.desaturation_k(rolling, uc.max_drive_rate)
+        if scale < 1.0 and lim is not None:
+            rho = mid_rho * scale
+            rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
+            self.rho_law.rho, self.rho_law.rate = rho, rho_rate
+            rolling = rolling * scale
+        elif scale < 1.0:
+            self.rho_law.scale(scale)
+            rho, rho_rate = self.rho_law.rho, self.rho_law.rate
+            rolling = rolling * scale
+        icm = np.array([rho, phi, theta])
+        self._steer_target = steer_target
+        self._steer_rate_cmd = servo
+        self._demand = demand
+        icm_meas, inconsistency = wheels.icm_fit(meas)
+        return CycleCommand(
+            target_icm=target,
+            icm=icm,
+            icm_rate=np.array([rho_rate, v_new[0], v_new[1]]),
+            twist=twist_from_icm_floats(rho, phi, theta, uc.d_max),
+            predicted=k.wrap_column_k(result.predicted),
+            steer_target=steer_target.copy(),
+            steer_rate_demand=demand,
+            steer_rate_cmd=servo.copy(),
+            rolling_cmd=rolling,
+            drive_rate_cmd=k.drive_rates_k(rolling, servo, uc.drive_coupling_factor),
+            desaturation=float(scale),
+            steer_error=steer_error,
+            agreement_scale=float(agreement),
+            icm_measured=icm_meas,
+            steer_inconsistency=float(inconsistency),
+            icm_disagreement=k.icm_disagreement_k(
+                float(p_new[0]), float(p_new[1]), float(icm_meas[0]), float(icm_meas[1])
+            ),
             limited=limited,
         )
 

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+from ppf_driver.errors import ConfigError
 from ppf_driver.config_tables import Check, check_fields, check_known_keys, integer, number
 
 
@@ -23,6 +24,16 @@ class ControllerKind(enum.Enum):
     PF_CLASSIC = "pf-classic"
     MPC = "mpc"
     PPF = "ppf"
+
+
+class ControllerBackend(enum.Enum):
+    """How the cycle's hot recurrences run: `numpy` (the reference), `compiled` (numba
+    twins of the same math, `ppf_driver.core.compiled`; needs numba) or `auto` (compiled
+    where numba imports, else numpy). See `ppf_driver.core.backend`."""
+
+    AUTO = "auto"
+    NUMPY = "numpy"
+    COMPILED = "compiled"
 
 
 _INT_KEYS = frozenset({"horizon", "iterations"})
@@ -59,7 +70,8 @@ class ControllerParams:
     (elliptic distance with axes a, b in rad; potential eta*(1/r - 1/r_0)^2 inside r_0).
     MPC and PPF: horizon (steps), iterations (descent steps per control step), h (prediction
     step, s). PPF: alpha (step width), r (input weight). MPC: mpc_alpha, mpc_r and k_v_star (the
-    penalty on |v| above v_max). rho law: rho_stiffness, rho_damping, rho_mass.
+    penalty on |v| above v_max). rho law: rho_stiffness, rho_damping, rho_mass. backend: how
+    the cycle runs (`ControllerBackend`; TOML: "auto", "numpy" or "compiled").
     """
 
     k_p: float = 16.0
@@ -81,6 +93,7 @@ class ControllerParams:
     rho_stiffness: float = 16.0
     rho_damping: float = 4.0
     rho_mass: float = 0.2
+    backend: ControllerBackend = ControllerBackend.AUTO
 
     def __post_init__(self) -> None:
         check_fields(self, "controller", _CHECKS)
@@ -92,8 +105,11 @@ class ControllerParams:
         return ControllerParams(**table)
 
     def to_toml_table(self) -> dict[str, Any]:
-        """Plain TOML values: ints for horizon/iterations, floats for the rest."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """Plain TOML values: ints for horizon/iterations, the backend's name, floats for the
+        rest."""
+        table = {f.name: getattr(self, f.name) for f in fields(self)}
+        table["backend"] = self.backend.value
+        return table
 
     @classmethod
     def from_toml_table(
@@ -112,9 +128,22 @@ class ControllerParams:
             raise type(err)(str(err).replace("controller.", f"{where}.", 1)) from err
 
 
+def _backend(value: Any, where: str) -> ControllerBackend:
+    """A ControllerBackend or its name."""
+    if isinstance(value, ControllerBackend):
+        return value
+    try:
+        return ControllerBackend(value)
+    except ValueError:
+        choices = [b.value for b in ControllerBackend]
+        raise ConfigError(f"{where}: expected one of {choices}, got {value!r}") from None
+
+
 def _check(name: str) -> Check:
     """The check of one field: the tested range where there is one (RANGES), else > 0
-    (>= 0 for the weights and eta)."""
+    (>= 0 for the weights and eta); the backend's name."""
+    if name == "backend":
+        return _backend
     if name in _INT_KEYS:
         lo, hi = RANGES[name]
         return integer(int(lo), int(hi), unit="(the tested range)")
