@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import can
 import numpy as np
 import pytest
+from tests.integration.driver_rig import DriverRig as Rig
 
 from hw import protocols
 from hw.config import DEFAULT_CONFIG_PATH, HwConfig, hw_config_from_dict
@@ -21,7 +22,6 @@ from hw.types import DriveChainState
 from ppf_driver.errors import ConfigError
 from sim_backend.sim import SimUndercarriage
 from tests.integration import velocity_first_protocol as vf
-from tests.integration.driver_rig import DriverRig as Rig
 
 M = 4
 

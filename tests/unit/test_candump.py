@@ -1,4 +1,4 @@
-"""hw.candump: error frames keep their class in candump -l logs; other frames as python-can's.
+"""testkit.candump: error frames keep their class in candump -l logs; other frames as python-can's.
 
 can-utils' log2long (Debian's can-utils; CI installs it, PPF_REQUIRE_SYSTEMD=1 there makes it
 required) reads the file back as an independent check.
@@ -15,8 +15,8 @@ import can
 import pytest
 
 from hw.bus import CAN_ERR_BUSOFF, CAN_ERR_CRTL, health_from_error_frame
-from hw.candump import CandumpWriter
 from hw.types import BusHealth
+from testkit.candump import CandumpWriter
 
 BUS_OFF = can.Message(
     timestamp=10.5, arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, data=bytes(8)

@@ -35,10 +35,10 @@ from typing import IO, Any
 import can
 
 from hw import cia402_codec as c
-from hw.candump import CandumpWriter
 from hw.elmo_codec import RPDO2_BASE as ELMO_RPDO2_BASE
 from ppf_driver.service.config import DEFAULT_CONFIG
 from ppf_driver.service.zenoh_config import loopback_settings
+from testkit.candump import CandumpWriter
 
 #: True inside the QEMU guest of tests/vm (software emulation: everything ~20-250x slower).
 EMULATED = os.environ.get("PPF_IN_VM") == "1"

@@ -13,8 +13,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
-from ppf_driver.errors import ConfigError
 from ppf_driver.config_tables import Check, check_fields, check_known_keys, integer, number
+from ppf_driver.errors import ConfigError
 
 
 class ControllerKind(enum.Enum):
