@@ -46,7 +46,9 @@ def module_files(root: Path, package: str) -> dict[str, Path]:
 
 def imported_names(path: Path, module: str) -> Iterator[str]:
     """Every module `path` imports (anywhere in it), as dotted names, with `from x import y`
-    also giving x.y (y may be a submodule), and every string constant (for -m and importlib)."""
+    also giving x.y (y may be a submodule), and every string constant (for -m and importlib;
+    a "module:attribute" string, as the protocol registry hw/protocols.py names its entries,
+    gives its module)."""
     tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     for node in ast.walk(tree):
@@ -61,6 +63,8 @@ def imported_names(path: Path, module: str) -> Iterator[str]:
             yield from (f"{base}.{alias.name}" for alias in node.names)
         elif isinstance(node, ast.Constant) and isinstance(node.value, str):
             yield node.value
+            if node.value.count(":") == 1:
+                yield node.value.partition(":")[0]
 
 
 def with_parents(name: str) -> list[str]:
@@ -128,7 +132,10 @@ def test_the_import_walk_finds_an_unused_module(tmp_path: Path) -> None:
     pkg = tmp_path / "pkg"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    (pkg / "cli.py").write_text("def main():\n    from pkg import lazy\n    run('pkg.child')\n")
+    (pkg / "cli.py").write_text(
+        "def main():\n    from pkg import lazy\n    run('pkg.child')\n    load('pkg.entry:Thing')\n"
+    )
+    (pkg / "entry.py").write_text("")
     (pkg / "lazy.py").write_text("from .helper import x\n")
     (pkg / "helper.py").write_text("x = 1\n")
     (pkg / "child.py").write_text("")
