@@ -13,7 +13,6 @@ from collections.abc import Iterator
 import can
 import numpy as np
 import pytest
-from tests.integration.driver_rig import DriverRig as Rig
 
 from hw import protocols
 from hw.config import DEFAULT_CONFIG_PATH, HwConfig, hw_config_from_dict
@@ -21,6 +20,7 @@ from hw.driver import UndercarriageDriver
 from hw.types import DriveChainState
 from ppf_driver.errors import ConfigError
 from sim_backend.sim import SimUndercarriage
+from testkit.driver_rig import DriverRig as Rig
 from tests.integration import velocity_first_protocol as vf
 
 M = 4

@@ -98,6 +98,10 @@ DEFAULT_GUEST_ENV: dict[str, str] = {
     "PYTHONDONTWRITEBYTECODE": "1",
     "PYTHONUNBUFFERED": "1",
     "HYPOTHESIS_STORAGE_DIRECTORY": "/tmp/hypothesis",
+    # numba's cache on the guest's tmpfs: the compiled controller backend compiles once per
+    # VM run (about 2.5 min under emulation; tests/conftest.py does it before the first
+    # test) and every service a test starts loads it (the host's tree is read-only here)
+    "NUMBA_CACHE_DIR": "/tmp/numba-cache",
     "PPF_IN_VM": "1",
     "VM_OUT_DIR": GUEST_OUT_DIR,
 }
