@@ -25,6 +25,10 @@ RENAMED: tuple[tuple[tuple[str, ...], str, str, float], ...] = (
 )
 
 
+#: (table, key, default) of the keys added since the snapshot (the old loaders had no such key).
+ADDED: tuple[tuple[str, str, Any], ...] = (("controller", "backend", "auto"),)
+
+
 def _at(tree: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
     for key in path:
         tree = tree[key]
@@ -42,6 +46,10 @@ def upgrade(old: dict[str, Any]) -> dict[str, Any]:
     from ppf_driver.teleop.config import TeleopConfig
 
     out = copy.deepcopy(old)
+    for table, key, default in ADDED:
+        for tree in (out, out.get("driver", {})):
+            if table in tree:
+                tree[table].setdefault(key, default)
     for section in ("driver", "hw"):
         if section not in out:
             continue
