@@ -18,11 +18,12 @@ kernel without CAN inside the VM: ``python -m tests.vm.run -- env PPF_REQUIRE_VC
 .venv/bin/python -m pytest -q -p no:cacheprovider -m vcan tests/vcan``.
 
 Under the VM's software emulation (TCG) Python and numpy run ~20-250x slower: one PPF
-controller step takes 20-40 ms on the numpy backend instead of ~0.5 ms (about 4 ms on the
-compiled one, which the guest compiles once per VM run into its tmpfs, see tests/vm/harness.py),
+controller step takes 17-40 ms on the numpy backend instead of ~0.5 ms (about 3.5 ms on the
+compiled one, which the guest compiles once per VM run into its tmpfs, see tests/vm/harness.py;
+the service's cycle is still 50-130 ms there, mostly Python outside the controller),
 one physics tick of the simulator ~10 ms instead of ~45 us, and the host's load comes on top.
 There the loop runs at the fastest of 10, 5, 4, 2.5, 2, 1.25, 1 Hz whose period is at least
-ten controller steps as timed in the test process at start (PPF_VCAN_RATE_HZ overrides), the
+ten numpy controller steps as timed in the test process at start (PPF_VCAN_RATE_HZ overrides), the
 simulator on a 100 ms clock (20 ms physics steps), the service's supervision times are relaxed
 and its steering servo, rho law and ICM law time-scaled to the slow period (see
 `_service_overrides`); on a real machine the packaged defaults and 50 Hz apply.
@@ -48,26 +49,34 @@ from tests.vcan.rig import EMULATED, BusObserver, Frame, Proc
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1200)]
 
-#: Loop rates tried under emulation, fastest first (Hz).
+#: Loop rates tried under emulation, fastest first (Hz). 10 Hz is chosen only where the
+#: machine is twice as fast as the CI's emulation (numpy step <= 10 ms).
 EMULATED_RATES = (10.0, 5.0, 4.0, 2.5, 2.0, 1.25, 1.0)
 
 
-#: The controller backend the calibration ran (the service resolves `auto` the same way).
+#: The controller backend the service runs (resolved like the service resolves `auto`).
 CALIBRATION_BACKEND = "not calibrated"
 
 
 def _controller_step_s(steps: int = 12) -> float:
-    """Median time of one PPF controller step in this process (s): the machine's speed now."""
+    """Median time of one PPF controller step on the numpy backend in this process (s): the
+    gauge of the machine's speed now. numpy's, whatever backend the service runs: the
+    service's cycle is mostly Python (drive supervision, CAN, telemetry), which the numpy
+    step tracks; under emulation a 3.4 ms compiled step still came with 69 ms (CiA 402) and
+    128 ms (Elmo) cycles at 10 Hz, too slow for that rate."""
     import numpy as np
 
+    from ppf_driver.core.backend import resolve_backend
     from ppf_driver.core.base_controller import BaseController
+    from ppf_driver.core.controllers import ControllerBackend
     from ppf_driver.service.config import load_config
 
-    cfg = load_config(None)
-    uc = cfg.hw.undercarriage
-    ctl = BaseController(uc, cfg.controller, cfg.service.controller)
     global CALIBRATION_BACKEND
-    CALIBRATION_BACKEND = ctl.backend.value
+    cfg = load_config(None)
+    CALIBRATION_BACKEND = resolve_backend(cfg.controller.backend).value
+    uc = cfg.hw.undercarriage
+    params = cfg.controller.replace(backend=ControllerBackend.NUMPY)
+    ctl = BaseController(uc, params, cfg.service.controller)
     steer = np.array(uc.neutral_steer)
     ctl.reset(steer)
     times = []
@@ -772,8 +781,8 @@ def test_cycles_command_and_killed_service(make_rig: Rig, say: Any) -> None:
     say(
         f"service and simulator up in {time.monotonic() - t0:.1f} s "
         f"(rate {RATE_HZ:g} Hz, emulated={EMULATED}, controller step "
-        f"{(CALIBRATION_STEP_S or float('nan')) * 1e3:.1f} ms in the test process, backend "
-        f"{CALIBRATION_BACKEND})"
+        f"{(CALIBRATION_STEP_S or float('nan')) * 1e3:.1f} ms (numpy) in the test process; the "
+        f"service's backend {CALIBRATION_BACKEND})"
     )
     _check_idle_cycles(r, say, 40 if EMULATED else 250)
     teleop = Teleop(r.client, (VX, 0.0, 0.0))
