@@ -2,13 +2,14 @@
 
     target twist --icm_from_twist, nearer_antipode--> target ICM (rho, phi, theta)
     --PF/MPC/PPF on (phi, theta)--> the ICM velocity the controller wants
-    --limits (icm_velocity_bounds, curvature_speed_cap, project_velocity)--> the ICM velocity
-      the steering servos and drives execute (fed back: the controller's state)
+    --limits (icm_velocity_bounds with the servo's own feedback change, curvature_speed_cap,
+      project_velocity)--> the ICM velocity the steering servos and drives execute (fed
+      back: the controller's state)
     --rho law within the drive ramps (speed target capped while wheels lag)--> rho, rho'
     --twist_from_icm--> twist --wheel_states_from_twist (flip hysteresis)--> steering targets
-    --eq. 4 Jacobian--> steering-rate demand --steer_servo_step (demand fed forward)-->
-      steering-rate commands --rolling_for_headings (the headings the wheels have)-->
-      rolling --drive_rates_from_rolling--> drive commands
+    --eq. 4 Jacobian at the mid-step ICM--> steering-rate demand --steer_servo_step (demand
+      fed forward)--> steering-rate commands --rolling_for_headings (the headings the
+      wheels have)--> rolling --drive_rates_from_rolling--> drive commands
     --desaturation_scale--> one factor on rho (fed back into the rho state: no wind-up)
     measured angles --icm_fit--> measured ICM, inconsistency, disagreement (reported)
 
@@ -42,6 +43,7 @@ from ppf_driver.core.controllers.limits import (
     MotionLimits,
     curvature_speed_cap,
     icm_velocity_bounds,
+    mid_step_jacobian,
     project_velocity,
     rho_rate_limit,
 )
@@ -55,6 +57,7 @@ from ppf_driver.core.wheel_modules import (
     drive_rates_from_rolling,
     lateral_slip,
     rolling_for_headings,
+    servo_feedback_change,
     steer_servo_step,
 )
 
@@ -292,18 +295,6 @@ class BaseController:
                 max_rate=rho_rate_limit(uc, lim, p_new),
                 max_jerk=lim.rho_jerk,
             )
-        jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
-        limited = False
-        if lim is not None:
-            bounds = icm_velocity_bounds(uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt)
-            speed = float(np.hypot(v_new[0], v_new[1]))
-            cap = curvature_speed_cap(uc, lim, p_new, v_new)
-            v_want = v_new * (cap / speed) if speed > cap else v_new
-            v_lim, _ = project_velocity(bounds, v_want)
-            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
-            v_new = v_lim
-        self._p, self._v = p_new, v_new
-
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
         direction = twist_from_icm(np.array([1.0, p_new[0], p_new[1]]), uc.d_max)
         if self._hold_wheels and target[0] == 0.0 and rho == 0.0:
@@ -313,12 +304,46 @@ class BaseController:
             steer_target, unit_rolling = wheel_states_from_twist(
                 uc, direction, self._steer_target, meas
             )
-        with np.errstate(invalid="ignore"):
-            demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
-        feedforward = None if lim is None else demand
         # The measured angles are `measurement_lead` old: compare the target with where the
         # wheels are now (extrapolated with the last command).
         now = meas if lim is None else meas + lim.measurement_lead * self._steer_rate_cmd
+        if lim is None:
+            jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+        else:
+            # eq. 4 at the middle of the step (the ICM moves on by dt*v over it; the last
+            # executed v predicts where): the rate fed forward is the step's mean steering
+            # rate, not its rate at the start, which left a lag wherever J changes fast.
+            jac = mid_step_jacobian(uc, p_new, self._v, step_dt)
+        limited = False
+        if lim is not None:
+            # What the servo's feedback adds this step does not depend on the plan: the plan
+            # gets the rest of max_rate and max_accel (`icm_velocity_bounds`).
+            feedback = servo_feedback_change(
+                uc, steer_target, now, self._steer_rate_cmd, self._demand, step_dt
+            )
+            bounds = icm_velocity_bounds(
+                uc,
+                lim,
+                p_new,
+                jac,
+                self._demand,
+                rho,
+                rho_rate,
+                step_dt,
+                feedback_change=feedback,
+                steer_rate_prev=self._steer_rate_cmd,
+            )
+            speed = float(np.hypot(v_new[0], v_new[1]))
+            cap = curvature_speed_cap(uc, lim, p_new, v_new)
+            v_want = v_new * (cap / speed) if speed > cap else v_new
+            v_lim, _ = project_velocity(bounds, v_want)
+            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            v_new = v_lim
+        self._p, self._v = p_new, v_new
+
+        with np.errstate(invalid="ignore"):
+            demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
+        feedforward = None if lim is None else demand
         servo = steer_servo_step(
             uc,
             steer_target,

@@ -45,13 +45,44 @@ def steer_servo_step(
     )
     step = as_positive_float(dt, "dt")
     g = undercarriage.steer_servo
-    error = wrap_angle(target - angle)
     fb_prev = u_prev - ff_prev
-    accel = (g.spring * error - g.damping * fb_prev) / g.virtual_mass
-    raw = ff + fb_prev + step * accel
+    raw = ff + fb_prev + _feedback_change(undercarriage, target, angle, fb_prev, step)
     change = np.clip(raw - u_prev, -g.max_accel * step, g.max_accel * step)
     limit = min(g.max_rate, undercarriage.max_steer_rate)
     return np.clip(u_prev + change, -limit, limit)
+
+
+def _feedback_change(
+    undercarriage: Undercarriage,
+    target: FloatArray,
+    angle: FloatArray,
+    fb_prev: FloatArray,
+    dt: float,
+) -> FloatArray:
+    g = undercarriage.steer_servo
+    accel = (g.spring * wrap_angle(target - angle) - g.damping * fb_prev) / g.virtual_mass
+    return np.asarray(dt * accel, dtype=np.float64)
+
+
+def servo_feedback_change(
+    undercarriage: Undercarriage,
+    steer_target: ArrayLike,
+    steer_angle: ArrayLike,
+    steer_rate_prev: ArrayLike,
+    feedforward_prev: ArrayLike,
+    dt: float,
+) -> FloatArray:
+    """(M,) rad/s: by how much the feedback part of `steer_servo_step` (with feed-forward)
+    changes this step, dt*(spring*e - damping*(u_prev - f_prev))/virtual_mass, before its
+    clip: it does not depend on this step's feed-forward, so the planner can leave it room
+    within max_accel (`icm_velocity_bounds(feedback_change=...)`)."""
+    m = undercarriage.num_wheels
+    target = as_finite_array(steer_target, "steer_target", (m,))
+    angle = as_finite_array(steer_angle, "steer_angle", (m,))
+    u_prev = as_finite_array(steer_rate_prev, "steer_rate_prev", (m,))
+    ff_prev = as_finite_array(feedforward_prev, "feedforward_prev", (m,))
+    step = as_positive_float(dt, "dt")
+    return _feedback_change(undercarriage, target, angle, u_prev - ff_prev, step)
 
 
 def drive_rates_from_rolling(

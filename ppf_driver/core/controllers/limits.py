@@ -3,15 +3,17 @@
 The controllers (PF, MPC, PPF) choose a velocity v = (phi', theta') of the ICM. Each wheel's
 steering rate is then J_i(p) v (paper eq. 4) and its rolling rate changes at
 rho*G_i(p) v + rho'*w_i(p) (w: the unit rolling rates, G their gradient in (phi, theta)).
-`MotionLimits` holds what the servos and drives do (from the undercarriage, with a margin
-left for the feedback that corrects lag), `icm_velocity_bounds` turns it into linear bounds
-lo <= A v <= hi, and `project_velocity` picks the admissible v nearest the controller's
-choice. The bounds are split into hard ones (the steering rates: always satisfiable, v = 0
-is admissible) and soft ones (steering and drive accelerations): if both cannot hold at once,
-the soft ones are dropped for that step.
+`MotionLimits` holds what the servos and drives do (from the undercarriage, times optional
+margins), `icm_velocity_bounds` turns it into linear bounds lo <= A v <= hi (leaving the
+servo's own feedback its share of the rate and acceleration, when given), and
+`project_velocity` picks the admissible v nearest the controller's choice. The bounds are
+split into hard ones (the steering rates: always satisfiable, v = 0 is admissible) and soft
+ones (steering and drive accelerations): if both cannot hold at once, the soft ones are
+dropped for that step.
 
 `rho_rate_limit` gives the bound on rho' (m/s^2) from the drive acceleration for the current
-ICM direction.
+ICM direction. `mid_step_jacobian` is eq. 4 at the middle of the step, so the rate fed
+forward is the step's mean steering rate.
 """
 
 from __future__ import annotations
@@ -26,10 +28,12 @@ from ppf_driver.core.kinematics import steer_rate_jacobian
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray, as_finite_array
 
-#: Share of the servo's max_rate / max_accel the planned ICM motion may demand: the rest is
-#: for the feedback that corrects the lag of the measured angles.
-RATE_MARGIN = 0.85
-ACCEL_MARGIN = 0.6
+#: Share of the servo's max_rate / max_accel the planned ICM motion and the servo's feedback
+#: may take together. The feedback's own rate and change are left to it exactly each step
+#: (`icm_velocity_bounds(feedback_change=..., steer_rate_prev=...)`), so no share is held back
+#: for it any more (before: 0.85 and 0.6, which cost fig5 its settle time).
+RATE_MARGIN = 1.0
+ACCEL_MARGIN = 1.0
 #: Share of the drive acceleration the planned rolling may demand (the steer-drive coupling
 #: term takes part of the ramp too).
 DRIVE_MARGIN = 0.6
@@ -113,6 +117,25 @@ def unit_rolling_speeds(undercarriage: Undercarriage, phi_theta: ArrayLike) -> F
     )
 
 
+def mid_step_jacobian(
+    undercarriage: Undercarriage, phi_theta: ArrayLike, v: ArrayLike, dt: float
+) -> FloatArray:
+    """(M, 2): the eq. 4 Jacobian at the ICM half a step ahead, p + dt/2*v (theta kept on its
+    chart, |theta| <= pi/2); v: the ICM velocity expected over the step (the last executed).
+
+    Over a step the ICM moves from p to p + dt*v and each wheel's target angle by about
+    J(p + dt/2*v) v dt (midpoint rule), not J(p) v dt: where J changes fast along the path
+    (passing a zone) the start-of-step rate left the wheels behind by a lag that differs per
+    wheel, i.e. steering inconsistency and slip."""
+    p = as_finite_array(phi_theta, "phi_theta", (2,))
+    vel = as_finite_array(v, "v", (2,))
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: must be a finite number > 0, got {dt!r}")
+    mid = p + 0.5 * dt * vel
+    theta = min(max(float(mid[1]), -math.pi / 2), math.pi / 2)
+    return np.asarray(steer_rate_jacobian(undercarriage, mid[0], theta), dtype=np.float64)
+
+
 def rolling_gradient(undercarriage: Undercarriage, phi_theta: ArrayLike) -> FloatArray:
     """d(rim speed of the unit twist)/d(phi, theta), shape (M, 2) (m/s per rad), by central
     differences (the rim speed is smooth away from the singular points)."""
@@ -184,6 +207,9 @@ def icm_velocity_bounds(
     rho: float,
     rho_rate: float,
     dt: float,
+    *,
+    feedback_change: ArrayLike | None = None,
+    steer_rate_prev: ArrayLike | None = None,
 ) -> VelocityBounds:
     """The bounds on the next ICM velocity v (2,) at p = phi_theta for one step of dt (s).
 
@@ -192,6 +218,14 @@ def icm_velocity_bounds(
     |rho*G v + rho'*w| <= drive_accel*radius (the rolling acceleration, m/s^2), G and w from
     `rolling_gradient` and `unit_rolling_speeds`. Rows with a non-finite Jacobian (the ICM on
     a steering axis) are left out.
+
+    With the servo's state (`steer_servo_step` with feed-forward: its command is J v + the
+    feedback part), feedback_change (M,) (`servo_feedback_change`: how much the feedback part
+    changes this step, clipped to +-steer_accel*dt) and steer_rate_prev (M,) (the servo's last
+    command; feedback now = steer_rate_prev - demand_prev + feedback_change, clipped to
+    +-steer_rate), the rows bound the whole command: |J v + feedback now| <= steer_rate and
+    |J v - demand_prev + feedback_change| <= steer_accel*dt. Holding the demand (accel) and
+    v = 0 (rate) stay admissible.
     """
     uc = undercarriage
     m = uc.num_wheels
@@ -208,8 +242,21 @@ def icm_velocity_bounds(
     w = unit_rolling_speeds(uc, p)
     roll_limit = limits.drive_accel * uc.wheel_radius
     rows = np.concatenate([j, j, a_roll], axis=0)
-    lo = np.concatenate([np.full(j.shape[0], -r), prev[finite] - da, -roll_limit - rho_rate * w])
-    hi = np.concatenate([np.full(j.shape[0], r), prev[finite] + da, roll_limit - rho_rate * w])
+    # The servo's command is demand + feedback: leave the feedback its change (accel rows)
+    # and its rate (rate rows). Clipped so that holding the demand (accel) and v = 0 (rate)
+    # stay admissible.
+    fb_change = np.zeros(j.shape[0])
+    fb_rate = np.zeros(j.shape[0])
+    if feedback_change is not None:
+        fb_change = np.clip(
+            as_finite_array(feedback_change, "feedback_change", (m,))[finite], -da, da
+        )
+        if steer_rate_prev is not None:
+            u_prev = as_finite_array(steer_rate_prev, "steer_rate_prev", (m,))[finite]
+            fb_rate = np.clip(u_prev - prev[finite] + fb_change, -r, r)
+    centre = prev[finite] - fb_change
+    lo = np.concatenate([-r - fb_rate, centre - da, -roll_limit - rho_rate * w])
+    hi = np.concatenate([r - fb_rate, centre + da, roll_limit - rho_rate * w])
     return VelocityBounds(rows, lo, hi, int(j.shape[0]))
 
 
@@ -326,6 +373,7 @@ __all__ = [
     "VelocityBounds",
     "curvature_speed_cap",
     "icm_velocity_bounds",
+    "mid_step_jacobian",
     "project_onto_bounds",
     "project_velocity",
     "rho_rate_limit",
