@@ -14,8 +14,11 @@ from ppf_driver.core.angles import wrap_angle
 from ppf_driver.core.base_controller import BaseController
 from ppf_driver.core.controllers import ControllerKind, ControllerParams, RhoLaw
 from ppf_driver.core.controllers.limits import (
+    ACCEL_MARGIN,
+    RATE_MARGIN,
     MotionLimits,
     icm_velocity_bounds,
+    mid_step_jacobian,
     project_onto_bounds,
     project_velocity,
     rho_rate_limit,
@@ -27,6 +30,7 @@ from ppf_driver.core.wheel_modules import (
     drive_rates_from_rolling,
     lateral_slip,
     rolling_for_headings,
+    servo_feedback_change,
     steer_servo_step,
 )
 from ppf_driver.sim.closed_loop import simulate
@@ -35,6 +39,9 @@ from ppf_driver.sim.scenarios import fig5, reversal_seam
 UC = Undercarriage.care_o_bot_3()
 LIM = MotionLimits.from_undercarriage(UC)
 DT = 0.02
+#: The rate rows bound demand + the servo's feedback, so the demand alone may exceed the
+#: rate bound where the feedback runs the other way (a lag being corrected); by this much.
+FEEDBACK_SHARE = 0.05
 finite = st.floats(-50, 50, allow_nan=False)
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
 
@@ -50,8 +57,8 @@ def _away_from_axes(phi: float, theta: float) -> bool:
 # ---------------------------------------------------------------------- the limits themselves
 def test_limits_come_from_the_configuration() -> None:
     servo = UC.steer_servo
-    assert LIM.steer_rate == pytest.approx(0.85 * servo.max_rate)
-    assert LIM.steer_accel == pytest.approx(0.6 * servo.max_accel)
+    assert LIM.steer_rate == pytest.approx(RATE_MARGIN * servo.max_rate)
+    assert LIM.steer_accel == pytest.approx(ACCEL_MARGIN * servo.max_accel)
     assert LIM.drive_accel == pytest.approx(0.6 * UC.max_drive_accel)
     slow = Undercarriage.from_toml_table(
         {
@@ -59,7 +66,7 @@ def test_limits_come_from_the_configuration() -> None:
             "steer_servo": {**UC.to_toml_table()["steer_servo"], "max_rate": 2.0},
         }
     )
-    assert MotionLimits.from_undercarriage(slow).steer_rate == pytest.approx(0.85 * 2.0)
+    assert MotionLimits.from_undercarriage(slow).steer_rate == pytest.approx(RATE_MARGIN * 2.0)
 
 
 @pytest.mark.parametrize(
@@ -263,7 +270,7 @@ def test_the_planned_motion_stays_within_the_servo(scenario) -> None:
     """Issue 13's criteria at the defaults, on the measured wheels."""
     limit = min(UC.steer_servo.max_rate, UC.max_steer_rate)
     limited = simulate(scenario, ControllerKind.PPF)
-    assert np.max(np.abs(limited.steer_rate_demand)) <= LIM.steer_rate + 1e-9
+    assert np.max(np.abs(limited.steer_rate_demand)) <= (1 + FEEDBACK_SHARE) * LIM.steer_rate
     assert np.max(np.abs(limited.steer_rate_meas)) <= limit + 1e-9
     assert np.percentile(limited.slip_residual, 99) <= 0.010
     assert np.percentile(steer_inconsistency(UC, limited.steer_meas), 99) <= 0.05
@@ -283,14 +290,15 @@ def test_a_controller_asking_more_than_the_servo_is_held_to_it() -> None:
     """Fails if the servo limits are ignored. fig5 with the ICM speed clip at its largest
     accepted value (v_max = 2 pi): the unlimited plan provably demands more than the servo
     executes (checked, whatever the tuned alpha and r), the wheels lag and slip; within the
-    limits the demand stays within 0.85 x max_rate and the wheels agree."""
+    limits the demand stays within max_rate (up to the feedback's share) and the wheels
+    agree."""
     fast = ControllerParams().replace(v_max=2 * math.pi)
     unlimited = simulate(fig5(), ControllerKind.PPF, fast, unlimited=True)
     assert np.max(np.abs(unlimited.steer_rate_demand)) > 1.5 * UC.steer_servo.max_rate
     assert np.percentile(unlimited.slip_residual, 99) > 0.02
     assert np.percentile(steer_inconsistency(UC, unlimited.steer_meas), 99) > 0.2
     limited = simulate(fig5(), ControllerKind.PPF, fast)
-    assert np.max(np.abs(limited.steer_rate_demand)) <= LIM.steer_rate + 1e-9
+    assert np.max(np.abs(limited.steer_rate_demand)) <= (1 + FEEDBACK_SHARE) * LIM.steer_rate
     assert np.max(np.abs(limited.steer_rate_meas)) <= UC.steer_servo.max_rate + 1e-9
     assert np.percentile(limited.slip_residual, 99) <= 0.010
     assert np.percentile(steer_inconsistency(UC, limited.steer_meas), 99) <= 0.1
@@ -298,12 +306,14 @@ def test_a_controller_asking_more_than_the_servo_is_held_to_it() -> None:
 
 def test_a_slower_servo_is_planned_for() -> None:
     """The limits come from the configured servo: with max_rate 5 rad/s the plan stays within
-    0.85 x 5, where the unlimited plan demands more than the servo does."""
+    5 (up to the feedback's share), where the unlimited plan demands more than the servo
+    does."""
     table = UC.to_toml_table()
     table["steer_servo"] = {**table["steer_servo"], "max_rate": 5.0}
     slow = Undercarriage.from_toml_table(table)
     limited = simulate(fig5(), ControllerKind.PPF, undercarriage=slow)
-    assert np.max(np.abs(limited.steer_rate_demand)) <= 0.85 * 5.0 + 1e-9
+    assert np.max(np.abs(limited.steer_rate_demand)) <= (1 + FEEDBACK_SHARE) * RATE_MARGIN * 5.0
+    assert np.percentile(steer_inconsistency(slow, limited.steer_meas), 99) <= 0.05
     assert np.max(np.abs(limited.steer_rate_meas)) <= 5.0 + 1e-9
     assert np.percentile(limited.slip_residual, 99) <= 0.010
     unlimited = simulate(fig5(), ControllerKind.PPF, undercarriage=slow, unlimited=True)
@@ -382,16 +392,26 @@ def test_any_command_sequence_stays_within_the_servo_and_drive_limits(kind, targ
     meas = UC.neutral_steer.copy()
     ctl.reset(meas)
     servo_prev = np.zeros(4)
+    demand_prev = np.zeros(4)
     for target in targets:
         for _ in range(40):
             cmd = ctl.step(target, meas, DT)
-            assert np.all(np.abs(cmd.steer_rate_demand) <= LIM.steer_rate * (1 + 1e-9) + 1e-9)
+            # the planned servo command (demand + the feedback's part) within the rate bound
+            feedback = servo_feedback_change(
+                UC, cmd.steer_target, meas, servo_prev, demand_prev, DT
+            )
+            feedback = np.clip(feedback, -LIM.steer_accel * DT, LIM.steer_accel * DT)
+            planned = cmd.steer_rate_demand + np.clip(
+                servo_prev - demand_prev + feedback, -LIM.steer_rate, LIM.steer_rate
+            )
+            assert np.all(np.abs(planned) <= LIM.steer_rate * (1 + 1e-9) + 1e-9)
             assert np.all(np.abs(cmd.steer_rate_cmd) <= g.max_rate + 1e-12)
             assert np.all(np.abs(cmd.steer_rate_cmd - servo_prev) <= g.max_accel * DT + 1e-9)
             assert abs(cmd.icm_rate[0]) <= rho_rate_limit(UC, LIM, cmd.icm[1:]) + 1e-9
             assert abs(cmd.icm[2]) <= math.pi / 2
             assert np.all(np.abs(cmd.rolling_cmd) <= UC.max_drive_rate * (1 + 1e-12))
             servo_prev = cmd.steer_rate_cmd
+            demand_prev = cmd.steer_rate_demand
             meas = meas + DT * cmd.steer_rate_cmd
 
 
@@ -407,3 +427,135 @@ def test_keeping_the_direction_only_reduces_the_speed() -> None:
     assert np.all(np.abs(jac @ v) <= LIM.steer_rate + 1e-9)
     nearest, _ = project_velocity(bounds, want, keep_direction=False)
     assert np.hypot(*(nearest - want)) <= np.hypot(*(v - want)) + 1e-9
+
+
+# ---------------------------------------------------------------------- the servo's share
+@settings(max_examples=200, deadline=None)
+@given(
+    target=st.lists(angle, min_size=4, max_size=4),
+    meas=st.lists(angle, min_size=4, max_size=4),
+    prev=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+    ff=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+    ff_prev=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+)
+def test_feedback_change_is_the_servos_own(target, meas, prev, ff, ff_prev) -> None:
+    """Unclipped, the servo's command is feed-forward + last feedback + `servo_feedback_change`
+    (which does not depend on this step's feed-forward)."""
+    g = UC.steer_servo
+    change = servo_feedback_change(UC, target, meas, prev, ff_prev, DT)
+    raw = np.array(ff) + np.array(prev) - np.array(ff_prev) + change
+    u = steer_servo_step(UC, target, meas, prev, DT, feedforward=ff, feedforward_prev=ff_prev)
+    free = (np.abs(raw - np.array(prev)) <= g.max_accel * DT) & (np.abs(raw) <= g.max_rate)
+    np.testing.assert_allclose(u[free], raw[free], atol=1e-9)
+    assert np.all(np.abs(u) <= g.max_rate + 1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    phi=angle,
+    theta=st.floats(-1.5, 1.5),
+    v=st.tuples(finite, finite),
+    target=st.lists(angle, min_size=4, max_size=4),
+    meas=st.lists(angle, min_size=4, max_size=4),
+    servo_prev=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+    demand_prev=st.lists(st.floats(-10, 10), min_size=4, max_size=4),
+)
+def test_the_servo_executes_the_bounded_velocity_unclipped(
+    phi, theta, v, target, meas, servo_prev, demand_prev
+) -> None:
+    """Fails if the servo's limits are ignored: with the servo's state given, a velocity
+    within the bounds (soft rows kept) is one the servo executes exactly: its command
+    J v + feedback is neither rate- nor acceleration-clipped."""
+    if not _away_from_axes(phi, theta):
+        return
+    p = np.array([phi, theta])
+    jac = steer_rate_jacobian(UC, phi, theta)
+    change = servo_feedback_change(UC, target, meas, servo_prev, demand_prev, DT)
+    feedback_now = np.subtract(servo_prev, demand_prev) + change
+    da = LIM.steer_accel * DT
+    if np.any(np.abs(change) > da) or np.any(np.abs(feedback_now) > LIM.steer_rate):
+        return  # the feedback alone saturates the servo: no plan can avoid the clip
+    bounds = icm_velocity_bounds(
+        UC,
+        LIM,
+        p,
+        jac,
+        demand_prev,
+        0.3,
+        0.0,
+        DT,
+        feedback_change=change,
+        steer_rate_prev=servo_prev,
+    )
+    out, relax = project_velocity(bounds, v)
+    demand = jac @ out
+    u = steer_servo_step(
+        UC, target, meas, servo_prev, DT, feedforward=demand, feedforward_prev=demand_prev
+    )
+    planned = demand + feedback_now
+    assert np.all(np.abs(planned) <= LIM.steer_rate * (1 + 1e-6) + 1e-9)
+    if relax == 1.0:
+        np.testing.assert_allclose(u, planned, atol=1e-6 * (1 + np.abs(planned).max()))
+
+
+def test_ignoring_the_feedback_clips_the_servo() -> None:
+    """A wheel lagging its target (feedback accelerating it) while the plan speeds it up
+    too: bounds without the servo's state admit a demand the servo must clip; with it, the
+    servo executes what was planned."""
+    p = np.array([0.4, 0.5])
+    jac = steer_rate_jacobian(UC, *p)
+    demand_prev = jac @ np.array([1.0, 1.0])
+    servo_prev = demand_prev.copy()
+    meas = np.zeros(4)
+    target = meas + 0.1  # every wheel 0.1 rad behind
+    change = servo_feedback_change(UC, target, meas, servo_prev, demand_prev, DT)
+    assert np.all(change > 0)
+    want = np.array([50.0, 50.0])  # as fast as the bounds let it
+    for with_state, clipped in ((False, True), (True, False)):
+        kw = {"feedback_change": change, "steer_rate_prev": servo_prev} if with_state else {}
+        bounds = icm_velocity_bounds(UC, LIM, p, jac, demand_prev, 0.3, 0.0, DT, **kw)
+        out, relax = project_velocity(bounds, want)
+        assert relax == 1.0
+        demand = jac @ out
+        u = steer_servo_step(
+            UC, target, meas, servo_prev, DT, feedforward=demand, feedforward_prev=demand_prev
+        )
+        planned = demand + (servo_prev - demand_prev) + change
+        assert bool(np.any(np.abs(u - planned) > 1e-6)) is clipped
+
+
+@settings(max_examples=100, deadline=None)
+@given(phi=angle, theta=st.floats(-1.4, 1.4), direction=angle, speed=st.floats(0.2, 3.0))
+def test_mid_step_jacobian_is_the_steps_mean_rate(phi, theta, direction, speed) -> None:
+    """The wheels' target angles move by about dt * J(p + dt/2 v) v over a step (midpoint
+    rule, error O(dt^3)); J(p) v is off by O(dt^2) where J changes along the path."""
+    v = speed * np.array([math.cos(direction), math.sin(direction)])
+    dt = 0.02
+    ends = np.array([[phi, theta], [phi + dt * v[0], theta + dt * v[1]]])
+    if abs(ends[1, 1]) > 1.5 or not all(_away_from_axes(*e) for e in ends):
+        return
+    if np.min(np.hypot(*(singular_points(UC) - ends[0]).T)) < 0.3:
+        return  # too close to a steering axis for the Taylor argument
+    start = wheel_states_from_twist(UC, twist_from_icm([1.0, *ends[0]], UC.d_max), np.zeros(4))[0]
+    end = wheel_states_from_twist(UC, twist_from_icm([1.0, *ends[1]], UC.d_max), start)[0]
+    moved = wrap_angle(end - start)
+    mid = mid_step_jacobian(UC, ends[0], v, dt) @ v * dt
+    first = steer_rate_jacobian(UC, *ends[0]) @ v * dt
+    assert np.max(np.abs(moved - mid)) <= np.max(np.abs(moved - first)) + 1e-7
+    np.testing.assert_allclose(
+        mid_step_jacobian(UC, ends[0], np.zeros(2), dt), steer_rate_jacobian(UC, *ends[0])
+    )
+
+
+def test_mid_step_jacobian_where_fig5_passes_a_zone() -> None:
+    """fig5 c -> d passes next to a zone near (2.4, 0.4) at about 3 rad/s: the start-of-step
+    rate misses the step's mean rate by far more than the mid-step one."""
+    p, v, dt = np.array([2.45, 0.40]), np.array([-1.9, -2.0]), 0.02
+    q = p + dt * v
+    start = wheel_states_from_twist(UC, twist_from_icm([1.0, *p], UC.d_max), np.zeros(4))[0]
+    end = wheel_states_from_twist(UC, twist_from_icm([1.0, *q], UC.d_max), start)[0]
+    moved = wrap_angle(end - start) / dt
+    mid = mid_step_jacobian(UC, p, v, dt) @ v
+    first = steer_rate_jacobian(UC, *p) @ v
+    assert np.max(np.abs(moved - first)) > 0.05  # rad/s: a lag the feedback must make up
+    assert np.max(np.abs(moved - mid)) < 0.1 * np.max(np.abs(moved - first))
