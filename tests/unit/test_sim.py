@@ -14,6 +14,7 @@ import pytest
 from ppf_driver.cli import main
 from ppf_driver.core import Undercarriage
 from ppf_driver.core.controllers import ControllerKind, ControllerParams, ZoneField
+from ppf_driver.core.controllers.limits import MotionLimits
 from ppf_driver.sim.closed_loop import Trace, simulate, trace_header
 from ppf_driver.sim.metrics import count_reversals, section_metrics, settle_time, total_metrics
 from ppf_driver.sim.plant import PlantParams, WheelModulePlant
@@ -94,10 +95,11 @@ def test_ppf_is_at_least_as_fast_as_mpc_with_no_higher_peak(
     # (MPC within the servo limits may not settle a move within the 3 s hold: NaN)
     assert math.isnan(mpc.settle_time) or ppf.settle_time <= mpc.settle_time
     assert math.isfinite(ppf.settle_time)
-    # Within the servo limits the limits, not the controller, bound the peak demand (0.85 x
-    # max_rate; MPC, slower and deeper into the zones, peaks lower there). The paper's claim
-    # of a lower peak is about the controllers themselves: it is checked without the limits.
-    plan_limit = 0.85 * UC.steer_servo.max_rate + 1e-9
+    # Within the servo limits the limits, not the controller, bound the peak demand (demand +
+    # the servo's feedback within max_rate; the demand alone may exceed it by the feedback's
+    # small share). The paper's claim of a lower peak is about the controllers themselves: it
+    # is checked without the limits.
+    plan_limit = 1.05 * MotionLimits.from_undercarriage(UC).steer_rate
     assert max(ppf.peak_steer_rate, mpc.peak_steer_rate) <= plan_limit
     ppf_free, mpc_free = (
         total_metrics(
