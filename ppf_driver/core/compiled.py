@@ -16,13 +16,16 @@ they are read from the numpy objects, so a change to how they are built reaches 
     unit_rolling_speeds_k    limits.unit_rolling_speeds (one point)
     rho_rate_limit_k         limits.rho_rate_limit
     steer_rate_jacobian_k    kinematics.steer_rate_jacobian (one point)
-    limit_velocity_k         limits.icm_velocity_bounds (with rolling_gradient),
+    mid_step_jacobian_k      limits.mid_step_jacobian
+    limit_velocity_k         limits.icm_velocity_bounds (with rolling_gradient, the
+                             feedback_change and steer_rate_prev rows),
                              limits.curvature_speed_cap, the speed cap of
                              BaseController.step_icm, limits.project_velocity with
                              keep_direction=False (project_onto_bounds, _feasible)
-    wheels_k                 kinematics.wheel_states_from_twist (axis_velocities),
-                             wheel_modules.steer_servo_step (with feed-forward),
-                             lateral_slip, rolling_for_headings, desaturation_scale
+    wheel_targets_k          kinematics.wheel_states_from_twist (axis_velocities)
+    servo_feedback_change_k  wheel_modules.servo_feedback_change (_feedback_change)
+    wheels_k                 wheel_modules.steer_servo_step (with feed-forward),
+                             lateral_slip, rolling_for_headings
     icm_disagreement_k       slip.icm_disagreement (one pair)
     icm_rows_k, icm_fit_k    slip.icm_fit of one set of angles, before and after numpy's SVD
     wrap_column_k            angles.wrap_angle of the plan's phi column
@@ -458,6 +461,17 @@ def steer_rate_jacobian_k(axes: FloatArray, d_max: float, phi: float, theta: flo
 
 
 @_jit
+def mid_step_jacobian_k(
+    axes: FloatArray, d_max: float, phi: float, theta: float, v0: float, v1: float, dt: float
+) -> FloatArray:
+    """limits.mid_step_jacobian: eq. 4 at p + dt/2*v, theta clamped to +-pi/2."""
+    half = 0.5 * dt
+    mid_phi = phi + half * v0
+    mid_theta = min(max(theta + half * v1, -_PI / 2), _PI / 2)
+    return steer_rate_jacobian_k(axes, d_max, mid_phi, mid_theta)
+
+
+@_jit
 def _feasible(a: FloatArray, lo: FloatArray, hi: FloatArray, v0: float, v1: float) -> bool:
     """limits._feasible of one candidate."""
     for r in range(a.shape[0]):
@@ -544,6 +558,8 @@ def limit_velocity_k(
     theta: float,
     jac: FloatArray,
     demand_prev: FloatArray,
+    feedback_change: FloatArray,
+    steer_rate_prev: FloatArray,
     rho: float,
     rho_rate: float,
     dt: float,
@@ -551,7 +567,8 @@ def limit_velocity_k(
     v1: float,
     out: FloatArray,
 ) -> None:
-    """The limits block of BaseController.step_icm: out = (v_lim0, v_lim1, relaxation)."""
+    """The limits block of BaseController.step_icm: out = (v_lim0, v_lim1, relaxation).
+    The bounds are icm_velocity_bounds(..., feedback_change=, steer_rate_prev=)."""
     m = axes.shape[0]
     # curvature_speed_cap and the speed cap
     speed = math.hypot(v0, v1)
@@ -597,10 +614,15 @@ def limit_velocity_k(
             a[q, 1] = jac[i, 1]
             a[hard + q, 0] = jac[i, 0]
             a[hard + q, 1] = jac[i, 1]
-            lo[q] = -steer_rate
-            hi[q] = steer_rate
-            lo[hard + q] = demand_prev[i] - da
-            hi[hard + q] = demand_prev[i] + da
+            fb_change = min(max(feedback_change[i], -da), da)
+            fb_rate = min(
+                max(steer_rate_prev[i] - demand_prev[i] + fb_change, -steer_rate), steer_rate
+            )
+            centre = demand_prev[i] - fb_change
+            lo[q] = -steer_rate - fb_rate
+            hi[q] = steer_rate - fb_rate
+            lo[hard + q] = centre - da
+            hi[hard + q] = centre + da
             q += 1
     eps = 1e-5
     wp = np.empty(m)
@@ -666,18 +688,27 @@ class CompiledLimits:
         out: FloatArray = steer_rate_jacobian_k(self.axes, self.d_max, phi, theta)
         return out
 
+    def mid_step_jacobian(self, phi: float, theta: float, v: FloatArray, dt: float) -> FloatArray:
+        out: FloatArray = mid_step_jacobian_k(
+            self.axes, self.d_max, phi, theta, float(v[0]), float(v[1]), dt
+        )
+        return out
+
     def velocity(
         self,
         phi: float,
         theta: float,
         jac: FloatArray,
         demand_prev: FloatArray,
+        feedback_change: FloatArray,
+        steer_rate_prev: FloatArray,
         rho: float,
         rho_rate: float,
         dt: float,
         v: FloatArray,
     ) -> FloatArray:
-        """The admissible ICM velocity (2,) (a new array)."""
+        """The admissible ICM velocity (2,) (a new array), within the bounds that leave the
+        servo's feedback its change and rate (`icm_velocity_bounds`)."""
         lim = self.limits
         limit_velocity_k(
             self.axes,
@@ -692,6 +723,8 @@ class CompiledLimits:
             theta,
             jac,
             demand_prev,
+            feedback_change,
+            steer_rate_prev,
             rho,
             rho_rate,
             dt,
@@ -704,43 +737,21 @@ class CompiledLimits:
 
 # ----------------------------------------------------------------------------- wheels
 @_jit
-def wheels_k(
+def wheel_targets_k(
     axes: FloatArray,
-    d_max: float,
     offset: float,
     radius: float,
-    coupling: float,
-    spring: float,
-    damping: float,
-    virtual_mass: float,
-    max_accel: float,
-    rate_limit: float,
-    max_drive_rate: float,
     measured_weight: float,
     direction: FloatArray,
     steer_prev: FloatArray,
     meas: FloatArray,
-    now: FloatArray,
-    u_prev: FloatArray,
-    ff: FloatArray,
-    ff_prev: FloatArray,
-    dt: float,
     hold: bool,
-    mid: FloatArray,
     out: FloatArray,
-) -> float:
+) -> None:
     """wheel_states_from_twist(direction, steer_prev, meas) (unless hold: the measured angles
-    kept), steer_servo_step(target, now, u_prev, dt, ff, ff_prev), the side slip of the
-    headings now + dt/2*servo under `direction` (max of lateral_slip) and the rolling for
-    those headings under the twist `mid` (rolling_for_headings), desaturated
-    (desaturation_scale) with the drive rates (drive_rates_from_rolling).
-
-    out (6, M): steer_target, unit_rolling, servo, rolling for the headings, heading, and
-    the steering error wrap(steer_target - meas).
-    Returns the largest side slip per m/s of rho."""
-    m = axes.shape[0]
+    kept, no rolling) into out (2, M): steer_target, unit_rolling."""
     t0, t1, t2 = direction[0], direction[1], direction[2]
-    for i in range(m):
+    for i in range(axes.shape[0]):
         if hold:
             out[0, i] = meas[i]
             out[1, i] = 0.0
@@ -760,24 +771,90 @@ def wheels_k(
         out[0, i] = steer_prev[i] + _wrap(chosen - steer_prev[i]) if moving else steer_prev[i]
         signed = (-speed if reverse else speed) if moving else 0.0
         out[1, i] = (signed + t2 * offset) / radius
+
+
+@_jit
+def _feedback_change(
+    spring: float,
+    damping: float,
+    virtual_mass: float,
+    target: float,
+    angle: float,
+    fb_prev: float,
+    dt: float,
+) -> float:
+    """wheel_modules._feedback_change of one wheel."""
+    accel = (spring * _wrap(target - angle) - damping * fb_prev) / virtual_mass
+    return dt * accel
+
+
+@_jit
+def servo_feedback_change_k(
+    spring: float,
+    damping: float,
+    virtual_mass: float,
+    target: FloatArray,
+    angle: FloatArray,
+    u_prev: FloatArray,
+    ff_prev: FloatArray,
+    dt: float,
+) -> FloatArray:
+    """wheel_modules.servo_feedback_change."""
+    out = np.empty(target.shape[0])
+    for i in range(target.shape[0]):
+        fb_prev = u_prev[i] - ff_prev[i]
+        out[i] = _feedback_change(spring, damping, virtual_mass, target[i], angle[i], fb_prev, dt)
+    return out
+
+
+@_jit
+def wheels_k(
+    axes: FloatArray,
+    offset: float,
+    radius: float,
+    spring: float,
+    damping: float,
+    virtual_mass: float,
+    max_accel: float,
+    rate_limit: float,
+    direction: FloatArray,
+    steer_target: FloatArray,
+    meas: FloatArray,
+    now: FloatArray,
+    u_prev: FloatArray,
+    ff: FloatArray,
+    ff_prev: FloatArray,
+    dt: float,
+    mid: FloatArray,
+    out: FloatArray,
+) -> float:
+    """steer_servo_step(steer_target, now, u_prev, dt, ff, ff_prev), the side slip of the
+    headings now + dt/2*servo under `direction` (max of lateral_slip) and the rolling for
+    those headings under the twist `mid` (rolling_for_headings).
+
+    out (4, M): servo, rolling for the headings, heading, and the steering error
+    wrap(steer_target - meas). Returns the largest side slip per m/s of rho."""
+    m = axes.shape[0]
+    t0, t1, t2 = direction[0], direction[1], direction[2]
     side = 0.0
     for i in range(m):
-        error = _wrap(out[0, i] - now[i])
         fb_prev = u_prev[i] - ff_prev[i]
-        accel = (spring * error - damping * fb_prev) / virtual_mass
-        raw = ff[i] + fb_prev + dt * accel
+        fb_change = _feedback_change(
+            spring, damping, virtual_mass, steer_target[i], now[i], fb_prev, dt
+        )
+        raw = ff[i] + fb_prev + fb_change
         change = min(max(raw - u_prev[i], -max_accel * dt), max_accel * dt)
         servo = min(max(u_prev[i] + change, -rate_limit), rate_limit)
-        out[2, i] = servo
+        out[0, i] = servo
         heading = now[i] + 0.5 * dt * servo
-        out[4, i] = heading
+        out[2, i] = heading
         vx = t0 - t2 * axes[i, 1]
         vy = t1 + t2 * axes[i, 0]
         side = max(side, abs(-vx * math.sin(heading) + vy * math.cos(heading)))
         mx = mid[0] - mid[2] * axes[i, 1]
         my = mid[1] + mid[2] * axes[i, 0]
-        out[3, i] = (mx * math.cos(heading) + my * math.sin(heading) + mid[2] * offset) / radius
-        out[5, i] = _wrap(out[0, i] - meas[i])
+        out[1, i] = (mx * math.cos(heading) + my * math.sin(heading) + mid[2] * offset) / radius
+        out[3, i] = _wrap(steer_target[i] - meas[i])
     return side
 
 
@@ -871,75 +948,98 @@ def drive_rates_k(rolling: FloatArray, steer_rate: FloatArray, coupling: float) 
 
 
 class CompiledWheels:
-    """The undercarriage constants of `wheels_k`."""
+    """The undercarriage constants of `wheel_targets_k`, `servo_feedback_change_k` and
+    `wheels_k`."""
 
     def __init__(self, undercarriage: Undercarriage, measured_weight: float = 0.6) -> None:
         uc = undercarriage
         g = uc.steer_servo
         self.axes = np.ascontiguousarray(uc.steer_axes, dtype=np.float64)
+        self.d_max = float(uc.d_max)
+        self.offset = float(uc.wheel_offset)
+        self.radius = float(uc.wheel_radius)
+        self.measured_weight = float(measured_weight)
+        self.servo = (float(g.spring), float(g.damping), float(g.virtual_mass))
         self.consts = (
-            float(uc.d_max),
-            float(uc.wheel_offset),
-            float(uc.wheel_radius),
-            float(uc.drive_coupling_factor),
-            float(g.spring),
-            float(g.damping),
-            float(g.virtual_mass),
+            self.offset,
+            self.radius,
+            *self.servo,
             float(g.max_accel),
             float(min(g.max_rate, uc.max_steer_rate)),
-            float(uc.max_drive_rate),
-            float(measured_weight),
         )
-        self.out = np.empty((6, uc.num_wheels))
+        self._targets = np.empty((2, uc.num_wheels))
+        self.out = np.empty((4, uc.num_wheels))
         self._fit = np.empty(3)
+
+    def targets(
+        self, direction: FloatArray, steer_prev: FloatArray, meas: FloatArray, hold: bool
+    ) -> tuple[FloatArray, FloatArray]:
+        """(steer_target, unit_rolling): new arrays."""
+        out = self._targets
+        wheel_targets_k(
+            self.axes,
+            self.offset,
+            self.radius,
+            self.measured_weight,
+            direction,
+            steer_prev,
+            meas,
+            hold,
+            out,
+        )
+        return out[0].copy(), out[1].copy()
+
+    def feedback_change(
+        self,
+        steer_target: FloatArray,
+        now: FloatArray,
+        u_prev: FloatArray,
+        ff_prev: FloatArray,
+        dt: float,
+    ) -> FloatArray:
+        """wheel_modules.servo_feedback_change (a new array)."""
+        out: FloatArray = servo_feedback_change_k(
+            *self.servo, steer_target, now, u_prev, ff_prev, dt
+        )
+        return out
 
     def step(
         self,
         direction: FloatArray,
-        steer_prev: FloatArray,
+        steer_target: FloatArray,
         meas: FloatArray,
         now: FloatArray,
         u_prev: FloatArray,
         ff: FloatArray,
         ff_prev: FloatArray,
         dt: float,
-        hold: bool,
         mid: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, float]:
-        """(steer_target, unit_rolling, servo, rolling for the headings, steering error,
-        side slip per rho): new arrays."""
+    ) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+        """(servo, rolling for the headings, steering error, side slip per rho): new
+        arrays."""
         out = self.out
         side = wheels_k(
             self.axes,
             *self.consts,
             direction,
-            steer_prev,
+            steer_target,
             meas,
             now,
             u_prev,
             ff,
             ff_prev,
             dt,
-            hold,
             mid,
             out,
         )
-        return (
-            out[0].copy(),
-            out[1].copy(),
-            out[2].copy(),
-            out[3].copy(),
-            out[5].copy(),
-            float(side),
-        )
+        return out[0].copy(), out[1].copy(), out[3].copy(), float(side)
 
     def icm_fit(self, steer: FloatArray) -> tuple[FloatArray, float]:
         """slip.icm_fit of one set of angles: ((phi, theta), inconsistency); the SVD is
         numpy's (LAPACK), the rest compiled."""
-        d_max = self.consts[0]
-        rows = icm_rows_k(self.axes, d_max, steer)
+        rows = icm_rows_k(self.axes, self.d_max, steer)
         _, _, vt = np.linalg.svd(rows)
-        icm_fit_k(self.axes, d_max, steer, vt[-1], self._fit)
+        icm_fit_k(self.axes, self.d_max, steer, vt[-1], self._fit)
         return self._fit[:2].copy(), float(self._fit[2])
 
 
@@ -1014,10 +1114,14 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     jac = lim.jacobian(0.1, 0.1)
     m = undercarriage.num_wheels
     lim.rho_rate_limit(0.1, 0.1)
-    lim.velocity(0.1, 0.1, jac, np.zeros(m), 0.1, 0.0, 0.01, np.array([0.1, 0.1]))
-    wheels = CompiledWheels(undercarriage)
+    lim.mid_step_jacobian(0.1, 0.1, np.array([0.1, 0.1]), 0.01)
     z = np.zeros(m)
-    wheels.step(np.array([1.0, 0.0, 0.0]), z, z, z, z, z, z, 0.01, False, np.zeros(3))
+    lim.velocity(0.1, 0.1, jac, z, z, z, 0.1, 0.0, 0.01, np.array([0.1, 0.1]))
+    wheels = CompiledWheels(undercarriage)
+    direction = np.array([1.0, 0.0, 0.0])
+    wheels.targets(direction, z, z, False)
+    wheels.feedback_change(z, z, z, z, 0.01)
+    wheels.step(direction, z, z, z, z, z, z, 0.01, np.zeros(3))
     icm_disagreement_k(0.0, 0.0, 0.1, 0.1)
     wheels.icm_fit(np.array([0.1, 0.2, 0.3, 0.4]))
     wrap_column_k(np.zeros((params.horizon, 2)))
@@ -1039,13 +1143,16 @@ __all__ = [
     "icm_fit_k",
     "icm_rows_k",
     "limit_velocity_k",
+    "mid_step_jacobian_k",
     "ppf_finish_terms",
     "ppf_iterate",
     "rho_rate_limit_k",
+    "servo_feedback_change_k",
     "slip_residual_k",
     "steer_rate_jacobian_k",
     "unit_rolling_speeds_k",
     "warm_up",
+    "wheel_targets_k",
     "wheels_k",
     "wrap_column_k",
 ]
