@@ -10,6 +10,7 @@ distance between consecutive targets / v_max, per section, summed).
     .venv/bin/python benchmarks/bench_wheel_agreement.py              # prints the tables
     .venv/bin/python benchmarks/bench_wheel_agreement.py --json FILE  # also raw figures
     .venv/bin/python benchmarks/bench_wheel_agreement.py --seeds 3    # fewer random runs
+    .venv/bin/python benchmarks/bench_wheel_agreement.py --backend numpy  # ([controller] backend)
 """
 
 from __future__ import annotations
@@ -21,7 +22,13 @@ import sys
 from pathlib import Path
 
 from ppf_driver.core import Undercarriage
-from ppf_driver.core.controllers import ControllerKind, ControllerParams, ZoneField
+from ppf_driver.core.backend import resolve_backend
+from ppf_driver.core.controllers import (
+    ControllerBackend,
+    ControllerKind,
+    ControllerParams,
+    ZoneField,
+)
 from ppf_driver.core.slip import INCONSISTENCY_CRITERION, SLIP_CRITERION
 from ppf_driver.sim.closed_loop import simulate
 from ppf_driver.sim.metrics import AgreementMetrics, agreement_metrics, section_metrics
@@ -132,9 +139,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10, help="random twist sequences (10)")
     parser.add_argument("--json", type=Path, help="write the raw figures here")
+    parser.add_argument(
+        "--backend",
+        choices=[b.value for b in ControllerBackend],
+        default=ControllerBackend.AUTO.value,
+        help="the control core's backend, as [controller] backend (auto)",
+    )
     args = parser.parse_args(argv)
     uc = Undercarriage.care_o_bot_3()
-    params = ControllerParams()
+    params = ControllerParams(backend=ControllerBackend(args.backend))
     limit = min(uc.steer_servo.max_rate, uc.max_steer_rate)
     runs = scenarios(args.seeds, uc, params)
     results: dict[str, dict[str, AgreementMetrics]] = {}
@@ -143,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"Wheel agreement, measured wheels ({len(runs)} runs; servo max_rate {limit} rad/s; "
         f"criteria: slip p99 <= {_ms(SLIP_CRITERION)} mm/s, inconsistency p99 <= "
-        f"{INCONSISTENCY_CRITERION} rad, no measured rate over max_rate)\n"
+        f"{INCONSISTENCY_CRITERION} rad, no measured rate over max_rate; backend "
+        f"{args.backend} -> {resolve_backend(params.backend).value})\n"
     )
     print("\n".join(summary(results, limit)))
     print()
