@@ -91,8 +91,10 @@ PARTS = [
     ("nearer_antipode", "kinematics: nearer_antipode"),
     ("twist_from_icm", "kinematics: twist_from_icm"),
     ("steer_rate_jacobian", "kinematics: steer_rate_jacobian"),
+    ("mid_step_jacobian", "limits: mid_step_jacobian"),
     ("wheel_states_from_twist", "kinematics: wheel_states_from_twist"),
     ("steer_servo_step", "wheel modules: steer_servo_step"),
+    ("servo_feedback_change", "wheel modules: servo_feedback_change"),
     ("lateral_slip", "wheel modules: lateral_slip"),
     ("rolling_for_headings", "wheel modules: rolling_for_headings"),
     ("desaturation_scale", "wheel modules: desaturation_scale"),
@@ -158,6 +160,15 @@ def breakdown(
             ctl._climits.velocity = timer.wrap("limits: compiled block", ctl._climits.velocity)
             ctl._climits.rho_rate_limit = timer.wrap(
                 "limits: compiled rho_rate_limit", ctl._climits.rho_rate_limit
+            )
+            ctl._climits.mid_step_jacobian = timer.wrap(
+                "limits: compiled mid_step_jacobian", ctl._climits.mid_step_jacobian
+            )
+            ctl._cwheels.targets = timer.wrap(
+                "kinematics: compiled steering targets", ctl._cwheels.targets
+            )
+            ctl._cwheels.feedback_change = timer.wrap(
+                "wheel modules: compiled feedback change", ctl._cwheels.feedback_change
             )
             ctl._cwheels.step = timer.wrap("wheel modules: compiled block", ctl._cwheels.step)
         glue = timer.wrap("cycle glue", ctl.step_icm)
