@@ -2,21 +2,23 @@
 
     target twist --icm_from_twist, nearer_antipode--> target ICM (rho, phi, theta)
     --PF/MPC/PPF on (phi, theta)--> the ICM velocity the controller wants
-    --limits (icm_velocity_bounds, curvature_speed_cap, project_velocity)--> the ICM velocity
-      the steering servos and drives execute (fed back: the controller's state)
+    --limits (icm_velocity_bounds with the servo's own feedback change, curvature_speed_cap,
+      project_velocity)--> the ICM velocity the steering servos and drives execute (fed
+      back: the controller's state)
     --rho law within the drive ramps (speed target capped while wheels lag)--> rho, rho'
     --twist_from_icm--> twist --wheel_states_from_twist (flip hysteresis)--> steering targets
-    --eq. 4 Jacobian--> steering-rate demand --steer_servo_step (demand fed forward)-->
-      steering-rate commands --rolling_for_headings (the headings the wheels have)-->
-      rolling --drive_rates_from_rolling--> drive commands
+    --eq. 4 Jacobian at the mid-step ICM--> steering-rate demand --steer_servo_step (demand
+      fed forward)--> steering-rate commands --rolling_for_headings (the headings the
+      wheels have)--> rolling --drive_rates_from_rolling--> drive commands
     --desaturation_scale--> one factor on rho (fed back into the rho state: no wind-up)
     measured angles --icm_fit--> measured ICM, inconsistency, disagreement (reported)
 
 `limits=None` with `unlimited=True` runs the chain without the limits (for comparisons).
 
 Backend (`params.backend`, `ppf_driver.core.backend`): numpy runs the functions named above;
-compiled runs their numba twins (`ppf_driver.core.compiled`: the PPF step, the Jacobian, the
-limits block, the wheel-module block, the disagreement), compiled or loaded from numba's
+compiled runs their numba twins (`ppf_driver.core.compiled`: the PPF step, the Jacobian (at
+the mid-step ICM when limited), the steering targets, the servo's feedback change, the limits
+block, the wheel-module block, the disagreement), compiled or loaded from numba's
 cache in the constructor (`startup_compile_s`), so no cycle waits for a compiler.
 
 Pure: no clock, no I/O; dt is passed in. Angles rad, rates rad/s, rho and twist m/s (wz rad/s).
@@ -50,6 +52,7 @@ from ppf_driver.core.controllers.limits import (
     MotionLimits,
     curvature_speed_cap,
     icm_velocity_bounds,
+    mid_step_jacobian,
     project_velocity,
     rho_rate_limit,
 )
@@ -68,6 +71,7 @@ from ppf_driver.core.wheel_modules import (
     drive_rates_from_rolling,
     lateral_slip,
     rolling_for_headings,
+    servo_feedback_change,
     steer_servo_step,
 )
 
@@ -340,37 +344,9 @@ class BaseController:
             rho, rho_rate = self.rho_law.step(
                 rho_cmd, step_dt, max_rate=max_rate, max_jerk=lim.rho_jerk
             )
-        if k is None:
-            jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
-        else:
-            jac = k.steer_rate_jacobian_k(uc.steer_axes, uc.d_max, p_new[0], p_new[1])
-        limited = False
-        if lim is not None:
-            if k is None:
-                bounds = icm_velocity_bounds(
-                    uc, lim, p_new, jac, self._demand, rho, rho_rate, step_dt
-                )
-                speed = float(np.hypot(v_new[0], v_new[1]))
-                cap = curvature_speed_cap(uc, lim, p_new, v_new)
-                v_want = v_new * (cap / speed) if speed > cap else v_new
-                v_lim, _ = project_velocity(bounds, v_want)
-            else:
-                v_lim = self._climits.velocity(
-                    float(p_new[0]),
-                    float(p_new[1]),
-                    jac,
-                    self._demand,
-                    rho,
-                    rho_rate,
-                    step_dt,
-                    v_new,
-                )
-            limited = bool(abs(v_lim[0] - v_new[0]) > 1e-12 or abs(v_lim[1] - v_new[1]) > 1e-12)
-            v_new = v_lim
-        self._p, self._v = p_new, v_new
         if k is not None:
             return self._finish_compiled(
-                target, meas, step_dt, result, p_new, v_new, jac, rho, rho_rate, agreement, limited
+                target, meas, step_dt, result, p_new, v_new, rho, rho_rate, agreement
             )
 
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
@@ -382,12 +358,46 @@ class BaseController:
             steer_target, unit_rolling = wheel_states_from_twist(
                 uc, direction, self._steer_target, meas
             )
-        with np.errstate(invalid="ignore"):
-            demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
-        feedforward = None if lim is None else demand
         # The measured angles are `measurement_lead` old: compare the target with where the
         # wheels are now (extrapolated with the last command).
         now = meas if lim is None else meas + lim.measurement_lead * self._steer_rate_cmd
+        if lim is None:
+            jac = steer_rate_jacobian(uc, p_new[0], p_new[1])
+        else:
+            # eq. 4 at the middle of the step (the ICM moves on by dt*v over it; the last
+            # executed v predicts where): the rate fed forward is the step's mean steering
+            # rate, not its rate at the start, which left a lag wherever J changes fast.
+            jac = mid_step_jacobian(uc, p_new, self._v, step_dt)
+        limited = False
+        if lim is not None:
+            # What the servo's feedback adds this step does not depend on the plan: the plan
+            # gets the rest of max_rate and max_accel (`icm_velocity_bounds`).
+            feedback = servo_feedback_change(
+                uc, steer_target, now, self._steer_rate_cmd, self._demand, step_dt
+            )
+            bounds = icm_velocity_bounds(
+                uc,
+                lim,
+                p_new,
+                jac,
+                self._demand,
+                rho,
+                rho_rate,
+                step_dt,
+                feedback_change=feedback,
+                steer_rate_prev=self._steer_rate_cmd,
+            )
+            speed = float(np.hypot(v_new[0], v_new[1]))
+            cap = curvature_speed_cap(uc, lim, p_new, v_new)
+            v_want = v_new * (cap / speed) if speed > cap else v_new
+            v_lim, _ = project_velocity(bounds, v_want)
+            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            v_new = v_lim
+        self._p, self._v = p_new, v_new
+
+        with np.errstate(invalid="ignore"):
+            demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
+        feedforward = None if lim is None else demand
         servo = steer_servo_step(
             uc,
             steer_target,
@@ -476,46 +486,69 @@ class BaseController:
         result: IcmStep,
         p_new: FloatArray,
         v_new: FloatArray,
-        jac: FloatArray,
         rho: float,
         rho_rate: float,
         agreement: float,
-        limited: bool,
     ) -> CycleCommand:
-        """The rest of `step_icm` (wheels from the ICM direction on) with the compiled
-        kernels: the same steps in the same order."""
+        """The rest of `step_icm` (wheels from the ICM direction on, the limits included)
+        with the compiled kernels: the same steps in the same order."""
         uc = self.undercarriage
         k = _kernels()
         lim = self.limits
+        climits = self._climits
+        wheels = self._cwheels
         phi, theta = float(p_new[0]), float(p_new[1])
         direction = twist_from_icm_floats(1.0, phi, theta, uc.d_max)
         hold = bool(self._hold_wheels and target[0] == 0.0 and rho == 0.0)
         if not hold:
             self._hold_wheels = False
+        steer_target, unit_rolling = wheels.targets(direction, self._steer_target, meas, hold)
+        limited = False
+        if lim is None or climits is None:
+            now = meas
+            jac = k.steer_rate_jacobian_k(uc.steer_axes, uc.d_max, phi, theta)
+        else:
+            # The measured angles are `measurement_lead` old (as in the numpy tail).
+            now = meas + lim.measurement_lead * self._steer_rate_cmd
+            jac = climits.mid_step_jacobian(phi, theta, self._v, step_dt)
+            feedback = wheels.feedback_change(
+                steer_target, now, self._steer_rate_cmd, self._demand, step_dt
+            )
+            v_lim = climits.velocity(
+                phi,
+                theta,
+                jac,
+                self._demand,
+                feedback,
+                self._steer_rate_cmd,
+                rho,
+                rho_rate,
+                step_dt,
+                v_new,
+            )
+            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
+            v_new = v_lim
+        self._p, self._v = p_new, v_new
         demand = k.demand_k(jac, float(v_new[0]), float(v_new[1]))
         if lim is None:
-            now = meas
             ff = ff_prev = np.zeros_like(meas)
             mid_twist = np.zeros(3)
         else:
-            now = meas + lim.measurement_lead * self._steer_rate_cmd
             ff, ff_prev = demand, self._demand
             half = 0.5 * step_dt
             mid_rho = rho + half * rho_rate
             mid_twist = twist_from_icm_floats(
                 mid_rho, phi + half * float(v_new[0]), theta + half * float(v_new[1]), uc.d_max
             )
-        wheels = self._cwheels
-        steer_target, unit_rolling, servo, rolling, steer_error, side = wheels.step(
+        servo, rolling, steer_error, side = wheels.step(
             direction,
-            self._steer_target,
+            steer_target,
             meas,
             now,
             self._steer_rate_cmd,
             ff,
             ff_prev,
             step_dt,
-            hold,
             mid_twist,
         )
         self._side_slip_per_rho = side

@@ -29,6 +29,7 @@ from ppf_driver.core.controllers.limits import (
     MotionLimits,
     curvature_speed_cap,
     icm_velocity_bounds,
+    mid_step_jacobian,
     project_velocity,
     rho_rate_limit,
 )
@@ -41,6 +42,7 @@ from ppf_driver.core.wheel_modules import (
     drive_rates_from_rolling,
     lateral_slip,
     rolling_for_headings,
+    servo_feedback_change,
     steer_servo_step,
 )
 
@@ -141,25 +143,71 @@ def test_limits_agree(data: st.DataObject) -> None:
     p = np.array(data.draw(icm_point()))
     v = vec(data.draw, rate, 2)
     demand_prev = vec(data.draw, st.floats(-12.0, 12.0), M)
+    # the servo's state: no feedback (the bounds without it), or feedback changes and last
+    # commands inside and beyond the clips (+-steer_accel*dt, +-steer_rate)
+    if data.draw(st.booleans()):
+        feedback, u_prev = np.zeros(M), demand_prev.copy()
+    else:
+        feedback = vec(data.draw, st.floats(-200.0, 200.0), M)
+        u_prev = vec(data.draw, st.floats(-15.0, 15.0), M)
     rho = data.draw(st.one_of(st.just(0.0), st.floats(-1.2, 1.2)))
     rho_rate = data.draw(st.one_of(st.just(0.0), st.floats(-3.0, 3.0)))
     dt = data.draw(st.sampled_from([0.002, 0.005, 0.02, 0.04]))
     lim = compiled.CompiledLimits(UC, LIMITS)
-    jac = steer_rate_jacobian(UC, p[0], p[1])
-    close(jac, lim.jacobian(float(p[0]), float(p[1])), "jacobian")
+    close(steer_rate_jacobian(UC, p[0], p[1]), lim.jacobian(float(p[0]), float(p[1])), "jacobian")
+    jac = mid_step_jacobian(UC, p, v, dt)
+    close(jac, lim.mid_step_jacobian(float(p[0]), float(p[1]), v, dt), "mid-step jacobian")
     close(rho_rate_limit(UC, LIMITS, p), lim.rho_rate_limit(float(p[0]), float(p[1])), "rho'")
     # On a steering axis to the last bits (|J| ~ 1e15, finite) the rounding of J v is as large
     # as the bounds themselves: which candidate passes is rounding noise in either backend.
     # Within 1e-3 rad of an axis (|J| up to ~1e4) and exactly on it (J inf) they agree.
     finite = np.isfinite(jac)
     assume(not np.any(np.abs(jac[finite]) > 1e8))
-    bounds = icm_velocity_bounds(UC, LIMITS, p, jac, demand_prev, rho, rho_rate, dt)
+    bounds = icm_velocity_bounds(
+        UC,
+        LIMITS,
+        p,
+        jac,
+        demand_prev,
+        rho,
+        rho_rate,
+        dt,
+        feedback_change=feedback,
+        steer_rate_prev=u_prev,
+    )
     speed = float(np.hypot(v[0], v[1]))
     cap = curvature_speed_cap(UC, LIMITS, p, v)
     want = v * (cap / speed) if speed > cap else v
     ref, _ = project_velocity(bounds, want)
-    got = lim.velocity(float(p[0]), float(p[1]), jac, demand_prev, rho, rho_rate, dt, v)
+    got = lim.velocity(
+        float(p[0]), float(p[1]), jac, demand_prev, feedback, u_prev, rho, rho_rate, dt, v
+    )
     close(ref, got, "limited velocity")
+
+
+@SETTINGS
+@given(st.data())
+def test_mid_step_jacobian_agrees(data: st.DataObject) -> None:
+    """Including a mid-step point beyond theta = +-pi/2 (clamped) and onto an axis."""
+    p = np.array(data.draw(icm_point()))
+    v = vec(data.draw, st.floats(-400.0, 400.0), 2)
+    dt = data.draw(st.sampled_from([0.002, 0.005, 0.02, 0.04]))
+    lim = compiled.CompiledLimits(UC, LIMITS)
+    close(
+        mid_step_jacobian(UC, p, v, dt),
+        lim.mid_step_jacobian(float(p[0]), float(p[1]), v, dt),
+        "mid-step jacobian",
+    )
+
+
+def test_mid_step_jacobian_on_an_axis() -> None:
+    """The ICM held on a steering axis (v = 0): the same huge rows (|J| ~ 1e15) in both."""
+    lim = compiled.CompiledLimits(UC, LIMITS)
+    for point in SINGULAR:
+        ref = mid_step_jacobian(UC, point, np.zeros(2), 0.01)
+        got = lim.mid_step_jacobian(float(point[0]), float(point[1]), np.zeros(2), 0.01)
+        assert np.max(np.abs(ref)) > 1e12
+        close(ref, got, "mid-step jacobian on an axis")
 
 
 # ----------------------------------------------------------------------------- wheels
@@ -182,15 +230,21 @@ def test_wheel_block_agrees(data: st.DataObject) -> None:
     dt = data.draw(st.sampled_from([0.002, 0.005, 0.02]))
     hold = data.draw(st.booleans())
     wheels = compiled.CompiledWheels(UC)
-    target, unit, servo, rolling, error, side = wheels.step(
-        direction, steer_prev, meas, now, u_prev, ff, ff_prev, dt, hold, mid
-    )
+    target, unit = wheels.targets(direction, steer_prev, meas, hold)
     if hold:
         ref_target, ref_unit = meas.copy(), np.zeros(M)
     else:
         ref_target, ref_unit = wheel_states_from_twist(UC, direction, steer_prev, meas)
     close(ref_target, target, "steer target")
     close(ref_unit, unit, "unit rolling")
+    close(
+        servo_feedback_change(UC, ref_target, now, u_prev, ff_prev, dt),
+        wheels.feedback_change(target, now, u_prev, ff_prev, dt),
+        "feedback change",
+    )
+    servo, rolling, error, side = wheels.step(
+        direction, target, meas, now, u_prev, ff, ff_prev, dt, mid
+    )
     ref_servo = steer_servo_step(UC, ref_target, now, u_prev, dt, ff, ff_prev)
     close(ref_servo, servo, "servo")
     heading = now + 0.5 * dt * ref_servo
