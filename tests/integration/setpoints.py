@@ -30,14 +30,20 @@ class SetPoint:
 
 
 def setpoint_cycles(frames: Iterable[can.Message], protocol: Protocol) -> list[dict[int, SetPoint]]:
-    """The set points between SYNCs: one {node: SetPoint} per SYNC, in bus order."""
+    """The set points between SYNCs: one {node: SetPoint} per SYNC, in bus order.
+
+    Only whole cycles: what came before the first SYNC (the recording may start in the middle
+    of a cycle, with some drives' set points already sent) and after the last one is left out.
+    """
     cycles: list[dict[int, SetPoint]] = []
     current: dict[int, SetPoint] = {}
+    synced = False
     for msg in frames:
         cob, data = msg.arbitration_id, bytes(msg.data)
         if cob == SYNC_COB_ID:
-            cycles.append(current)
-            current = {}
+            if synced:
+                cycles.append(current)
+            synced, current = True, {}
         elif protocol == "cia402" and 0x200 < cob < 0x280 and len(data) == 6:
             cw = int.from_bytes(data[0:2], "little")
             v = int.from_bytes(data[2:6], "little", signed=True)
