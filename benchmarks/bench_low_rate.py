@@ -4,7 +4,10 @@ The closed loop of `ppf_driver.sim` (BaseController -> wheel-module plant) drive
 (0.2, 0, 0) m/s for `--seconds`, at each loop rate, with the configuration the vcan tests use
 under emulation: the prediction step h held at 0.04 s below 25 Hz (as the service's
 `_prediction_step` does) and the steering servo and rho law time-scaled by s = period / 20 ms
-(virtual_mass and rho_mass x s^2, damping and rho_damping x s; tests/vcan/test_service_vcan.py).
+(virtual_mass and rho_mass x s^2, damping and rho_damping x s; tests/vcan/test_service_vcan.py),
+and the ICM law (m x s^2, k_v x s) as the vcan tests do since 2026-12-20 (each rate runs with and
+without that, column "ICM law scaled": without it the ICM rings below ~17 Hz, which the service
+now refuses at start, `ppf_driver.core.stability`).
 The wheels start at `--start` rad (0: already on the target ICM). Printed per rate: rho and the
 mean rolling speed at the end, when rho first reached 90 % of the command, the largest |phi'|
 of the commanded ICM and the smallest agreement speed scale (1.0: the slow-down never fired).
@@ -32,8 +35,9 @@ H_MAX = 0.04  # the longest tested prediction step (params RANGES["h"])
 VX = 0.2
 
 
-def scaled_setup(rate: float) -> tuple[Undercarriage, ControllerParams]:
-    """The undercarriage and gains of the vcan tests at `rate` (Hz)."""
+def scaled_setup(rate: float, icm_law: bool = True) -> tuple[Undercarriage, ControllerParams]:
+    """The undercarriage and gains of the vcan tests at `rate` (Hz); icm_law=False leaves the
+    ICM law unscaled, as the vcan tests did before 2026-12-20."""
     dt = 1.0 / rate
     s = max(1.0, dt / 0.02)
     table = Undercarriage.care_o_bot_3().to_toml_table()
@@ -46,11 +50,13 @@ def scaled_setup(rate: float) -> tuple[Undercarriage, ControllerParams]:
     prm = prm.replace(
         h=min(dt, H_MAX), rho_mass=prm.rho_mass * s**2, rho_damping=prm.rho_damping * s
     )
+    if icm_law:
+        prm = prm.replace(m=prm.m * s**2, k_v=prm.k_v * s)
     return uc, prm
 
 
-def run(rate: float, start: float, seconds: float) -> dict[str, float]:
-    uc, prm = scaled_setup(rate)
+def run(rate: float, start: float, seconds: float, icm_law: bool = True) -> dict[str, float]:
+    uc, prm = scaled_setup(rate, icm_law)
     dt = 1.0 / rate
     plant = WheelModulePlant(uc, PlantParams.for_period(dt), np.full(uc.num_wheels, start))
     ctl = BaseController(uc, prm, ControllerKind.PPF, MotionLimits.from_undercarriage(uc))
@@ -86,17 +92,19 @@ def main(argv: list[str] | None = None) -> int:
         "vcan-test scaling\n"
     )
     print(
-        "| rate Hz | h s | rho end m/s | rolling end m/s | rho >= 90 % at s | max abs phi' rad/s "
-        "| min agreement scale |"
+        "| rate Hz | ICM law scaled | h s | rho end m/s | rolling end m/s | rho >= 90 % at s "
+        "| max abs phi' rad/s | min agreement scale |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for rate in RATES:
-        r = run(rate, args.start, args.seconds)
-        reached = "-" if math.isnan(r["reached"]) else f"{r['reached']:.2f}"
-        print(
-            f"| {rate:g} | {min(1.0 / rate, H_MAX):g} | {r['rho']:.3f} | {r['speed']:.3f} | "
-            f"{reached} | {r['max_phi_rate']:.2f} | {r['min_scale']:.3f} |"
-        )
+        for icm_law in (False, True) if rate < 25 else (True,):
+            r = run(rate, args.start, args.seconds, icm_law)
+            reached = "-" if math.isnan(r["reached"]) else f"{r['reached']:.2f}"
+            print(
+                f"| {rate:g} | {'yes' if icm_law else 'no'} | {min(1.0 / rate, H_MAX):g} | "
+                f"{r['rho']:.3f} | {r['speed']:.3f} | {reached} | {r['max_phi_rate']:.2f} | "
+                f"{r['min_scale']:.3f} |"
+            )
     return 0
 
 
