@@ -84,15 +84,21 @@ def config(protocol: str, channel: str, **drives: object) -> HwConfig:
     return hw_config_from_dict(data, f"test-{protocol}.toml")
 
 
+def rig_on(cfg: HwConfig, **sim_kw: object) -> DriverRig:
+    """The simulator (owning its bus), a spy bus and a driver (not started) on cfg's bus."""
+    bus = cfg.bus
+    sim_bus = can.Bus(interface=bus.interface, channel=bus.channel)
+    sim = SimUndercarriage(cfg, sim_bus, own_bus=True, **sim_kw).start()  # type: ignore[arg-type]
+    spy = can.Bus(interface=bus.interface, channel=bus.channel)
+    return DriverRig(cfg, sim, UndercarriageDriver(cfg), spy)
+
+
 def open_rig(protocol: str, **sim_kw: object) -> DriverRig:
     channel = f"ppf-hb-{uuid.uuid4().hex[:12]}"
     cfg = config(protocol, channel)
     if protocol == "elmo":
         sim_kw.setdefault("initial_steer", homing_start_steer(cfg))
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    sim = SimUndercarriage(cfg, sim_bus, own_bus=True, **sim_kw).start()  # type: ignore[arg-type]
-    spy = can.Bus(interface="virtual", channel=channel)
-    return DriverRig(cfg, sim, UndercarriageDriver(cfg), spy)
+    return rig_on(cfg, **sim_kw)
 
 
 def close_rig(rig: DriverRig) -> None:

@@ -22,6 +22,7 @@ from hw.types import BusHealth, DriveChainState, FaultCause
 from ppf_driver.errors import DriveError
 from sim_backend.sim import SimUndercarriage
 from testkit.driver_rig import DriverRig as Rig
+from testkit.driver_rig import close_rig, rig_on
 
 M = 4
 MOVING_STEER_QS = (Cia402State.QUICK_STOP_ACTIVE, Cia402State.SWITCH_ON_DISABLED, Cia402State.FAULT)
@@ -50,18 +51,12 @@ def rig() -> Iterator[Rig]:
     # The strictest supervision (the packaged profile allows 2): one missing answer is a fault,
     # so a single dropped or delayed frame must be caught too.
     cfg = config(channel, pdo_max_missed=1)
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    spy = can.Bus(interface="virtual", channel=channel)
-    sim = SimUndercarriage(cfg, sim_bus).start()
-    drv = UndercarriageDriver(cfg)
+    r = rig_on(cfg)
     try:
-        drv.start()
-        yield Rig(cfg, sim, drv, spy)
+        r.drv.start()
+        yield r
     finally:
-        drv.shutdown()
-        sim.stop()
-        sim_bus.shutdown()
-        spy.shutdown()
+        close_rig(r)
 
 
 def test_start_brings_all_eight_drives_to_operation_enabled(rig: Rig):

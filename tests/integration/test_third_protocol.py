@@ -10,17 +10,15 @@ import tomllib
 import uuid
 from collections.abc import Iterator
 
-import can
 import numpy as np
 import pytest
 
 from hw import protocols
 from hw.config import DEFAULT_CONFIG_PATH, HwConfig, hw_config_from_dict
-from hw.driver import UndercarriageDriver
 from hw.types import DriveChainState
 from ppf_driver.errors import ConfigError
-from sim_backend.sim import SimUndercarriage
 from testkit.driver_rig import DriverRig as Rig
+from testkit.driver_rig import close_rig, rig_on
 from tests.integration import velocity_first_protocol as vf
 
 M = 4
@@ -51,18 +49,12 @@ def registered() -> Iterator[str]:
 def rig(registered: str) -> Iterator[Rig]:
     channel = f"ppf-third-{uuid.uuid4().hex[:12]}"
     cfg = _config(channel, registered)
-    sim_bus = can.Bus(interface="virtual", channel=channel)
-    spy = can.Bus(interface="virtual", channel=channel)
-    sim = SimUndercarriage(cfg, sim_bus).start()
-    drv = UndercarriageDriver(cfg)
+    r = rig_on(cfg)
     try:
-        drv.start()
-        yield Rig(cfg, sim, drv, spy)
+        r.drv.start()
+        yield r
     finally:
-        drv.shutdown()
-        sim.stop()
-        sim_bus.shutdown()
-        spy.shutdown()
+        close_rig(r)
 
 
 def test_an_unregistered_protocol_is_refused_by_name() -> None:
