@@ -14,8 +14,17 @@ only sleeps):
   loop's own LoopTiming over the whole window); drive faults.
 
     .venv/bin/python benchmarks/bench_rates.py [--seconds 20] [--rates 50 200 500]
-        [--loose] [--subscribe] [--baseline REF [--repeat 2]]
+        [--loose] [--subscribe] [--fifo PRIO] [--baseline REF [--repeat 2]]
         [--json benchmarks/results/rates.json]
+
+The simulator process's own CPU per cycle (/proc/<pid>/stat) is printed beside the service's
+("sim/cycle"): it does not count in the service's figures, but it shares the two cores.
+
+--fifo PRIO: run the service and the simulator process under SCHED_FIFO at PRIO, as the systemd
+unit runs the service (`CPUSchedulingPolicy=fifo`, `CPUSchedulingPriority=50`; the simulator
+stands in for drives that answer in real time). The command publisher (a remote client) stays
+SCHED_OTHER. Needs CAP_SYS_NICE (root here). Without it every process is SCHED_OTHER, as a
+development machine runs `ppf-driver demo`.
 
 --subscribe: the publisher process also subscribes to ppf/state and ppf/odom (as the
 dashboard does), so the telemetry of every cycle is built and sent; without it nobody reads
@@ -82,6 +91,24 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _process_cpu(pid: int | None) -> float:
+    """CPU seconds (user + system) of another process, from /proc."""
+    if pid is None:
+        return math.nan
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _set_fifo(priority: int) -> None:
+    """This process (and what it starts from now on) under SCHED_FIFO at `priority`."""
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def _as_other() -> None:
+    """preexec_fn of a child that must not inherit SCHED_FIFO (the command publisher)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def _thread_cpu(native_id: int | None) -> float:
     """CPU seconds (user + system) of one thread of this process, from /proc."""
     if native_id is None:
@@ -102,7 +129,11 @@ LOOSE_SUPERVISION = {
 
 
 def run_once(
-    rate: float, seconds: float, loose: bool = False, subscribe: bool = False
+    rate: float,
+    seconds: float,
+    loose: bool = False,
+    subscribe: bool = False,
+    fifo: int | None = None,
 ) -> dict[str, Any]:
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
@@ -115,6 +146,8 @@ def run_once(
     if loose:
         doc["drives"].update(LOOSE_SUPERVISION)
     config = config_from_document(doc, "bench", DEFAULT_CONFIG.parent)
+    if fifo is not None:
+        _set_fifo(fifo)  # before any thread or child: the simulator and every thread inherit it
     sim = SimProcess(doc).start()
     port = _free_port()
     service = DriverService(config, bus=sim.bus, zenoh_config=loopback_config(listen_port=port))
@@ -123,16 +156,19 @@ def run_once(
         service.start()
         pub = subprocess.Popen(
             [sys.executable, __file__, "--publisher", str(port), str(seconds + WARMUP + 2)]
-            + (["--subscribe"] if subscribe else [])
+            + (["--subscribe"] if subscribe else []),
+            preexec_fn=_as_other if fifo is not None else None,
         )
         time.sleep(WARMUP)
         period = config.service.period_s
         service.loop.timing = LoopTiming(period, window=int(rate * (seconds + 5)) + 100)
         tid = service.loop._thread.native_id
         load = os.getloadavg()
+        sim0 = _process_cpu(sim.pid)
         cpu0, loop0, wall0 = time.process_time(), _thread_cpu(tid), time.monotonic()
         time.sleep(seconds)
         cpu, loop_cpu = time.process_time() - cpu0, _thread_cpu(tid) - loop0
+        sim_cpu = _process_cpu(sim.pid) - sim0
         wall = time.monotonic() - wall0
         timing = service.loop.summary()
         log = service.driver.fault_log()
@@ -154,6 +190,8 @@ def run_once(
         "cycles": timing.cycles,
         "cpu_ms_per_cycle": 1e3 * cpu / cycles,
         "loop_thread_cpu_ms_per_cycle": 1e3 * loop_cpu / cycles,
+        "sim_cpu_ms_per_cycle": 1e3 * sim_cpu / cycles,
+        "scheduling": f"SCHED_FIFO {fifo}" if fifo is not None else "SCHED_OTHER",
         "cpu_share_pct": 100.0 * cpu / wall,
         "jitter_p50_ms": 1e3 * timing.jitter_p50,
         "jitter_p99_ms": 1e3 * timing.jitter_p99,
@@ -174,7 +212,7 @@ def table(runs: list[dict[str, Any]]) -> str:
     head = (
         (f"{'tree':>10} " if trees else "")
         + f"{'rate':>6} {'cycles':>7} {'CPU/cycle':>10} {'loop thr':>9} {'core %':>7} "
-        f"{'jit p50':>8} {'jit p99':>8} {'jit max':>8} {'overrun':>8} {'missed':>7} "
+        f"{'sim/cyc':>9} {'jit p50':>8} {'jit p99':>8} {'jit max':>8} {'overrun':>8} {'missed':>7} "
         f"{'faults':>7} {'load':>5}"
     )
     lines = [head, "-" * len(head)]
@@ -183,6 +221,7 @@ def table(runs: list[dict[str, Any]]) -> str:
             (f"{r.get('tree', ''):>10} " if trees else "")
             + f"{r['rate_hz']:>4g}Hz {r['cycles']:>7} {r['cpu_ms_per_cycle']:>7.3f} ms "
             f"{r['loop_thread_cpu_ms_per_cycle']:>6.3f} ms {r['cpu_share_pct']:>6.1f}% "
+            f"{r.get('sim_cpu_ms_per_cycle', math.nan):>6.3f} ms "
             f"{r['jitter_p50_ms']:>5.3f} ms {r['jitter_p99_ms']:>5.3f} ms "
             f"{r['jitter_max_ms']:>5.2f} ms {r['overruns']:>8} {r['missed_deadlines']:>7} "
             f"{r['fault_count']:>7} {r['load'][0]:>5.2f}"
@@ -203,11 +242,14 @@ def export_tree(ref: str) -> Path:
     return out
 
 
-def run_in(tree: Path, rate: float, seconds: float, loose: bool, subscribe: bool) -> dict:
+def run_in(
+    tree: Path, rate: float, seconds: float, loose: bool, subscribe: bool, fifo: int | None
+) -> dict:
     """run_once in a fresh process with `tree` first on its PYTHONPATH."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     argv = [sys.executable, __file__, "--worker", str(rate), str(seconds)]
     argv += (["--loose"] if loose else []) + (["--subscribe"] if subscribe else [])
+    argv += ["--fifo", str(fifo)] if fifo is not None else []
     for attempt in (1, 2):  # once more after a failed start (a starved simulator, say)
         done = subprocess.run(argv, env=env, capture_output=True, text=True, cwd=tree)
         if done.returncode == 0:
@@ -250,6 +292,12 @@ def main() -> int:
     parser.add_argument(
         "--subscribe", action="store_true", help="read ppf/state and ppf/odom (as a dashboard)"
     )
+    parser.add_argument(
+        "--fifo",
+        type=int,
+        metavar="PRIO",
+        help="service and simulator under SCHED_FIFO PRIO (as the systemd unit: 50)",
+    )
     parser.add_argument("--baseline", metavar="REF", help="also measure git revision REF")
     parser.add_argument("--repeat", type=int, default=2, help="runs per tree and rate")
     parser.add_argument("--json", type=Path, default=RESULTS)
@@ -261,7 +309,9 @@ def main() -> int:
         return 0
     logging.basicConfig(level=logging.ERROR)
     if args.worker:
-        r = run_once(float(args.worker[0]), float(args.worker[1]), args.loose, args.subscribe)
+        r = run_once(
+            float(args.worker[0]), float(args.worker[1]), args.loose, args.subscribe, args.fifo
+        )
         print(json.dumps(r))
         return 0
     runs = []
@@ -275,12 +325,14 @@ def main() -> int:
                         file=sys.stderr,
                         flush=True,
                     )
-                    r = run_in(tree.resolve(), rate, args.seconds, args.loose, args.subscribe)
+                    r = run_in(
+                        tree.resolve(), rate, args.seconds, args.loose, args.subscribe, args.fifo
+                    )
                     runs.append(r | {"tree": name})
     else:
         for rate in args.rates:
             print(f"running {rate:g} Hz, {args.seconds:g} s ...", file=sys.stderr, flush=True)
-            runs.append(run_once(rate, args.seconds, args.loose, args.subscribe))
+            runs.append(run_once(rate, args.seconds, args.loose, args.subscribe, args.fifo))
     print(table(runs))
     if args.baseline:
         print(ratios(runs, args.baseline, "this"))
