@@ -60,7 +60,6 @@ from ppf_driver.core.icm import (
     icm_from_twist,
     nearer_antipode,
     twist_from_icm,
-    twist_from_icm_floats,
 )
 from ppf_driver.core.kinematics import steer_rate_jacobian, wheel_states_from_twist
 from ppf_driver.core.slip import icm_disagreement, icm_fit, slip_fit
@@ -82,6 +81,12 @@ ICM_CONSISTENCY_TOLERANCE = 0.05
 #: Side slip (m/s) a lagging wheel may take: the speed target is capped so that no wheel's
 #: axis would slide faster than this across its heading (within the drive ramps).
 LATERAL_SLIP_ALLOWED = 0.03
+
+#: The cycle's target: a twist (`step`), an ICM with the antipode choice, an ICM as given
+#: (`step_icm`); the codes of `compiled.MODE_TWIST`, `MODE_ICM`, `MODE_ICM_AS_GIVEN`.
+_MODE_TWIST, _MODE_ICM, _MODE_ICM_AS_GIVEN = 0, 1, 2
+_NAMES = ("target_twist", "target_icm", "target_icm")
+_F64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -195,10 +200,9 @@ class BaseController:
         #: NUMPY or COMPILED (`params.backend` resolved); compile time at start-up (s).
         self.backend = resolve_backend(params.backend)
         self.startup_compile_s = 0.0
-        # the compiled module and its constant holders (compiled backend only)
+        # the compiled cycle's constants (compiled backend only; `_step_compiled`)
         self._compiled = False
-        self._climits: Any = None
-        self._cwheels: Any = None
+        self._cycle: Any = None
         if self.backend is ControllerBackend.COMPILED:
             from ppf_driver.core import compiled
 
@@ -210,15 +214,15 @@ class BaseController:
             self._compiled = True
             if kind is ControllerKind.PPF:
                 self.controller = compiled.CompiledPpfController(self.zones, params)
-            self._climits = (
-                None if self.limits is None else compiled.CompiledLimits(undercarriage, self.limits)
+            self._cycle = compiled.CompiledCycle(
+                undercarriage, params, self.limits, LATERAL_SLIP_ALLOWED
             )
-            self._cwheels = compiled.CompiledWheels(undercarriage)
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
         # After a reset from angles that agree on no ICM the wheels stay where they are until
         # the first motion is commanded.
         self._hold_wheels = False
+        # The state: arrays updated in place (the compiled cycle writes them), never rebound.
         m = undercarriage.num_wheels
         self._p = np.zeros(2)
         self._v = np.zeros(2)
@@ -226,6 +230,7 @@ class BaseController:
         self._steer_rate_cmd = np.zeros(m)
         self._demand = np.zeros(m)
         self._side_slip_per_rho = 0.0
+        self._meas = np.zeros(m)  # the compiled cycle's copy of the measured angles
 
     # ------------------------------------------------------------------ state
     @property
@@ -252,13 +257,13 @@ class BaseController:
             logger.info("measured steering angles agree on no ICM: holding %s", self._p)
         else:
             # Either representation fits the angles; keep the one nearer the held ICM.
-            self._p = nearer_antipode(np.array([1.0, icm[0], icm[1]]), self._p)[1:]
-        self._v = np.zeros(2)
+            self._p[:] = nearer_antipode(np.array([1.0, icm[0], icm[1]]), self._p)[1:]
+        self._v[:] = 0.0
         self.rho_law.reset()
         self.controller.reset()
-        self._steer_target = meas.copy()
-        self._steer_rate_cmd = np.zeros_like(meas)
-        self._demand = np.zeros_like(meas)
+        self._steer_target[:] = meas
+        self._steer_rate_cmd[:] = 0.0
+        self._demand[:] = 0.0
         self._side_slip_per_rho = 0.0
 
     def stop(self) -> None:
@@ -266,18 +271,19 @@ class BaseController:
 
         (A zero target twist in `step` stops smoothly, also keeping the ICM.)
         """
-        self._v = np.zeros(2)
+        self._v[:] = 0.0
         self.rho_law.reset()
         self.controller.reset()
-        self._steer_rate_cmd = np.zeros_like(self._steer_rate_cmd)
-        self._demand = np.zeros_like(self._demand)
+        self._steer_rate_cmd[:] = 0.0
+        self._demand[:] = 0.0
 
     # ------------------------------------------------------------------ one cycle
     def step(self, target_twist: ArrayLike, steer_measured: ArrayLike, dt: float) -> CycleCommand:
         """One cycle towards `target_twist` (vx, vy, wz) from the measured steering angles."""
-        twist = as_finite_array(target_twist, "target_twist", (3,))
-        target = icm_from_twist(twist, self.undercarriage.d_max)
-        return self.step_icm(target, steer_measured, dt)
+        if self._cycle is not None:
+            return self._step_compiled(_MODE_TWIST, target_twist, steer_measured, dt)
+        target, meas, step_dt = self._checked(_MODE_TWIST, target_twist, steer_measured, dt)
+        return self._step_numpy(target, meas, step_dt, choose_antipode=True)
 
     def step_icm(
         self,
@@ -290,34 +296,193 @@ class BaseController:
         """One cycle towards a target (rho, phi, theta); with choose_antipode the nearer of
         it and its antipode (a zero-rho target keeps the ICM). Without it the target is taken
         as given (the paper's Fig. 5 study steers (phi, theta) directly)."""
-        uc = self.undercarriage
-        k = _kernels() if self._compiled else None
-        meas = as_finite_array(steer_measured, "steer_measured", (uc.num_wheels,))
-        if k is not None:  # the kernels' type: a writable contiguous float64 array
-            meas = np.array(meas, dtype=np.float64)
-        step_dt = as_positive_float(dt, "dt")
-        target = as_finite_array(target_icm, "target_icm", (3,))
-        target = target.copy()
-        target[1] = wrap_float(float(target[1]))
-        if choose_antipode:
-            target = nearer_antipode(target, self._p)
+        mode = _MODE_ICM if choose_antipode else _MODE_ICM_AS_GIVEN
+        if self._cycle is not None:
+            return self._step_compiled(mode, target_icm, steer_measured, dt)
+        target, meas, step_dt = self._checked(mode, target_icm, steer_measured, dt)
+        return self._step_numpy(target, meas, step_dt, choose_antipode=choose_antipode)
 
-        # (phi, theta): the ICM controller; explicit Euler as in its prediction model.
+    def _checked(
+        self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """The checked inputs of a cycle (each bad one raises ValueError naming it, in this
+        order: target_twist, steer_measured, dt, target_icm): the target ICM (a new array,
+        phi not yet wrapped), the measured angles (a copy) and dt."""
+        if mode == _MODE_TWIST:
+            twist = as_finite_array(target, "target_twist", (3,))
+            target = icm_from_twist(twist, self.undercarriage.d_max)
+        m = self.undercarriage.num_wheels
+        meas = np.array(as_finite_array(steer_measured, "steer_measured", (m,)))
+        step_dt = as_positive_float(dt, "dt")
+        return as_finite_array(target, "target_icm", (3,)).copy(), meas, step_dt
+
+    def _choose_target(self, target: FloatArray, choose_antipode: bool) -> FloatArray:
+        """The target with phi wrapped and (choose_antipode) the nearer antipode."""
+        target[1] = wrap_float(float(target[1]))
+        return nearer_antipode(target, self._p) if choose_antipode else target
+
+    def _controller_step(self, target: FloatArray) -> IcmStep:
+        """The ICM controller's step on (phi, theta), guarded: a diverged descent (a
+        non-finite force or plan) restarts the controller and gives no force."""
         result = self.controller.step(self._p, self._v, target[1:])
         force = result.force
         if not np.all(np.isfinite(force)) or not np.all(np.isfinite(result.predicted)):
             # A diverged descent (step width too large) must not reach the wheels.
-            self.divergences += 1
-            log = logger.warning if self.divergences == 1 else logger.debug
-            log(
-                "%s controller diverged (force %s, %d times): restarting it",
-                self.kind,
-                force,
-                self.divergences,
-            )
+            self._count_restart(force)
             self.controller.reset()
-            force = np.zeros(2)
-            result = IcmStep(force, np.repeat(self._p[None, :], result.predicted.shape[0], 0))
+            plan = np.repeat(self._p[None, :], result.predicted.shape[0], 0)
+            result = IcmStep(np.zeros(2), plan)
+        return result
+
+    def _count_restart(self, force: Any) -> None:
+        self.divergences += 1
+        log = logger.warning if self.divergences == 1 else logger.debug
+        log(
+            "%s controller diverged (force %s, %d times): restarting it",
+            self.kind,
+            force,
+            self.divergences,
+        )
+
+    def _step_compiled(
+        self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float
+    ) -> CycleCommand:
+        """The cycle on the compiled backend: with the compiled PPF one kernel call
+        (`compiled.cycle_k`) from the inputs to the output; with any other controller its
+        step here, then `compiled.cycle_tail_k`. The inputs are checked in the kernel
+        (float64 arrays of the right shape and a float dt come in as they are; anything
+        else is checked and converted first); a refused input is checked again the numpy
+        way, which raises the same ValueError as the numpy backend, and nothing changes."""
+        k = _kernels()
+        meas = self._meas
+        if (
+            type(target) is np.ndarray
+            and target.dtype == _F64
+            and target.shape == (3,)
+            and type(steer_measured) is np.ndarray
+            and steer_measured.dtype == _F64
+            and steer_measured.shape == meas.shape
+            and type(dt) is float
+        ):
+            a0, a1, a2 = target.tolist()
+            meas[:] = steer_measured
+        else:
+            checked = as_finite_array(target, _NAMES[mode], (3,))
+            a0, a1, a2 = checked.tolist()
+            meas[:] = as_finite_array(steer_measured, "steer_measured", meas.shape)
+            dt = as_positive_float(dt, "dt")
+        ctl = self.controller
+        if type(ctl) is not k.CompiledPpfController:
+            return self._step_other_compiled(mode, target, steer_measured, dt)
+        lay = self._cycle.layout(ctl.params.horizon)
+        out = np.empty(lay.size)
+        code = k.cycle_k(
+            mode,
+            a0,
+            a1,
+            a2,
+            meas,
+            dt,
+            self.rho_law.rho,
+            self.rho_law.rate,
+            self._side_slip_per_rho,
+            self._hold_wheels,
+            self._p,
+            self._v,
+            self._steer_target,
+            self._steer_rate_cmd,
+            self._demand,
+            self._cycle.axes,
+            self._cycle.relaxation,
+            self._cycle.consts,
+            *ctl.kernel_args(),
+            out,
+        )
+        if code != k.CYCLE_OK:
+            self._checked(mode, target, steer_measured, dt)  # raises, naming the input
+            raise RuntimeError(f"compiled cycle refused inputs the checks pass (code {code})")
+        return self._command(out, lay)
+
+    def _step_other_compiled(
+        self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float
+    ) -> CycleCommand:
+        """`_step_compiled` with a controller that is not compiled (PF, MPC, any other)."""
+        k = _kernels()
+        checked, meas, step_dt = self._checked(mode, target, steer_measured, dt)
+        chosen = self._choose_target(checked, mode != _MODE_ICM_AS_GIVEN)
+        result = self._controller_step(chosen)
+        plan = np.array(result.predicted, dtype=np.float64, order="C")
+        lay = self._cycle.layout(plan.shape[0])
+        out = np.empty(lay.size)
+        r, ph, th = chosen.tolist()
+        k.cycle_tail_k(
+            r,
+            ph,
+            th,
+            meas,
+            step_dt,
+            np.array(result.force, dtype=np.float64),
+            plan,
+            self.rho_law.rho,
+            self.rho_law.rate,
+            self._side_slip_per_rho,
+            self._hold_wheels,
+            self._p,
+            self._v,
+            self._steer_target,
+            self._steer_rate_cmd,
+            self._demand,
+            self._cycle.axes,
+            self._cycle.relaxation,
+            self._cycle.consts,
+            out,
+        )
+        return self._command(out, lay)
+
+    def _command(self, out: FloatArray, lay: Any) -> CycleCommand:
+        """The CycleCommand of a compiled cycle's output `out` (`compiled.CycleLayout`):
+        its arrays are views of `out`, which is new every cycle; the scalars' state goes
+        back into the rho law and the controller."""
+        desat, agreement, incons, disagreement, limited, rho, rate, side, hold, guard = out[
+            lay.scalars
+        ].tolist()
+        self.rho_law.rho = rho
+        self.rho_law.rate = rate
+        self._side_slip_per_rho = side
+        self._hold_wheels = hold != 0.0
+        if guard != 0.0:
+            self._count_restart("not finite")
+        w = lay.wheels
+        return CycleCommand(
+            target_icm=out[0:3],
+            icm=out[3:6],
+            icm_rate=out[6:9],
+            twist=out[9:12],
+            predicted=out[lay.plan].reshape(lay.n, 2),
+            steer_target=out[w[0]],
+            steer_rate_demand=out[w[1]],
+            steer_rate_cmd=out[w[2]],
+            rolling_cmd=out[w[3]],
+            drive_rate_cmd=out[w[4]],
+            desaturation=desat,
+            steer_error=out[w[5]],
+            agreement_scale=agreement,
+            icm_measured=out[lay.measured],
+            steer_inconsistency=incons,
+            icm_disagreement=disagreement,
+            limited=limited != 0.0,
+        )
+
+    def _step_numpy(
+        self, target: FloatArray, meas: FloatArray, step_dt: float, *, choose_antipode: bool
+    ) -> CycleCommand:
+        """The cycle on the numpy backend (the reference) from checked inputs."""
+        uc = self.undercarriage
+        target = self._choose_target(target, choose_antipode)
+
+        # (phi, theta): the ICM controller; explicit Euler as in its prediction model.
+        result = self._controller_step(target)
+        force = result.force
         p_new = self._p + step_dt * self._v
         v_new = self._v + (step_dt / self.params.m) * force
         p_new[0] = wrap_float(float(p_new[0]))
@@ -336,17 +501,9 @@ class BaseController:
             cap = LATERAL_SLIP_ALLOWED / max(self._side_slip_per_rho, 1e-12)
             rho_cmd = min(max(float(target[0]), -cap), cap)
             agreement = 1.0 if target[0] == 0.0 else abs(rho_cmd / target[0])
-            max_rate = (
-                rho_rate_limit(uc, lim, p_new)
-                if k is None
-                else self._climits.rho_rate_limit(float(p_new[0]), float(p_new[1]))
-            )
+            max_rate = rho_rate_limit(uc, lim, p_new)
             rho, rho_rate = self.rho_law.step(
                 rho_cmd, step_dt, max_rate=max_rate, max_jerk=lim.rho_jerk
-            )
-        if k is not None:
-            return self._finish_compiled(
-                target, meas, step_dt, result, p_new, v_new, rho, rho_rate, agreement
             )
 
         # Wheels from the ICM direction: rho scales the rolling, its sign reverses it.
@@ -393,7 +550,8 @@ class BaseController:
             v_lim, _ = project_velocity(bounds, v_want)
             limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
             v_new = v_lim
-        self._p, self._v = p_new, v_new
+        self._p[:] = p_new
+        self._v[:] = v_new
 
         with np.errstate(invalid="ignore"):
             demand = np.where(np.all(np.isfinite(jac), axis=1), jac @ v_new, 0.0)
@@ -431,10 +589,10 @@ class BaseController:
             rho, rho_rate = self.rho_law.rho, self.rho_law.rate
             rolling = rolling * scale
         icm = np.array([rho, p_new[0], p_new[1]])
-        self._steer_target = steer_target
-        self._steer_rate_cmd = servo
-        self._demand = demand
-        icm_meas, inconsistency = icm_fit(uc, meas)
+        self._steer_target[:] = steer_target
+        self._steer_rate_cmd[:] = servo
+        self._demand[:] = demand
+        icm_meas, inconsistency = icm_fit(uc, meas, near=p_new)
         predicted = result.predicted.copy()
         predicted[:, 0] = wrap_angle(predicted[:, 0])
         return CycleCommand(
@@ -476,121 +634,6 @@ class BaseController:
                 np.array(as_finite_array(steer_rate, "steer_rate", (m,))),
                 np.array(as_finite_array(drive_rate, "drive_rate", (m,))),
             )
-        )
-
-    def _finish_compiled(
-        self,
-        target: FloatArray,
-        meas: FloatArray,
-        step_dt: float,
-        result: IcmStep,
-        p_new: FloatArray,
-        v_new: FloatArray,
-        rho: float,
-        rho_rate: float,
-        agreement: float,
-    ) -> CycleCommand:
-        """The rest of `step_icm` (wheels from the ICM direction on, the limits included)
-        with the compiled kernels: the same steps in the same order."""
-        uc = self.undercarriage
-        k = _kernels()
-        lim = self.limits
-        climits = self._climits
-        wheels = self._cwheels
-        phi, theta = float(p_new[0]), float(p_new[1])
-        direction = twist_from_icm_floats(1.0, phi, theta, uc.d_max)
-        hold = bool(self._hold_wheels and target[0] == 0.0 and rho == 0.0)
-        if not hold:
-            self._hold_wheels = False
-        steer_target, unit_rolling = wheels.targets(direction, self._steer_target, meas, hold)
-        limited = False
-        if lim is None or climits is None:
-            now = meas
-            jac = k.steer_rate_jacobian_k(uc.steer_axes, uc.d_max, phi, theta)
-        else:
-            # The measured angles are `measurement_lead` old (as in the numpy tail).
-            now = meas + lim.measurement_lead * self._steer_rate_cmd
-            jac = climits.mid_step_jacobian(phi, theta, self._v, step_dt)
-            feedback = wheels.feedback_change(
-                steer_target, now, self._steer_rate_cmd, self._demand, step_dt
-            )
-            v_lim = climits.velocity(
-                phi,
-                theta,
-                jac,
-                self._demand,
-                feedback,
-                self._steer_rate_cmd,
-                rho,
-                rho_rate,
-                step_dt,
-                v_new,
-            )
-            limited = bool(np.any(np.abs(v_lim - v_new) > 1e-12))
-            v_new = v_lim
-        self._p, self._v = p_new, v_new
-        demand = k.demand_k(jac, float(v_new[0]), float(v_new[1]))
-        if lim is None:
-            ff = ff_prev = np.zeros_like(meas)
-            mid_twist = np.zeros(3)
-        else:
-            ff, ff_prev = demand, self._demand
-            half = 0.5 * step_dt
-            mid_rho = rho + half * rho_rate
-            mid_twist = twist_from_icm_floats(
-                mid_rho, phi + half * float(v_new[0]), theta + half * float(v_new[1]), uc.d_max
-            )
-        servo, rolling, steer_error, side = wheels.step(
-            direction,
-            steer_target,
-            meas,
-            now,
-            self._steer_rate_cmd,
-            ff,
-            ff_prev,
-            step_dt,
-            mid_twist,
-        )
-        self._side_slip_per_rho = side
-        if self._hold_wheels:
-            rolling = np.zeros_like(meas)
-        elif lim is None:
-            rolling = rho * unit_rolling
-        scale = k.desaturation_k(rolling, uc.max_drive_rate)
-        if scale < 1.0 and lim is not None:
-            rho = mid_rho * scale
-            rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
-            self.rho_law.rho, self.rho_law.rate = rho, rho_rate
-            rolling = rolling * scale
-        elif scale < 1.0:
-            self.rho_law.scale(scale)
-            rho, rho_rate = self.rho_law.rho, self.rho_law.rate
-            rolling = rolling * scale
-        icm = np.array([rho, phi, theta])
-        self._steer_target = steer_target
-        self._steer_rate_cmd = servo
-        self._demand = demand
-        icm_meas, inconsistency = wheels.icm_fit(meas)
-        return CycleCommand(
-            target_icm=target,
-            icm=icm,
-            icm_rate=np.array([rho_rate, v_new[0], v_new[1]]),
-            twist=twist_from_icm_floats(rho, phi, theta, uc.d_max),
-            predicted=k.wrap_column_k(result.predicted),
-            steer_target=steer_target.copy(),
-            steer_rate_demand=demand,
-            steer_rate_cmd=servo.copy(),
-            rolling_cmd=rolling,
-            drive_rate_cmd=k.drive_rates_k(rolling, servo, uc.drive_coupling_factor),
-            desaturation=float(scale),
-            steer_error=steer_error,
-            agreement_scale=float(agreement),
-            icm_measured=icm_meas,
-            steer_inconsistency=float(inconsistency),
-            icm_disagreement=k.icm_disagreement_k(
-                float(p_new[0]), float(p_new[1]), float(icm_meas[0]), float(icm_meas[1])
-            ),
-            limited=limited,
         )
 
 

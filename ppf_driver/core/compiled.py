@@ -49,11 +49,16 @@ from typing import Any
 
 import numba
 import numpy as np
+from numpy.typing import NDArray
 
 from ppf_driver.core.controllers.descent import (
     DIVERGENCE_SPEED_FACTOR,
+    STALL_DISTANCE,
+    STALL_FIELD_FACTOR,
+    STALL_SPEED_FACTOR,
     TRUST_HALVINGS,
     TRUST_SPEED_FACTOR,
+    DescentMonitor,
     DescentState,
 )
 from ppf_driver.core.controllers.horizon import IcmStep
@@ -66,8 +71,11 @@ from ppf_driver.core.controllers.params import ControllerParams
 from ppf_driver.core.controllers.ppf import PpfController
 from ppf_driver.core.controllers.zones import MIN_DISTANCE, ZoneField
 from ppf_driver.core.kinematics import AXIS_AT_REST_SPEED
+from ppf_driver.core.slip import POLE_TOLERANCE
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray
+
+IntArray = NDArray[np.int64]
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
@@ -194,8 +202,10 @@ def ppf_iterate(
     force = np.empty((n1, 2))
     step = np.empty((n, 2))
     tmp = np.empty((n, 2))
+    peak = _peak(v_all, x, ab2)
     for _ in range(iterations):
-        before = _peak(v_all, x, ab2)
+        # the plan's peak speed at this iterate: the last trust check's, where it kept x
+        before = peak
         _matmul(tracking, x, out, 0)
         for r in range(2 * n1):
             out[r, 0] -= period[r] * np.rint(out[r, 0] * inv_period[r])
@@ -219,11 +229,13 @@ def ppf_iterate(
         for tries in range(halvings + 1):
             top = _peak(v_all, x, ab2)
             if top <= trust or top <= before:
+                peak = top
                 break
             if tries == halvings:
                 for k in range(n):
                     x[k, 0] += step[k, 0]
                     x[k, 1] += step[k, 1]
+                peak = _peak(v_all, x, ab2)
             else:
                 for k in range(n):
                     step[k, 0] *= 0.5
@@ -302,97 +314,343 @@ def ppf_finish_terms(
     out[6] = vb1
 
 
+# ----------------------------------------------------------------------------- descent monitor
+#: DescentState as the kernels code it, and the slots of `ArrayDescentMonitor.counts`.
+_OK, _STALLED, _DIVERGED = 0, 1, 2
+_STATES = (DescentState.OK, DescentState.STALLED, DescentState.DIVERGED)
+_REST, _STATE, _STALLS, _DIVERGENCES = 0, 1, 2, 3
+
+
+@_jit
+def _judge(
+    counts: IntArray,
+    stall_steps: int,
+    v_max: float,
+    diverged: bool,
+    speed: float,
+    speed_next: float,
+    field_speed: float,
+    distance: float,
+) -> int:
+    """DescentMonitor.judge on the counters `counts` (rest streak, state, stalls,
+    divergences): this step's state code."""
+    at_rest = (
+        speed < STALL_SPEED_FACTOR * v_max
+        and speed_next < STALL_SPEED_FACTOR * v_max
+        and field_speed >= STALL_FIELD_FACTOR * v_max
+        and distance > STALL_DISTANCE
+    )
+    counts[_REST] = counts[_REST] + 1 if at_rest else 0
+    if diverged:
+        state = _DIVERGED
+        if counts[_STATE] != _DIVERGED:
+            counts[_DIVERGENCES] += 1
+    elif counts[_REST] >= stall_steps:
+        state = _STALLED
+        if counts[_STATE] != _STALLED:
+            counts[_STALLS] += 1
+    else:
+        state = _OK
+    counts[_STATE] = state
+    return state
+
+
+class ArrayDescentMonitor(DescentMonitor):
+    """DescentMonitor whose counters live in one int64 array, `counts` (rest streak, state
+    code, stalls, divergences), which the compiled step updates in place."""
+
+    def __init__(self, v_max: float, period: float) -> None:
+        self.counts = np.zeros(4, dtype=np.int64)
+        super().__init__(v_max, period)
+
+    @property  # type: ignore[override]
+    def stalls(self) -> int:
+        return int(self.counts[_STALLS])
+
+    @stalls.setter
+    def stalls(self, value: int) -> None:
+        self.counts[_STALLS] = value
+
+    @property  # type: ignore[override]
+    def divergences(self) -> int:
+        return int(self.counts[_DIVERGENCES])
+
+    @divergences.setter
+    def divergences(self, value: int) -> None:
+        self.counts[_DIVERGENCES] = value
+
+    @property  # type: ignore[override]
+    def state(self) -> DescentState:
+        return _STATES[int(self.counts[_STATE])]
+
+    @state.setter
+    def state(self, value: DescentState) -> None:
+        self.counts[_STATE] = _STATES.index(value)
+
+    @property  # type: ignore[override]
+    def _rest_steps(self) -> int:
+        return int(self.counts[_REST])
+
+    @_rest_steps.setter
+    def _rest_steps(self, value: int) -> None:
+        self.counts[_REST] = value
+
+
+# ----------------------------------------------------------------------------- PPF step
+#: Slots of `CompiledPpfController.consts` (the scalars of `_ppf_step`).
+(
+    _P_INV_R0,
+    _P_LIMIT,
+    _P_TRUST,
+    _P_ITERATIONS,
+    _P_HALVINGS,
+    _P_K_P,
+    _P_K_V,
+    _P_V_MAX,
+    _P_H_OVER_M,
+    _P_STALL_STEPS,
+) = range(10)
+
+
+@_jit
+def _ppf_step(
+    u: FloatArray,
+    p: FloatArray,
+    v: FloatArray,
+    p_cmd: FloatArray,
+    tracking: FloatArray,
+    p1: FloatArray,
+    p2: FloatArray,
+    v_all: FloatArray,
+    period: FloatArray,
+    inv_period: FloatArray,
+    images_m2t: FloatArray,
+    images_sq: FloatArray,
+    images_one: FloatArray,
+    force_scale: FloatArray,
+    inv_ab: FloatArray,
+    ab: FloatArray,
+    ab2: FloatArray,
+    consts: FloatArray,
+    counts: IntArray,
+    force: FloatArray,
+    plan: FloatArray,
+) -> int:
+    """PpfController.step from the warm start u (N, 2), updated in place (shifted, or
+    cleared on a fallback), as HorizonController.finish leaves it; the monitor's counters
+    `counts` judged in place. force (2,) and plan (N, 2) are written; returns the state code."""
+    n = u.shape[0]
+    out_u = np.empty((n, 2))
+    out_w = np.empty((n, 2))
+    terms = np.empty(7)
+    ppf_iterate(
+        u,
+        p,
+        v,
+        p_cmd,
+        tracking,
+        p1,
+        p2,
+        v_all,
+        period,
+        inv_period,
+        images_m2t,
+        images_sq,
+        images_one,
+        force_scale,
+        inv_ab,
+        ab,
+        ab2,
+        consts[_P_INV_R0],
+        consts[_P_LIMIT],
+        consts[_P_TRUST],
+        int(consts[_P_ITERATIONS]),
+        int(consts[_P_HALVINGS]),
+        out_u,
+        plan,
+        out_w,
+    )
+    k_v = consts[_P_K_V]
+    v_max = consts[_P_V_MAX]
+    ppf_finish_terms(
+        p,
+        v,
+        p_cmd,
+        out_u,
+        out_w,
+        images_m2t,
+        images_sq,
+        images_one,
+        force_scale,
+        inv_ab,
+        ab,
+        consts[_P_INV_R0],
+        consts[_P_K_P],
+        k_v,
+        v_max,
+        consts[_P_H_OVER_M],
+        terms,
+    )
+    state = _judge(
+        counts,
+        int(consts[_P_STALL_STEPS]),
+        v_max,
+        terms[0] != 0.0,
+        terms[1],
+        terms[2],
+        terms[3],
+        terms[4],
+    )
+    if state == _OK:
+        # receding horizon: apply u[0]; the next step starts from the shifted sequence
+        for k in range(n - 1):
+            u[k, 0] = out_u[k + 1, 0]
+            u[k, 1] = out_u[k + 1, 1]
+        u[n - 1, 0] = out_u[n - 1, 0]
+        u[n - 1, 1] = out_u[n - 1, 1]
+        force[0] = out_u[0, 0]
+        force[1] = out_u[0, 1]
+        return state
+    # fallback: the PF law (bounded), a fresh descent next step, the plan held at p
+    u[:, :] = 0.0
+    f0 = k_v * (terms[5] - v[0])
+    f1 = k_v * (terms[6] - v[1])
+    finite = math.isfinite(f0) and math.isfinite(f1)
+    force[0] = f0 if finite else 0.0
+    force[1] = f1 if finite else 0.0
+    for k in range(plan.shape[0]):
+        plan[k, 0] = p[0]
+        plan[k, 1] = p[1]
+    return state
+
+
+@_jit
+def ppf_step_k(
+    u: FloatArray,
+    p: FloatArray,
+    v: FloatArray,
+    p_cmd: FloatArray,
+    tracking: FloatArray,
+    p1: FloatArray,
+    p2: FloatArray,
+    v_all: FloatArray,
+    period: FloatArray,
+    inv_period: FloatArray,
+    images_m2t: FloatArray,
+    images_sq: FloatArray,
+    images_one: FloatArray,
+    force_scale: FloatArray,
+    inv_ab: FloatArray,
+    ab: FloatArray,
+    ab2: FloatArray,
+    consts: FloatArray,
+    counts: IntArray,
+    force: FloatArray,
+    plan: FloatArray,
+) -> int:
+    """`_ppf_step` as an entry point (CompiledPpfController.step)."""
+    return _ppf_step(
+        u,
+        p,
+        v,
+        p_cmd,
+        tracking,
+        p1,
+        p2,
+        v_all,
+        period,
+        inv_period,
+        images_m2t,
+        images_sq,
+        images_one,
+        force_scale,
+        inv_ab,
+        ab,
+        ab2,
+        consts,
+        counts,
+        force,
+        plan,
+    )
+
+
 class CompiledPpfController(PpfController):
-    """PpfController whose step runs the compiled kernels (the same result to rounding)."""
+    """PpfController whose step runs the compiled kernels (the same result to rounding):
+    the descent, the monitor's judgement (`ArrayDescentMonitor`) and the shift of the warm
+    start or the fallback in one kernel call (`ppf_step_k`)."""
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         super().__init__(zones, params)
-        n = params.horizon
-        self._out_u = np.empty((n, 2))
-        self._out_z = np.empty((n, 2))
-        self._out_w = np.empty((n, 2))
-        self._terms = np.empty(7)
-        self._inv_r0 = 1.0 / zones.r_0
+        self.monitor = ArrayDescentMonitor(params.v_max, params.h)
+        consts = np.empty(10)
+        consts[_P_INV_R0] = 1.0 / zones.r_0
+        consts[_P_LIMIT] = params.v_max * params.k_v
+        consts[_P_TRUST] = TRUST_SPEED_FACTOR * params.v_max
+        consts[_P_ITERATIONS] = int(params.iterations)
+        consts[_P_HALVINGS] = TRUST_HALVINGS
+        consts[_P_K_P] = params.k_p
+        consts[_P_K_V] = params.k_v
+        consts[_P_V_MAX] = params.v_max
+        consts[_P_H_OVER_M] = params.h / params.m
+        consts[_P_STALL_STEPS] = self.monitor.stall_steps
+        self.consts = consts
+        self._u = np.ascontiguousarray(self._u, dtype=np.float64)
 
-    def step(self, p: FloatArray, v: FloatArray, p_cmd: FloatArray) -> IcmStep:
-        prm, zones = self.params, self.zones
-        ppf_iterate(
+    def reset(self) -> None:
+        """Forget the warm start (in place: the fused cycle holds no copy) and the streak."""
+        self._u[:, :] = 0.0
+        self.monitor.reset()
+
+    def kernel_args(self) -> tuple[Any, ...]:
+        """The arrays of `_ppf_step` from u to counts, in its order (u: the warm start)."""
+        z = self.zones
+        return (
             self._u,
-            p,
-            v,
-            p_cmd,
             self._tracking,
             self._p1,
             self._p2,
             self._v_all,
             self._period,
             self._inv_period,
-            zones.s_images_m2t,
-            zones.s_images_sq,
-            zones.s_images_one,
-            zones.s_force_scale,
-            zones.s_inv_ab,
-            zones.s_ab,
-            zones.s_ab2,
-            self._inv_r0,
-            prm.v_max * prm.k_v,
-            TRUST_SPEED_FACTOR * prm.v_max,
-            int(prm.iterations),
-            TRUST_HALVINGS,
-            self._out_u,
-            self._out_z,
-            self._out_w,
+            z.s_images_m2t,
+            z.s_images_sq,
+            z.s_images_one,
+            z.s_force_scale,
+            z.s_inv_ab,
+            z.s_ab,
+            z.s_ab2,
+            self.consts,
+            self.monitor.counts,
         )
-        return self.finish(p, v, p_cmd, self._out_u, self._out_z.copy(), self._out_w)
 
-    def finish(
-        self,
-        p: FloatArray,
-        v: FloatArray,
-        p_cmd: FloatArray,
-        u: FloatArray,
-        predicted: FloatArray,
-        v_pred: FloatArray,
-    ) -> IcmStep:
-        """HorizonController.finish with its magnitudes from `ppf_finish_terms`."""
-        prm, zones = self.params, self.zones
-        t = self._terms
-        ppf_finish_terms(
-            p,
-            v,
-            p_cmd,
-            u,
-            v_pred,
-            zones.s_images_m2t,
-            zones.s_images_sq,
-            zones.s_images_one,
-            zones.s_force_scale,
-            zones.s_inv_ab,
-            zones.s_ab,
-            self._inv_r0,
-            prm.k_p,
-            prm.k_v,
-            prm.v_max,
-            prm.h / prm.m,
-            t,
+    def step(self, p: FloatArray, v: FloatArray, p_cmd: FloatArray) -> IcmStep:
+        z = self.zones
+        force = np.empty(2)
+        plan = np.empty((self._u.shape[0], 2))
+        state = ppf_step_k(
+            self._u,
+            np.ascontiguousarray(p, dtype=np.float64),
+            np.ascontiguousarray(v, dtype=np.float64),
+            np.ascontiguousarray(p_cmd, dtype=np.float64),
+            self._tracking,
+            self._p1,
+            self._p2,
+            self._v_all,
+            self._period,
+            self._inv_period,
+            z.s_images_m2t,
+            z.s_images_sq,
+            z.s_images_one,
+            z.s_force_scale,
+            z.s_inv_ab,
+            z.s_ab,
+            z.s_ab2,
+            self.consts,
+            self.monitor.counts,
+            force,
+            plan,
         )
-        state = self.monitor.judge(
-            diverged=bool(t[0]),
-            speed=float(t[1]),
-            speed_next=float(t[2]),
-            field_speed=float(t[3]),
-            distance=float(t[4]),
-        )
-        if state is DescentState.OK:
-            self._u[:-1] = u[1:]
-            self._u[-1] = u[-1]
-            return IcmStep(force=u[0].copy(), predicted=predicted, state=state)
-        self._u = np.zeros_like(self._u)
-        f0 = prm.k_v * (float(t[5]) - float(v[0]))
-        f1 = prm.k_v * (float(t[6]) - float(v[1]))
-        force = np.array([f0, f1]) if math.isfinite(f0) and math.isfinite(f1) else np.zeros(2)
-        plan = np.repeat(p[None, :], u.shape[0], axis=0)
-        return IcmStep(force=force, predicted=plan, state=state)
+        return IcmStep(force=force, predicted=plan, state=_STATES[state])
 
 
 # ----------------------------------------------------------------------------- limits
@@ -918,6 +1176,99 @@ def icm_fit_k(
     out[2] = err
 
 
+#: One-sided Jacobi: a column pair counts as orthogonal below this cosine; at most this
+#: many sweeps (3 columns converge in about 5).
+_JACOBI_TOLERANCE = 1e-15
+_JACOBI_SWEEPS = 30
+
+
+@_jit
+def _null_vector(rows: FloatArray, out: FloatArray) -> None:
+    """The right singular vector (unit, either sign) of rows (M, 3) with the smallest
+    singular value into out (3,): what numpy's SVD gives as vt[-1], by one-sided Jacobi
+    rotations of the columns (Hestenes), accurate to rounding."""
+    m = rows.shape[0]
+    a = rows.copy()
+    vec = np.eye(3)
+    for _ in range(_JACOBI_SWEEPS):
+        rotated = False
+        for j in range(2):
+            for k in range(j + 1, 3):
+                alpha = 0.0
+                beta = 0.0
+                gamma = 0.0
+                for i in range(m):
+                    alpha += a[i, j] * a[i, j]
+                    beta += a[i, k] * a[i, k]
+                    gamma += a[i, j] * a[i, k]
+                if not abs(gamma) > _JACOBI_TOLERANCE * math.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                s = c * t
+                for i in range(m):
+                    x = a[i, j]
+                    y = a[i, k]
+                    a[i, j] = c * x - s * y
+                    a[i, k] = s * x + c * y
+                for i in range(3):
+                    x = vec[i, j]
+                    y = vec[i, k]
+                    vec[i, j] = c * x - s * y
+                    vec[i, k] = s * x + c * y
+        if not rotated:
+            break
+    best = 0
+    low = np.inf
+    for j in range(3):
+        norm = 0.0
+        for i in range(m):
+            norm += a[i, j] * a[i, j]
+        if norm < low:
+            low = norm
+            best = j
+    for i in range(3):
+        out[i] = vec[i, best]
+
+
+@_jit
+def _icm_fit(
+    axes: FloatArray,
+    d_max: float,
+    steer: FloatArray,
+    near0: float,
+    near1: float,
+    out: FloatArray,
+) -> None:
+    """slip.icm_fit(steer, near=(near0, near1)) of one set of angles: out = (phi, theta,
+    largest angle error of a moving wheel)."""
+    null = np.empty(3)
+    _null_vector(icm_rows_k(axes, d_max, steer), null)
+    icm_fit_k(axes, d_max, steer, null, out)
+    # either sign of the null vector fits: the representation nearer `near`
+    ph = out[0]
+    th = out[1]
+    o_ph = _wrap(ph + _PI)
+    if math.hypot(_wrap(o_ph - near0), -th - near1) < math.hypot(_wrap(ph - near0), th - near1):
+        out[0] = o_ph
+        out[1] = -th
+    # at the pole (a turn on the spot) phi is rounding noise: near's, and theta near's side
+    t2 = null[2] * (1.0 / d_max)
+    if math.hypot(null[0] * 1.0, null[1] * 1.0) <= POLE_TOLERANCE * abs(t2 * d_max):
+        out[0] = near0
+        out[1] = _PI / 2 if near1 >= 0.0 else -_PI / 2
+
+
+@_jit
+def icm_fit_near_k(
+    axes: FloatArray, d_max: float, steer: FloatArray, near0: float, near1: float, out: FloatArray
+) -> None:
+    """`_icm_fit` as an entry point (CompiledWheels.icm_fit)."""
+    _icm_fit(axes, d_max, steer, near0, near1, out)
+
+
 @_jit
 def wrap_column_k(plan: FloatArray) -> FloatArray:
     """A copy of plan (K, 2) with column 0 wrapped (angles.wrap_angle)."""
@@ -1034,12 +1385,12 @@ class CompiledWheels:
         )
         return out[0].copy(), out[1].copy(), out[3].copy(), float(side)
 
-    def icm_fit(self, steer: FloatArray) -> tuple[FloatArray, float]:
-        """slip.icm_fit of one set of angles: ((phi, theta), inconsistency); the SVD is
-        numpy's (LAPACK), the rest compiled."""
-        rows = icm_rows_k(self.axes, self.d_max, steer)
-        _, _, vt = np.linalg.svd(rows)
-        icm_fit_k(self.axes, self.d_max, steer, vt[-1], self._fit)
+    def icm_fit(
+        self, steer: FloatArray, near: tuple[float, float] = (0.0, 0.0)
+    ) -> tuple[FloatArray, float]:
+        """slip.icm_fit of one set of angles: ((phi, theta) the representation nearer
+        `near`, inconsistency)."""
+        icm_fit_near_k(self.axes, self.d_max, steer, float(near[0]), float(near[1]), self._fit)
         return self._fit[:2].copy(), float(self._fit[2])
 
 
@@ -1103,6 +1454,585 @@ def slip_residual_k(
     return math.sqrt(total / (2 * m))
 
 
+# ----------------------------------------------------------------------------- whole cycle
+#: Slots of `CompiledCycle.consts` (the scalars of `_cycle_tail`).
+(
+    _C_D_MAX,
+    _C_OFFSET,
+    _C_RADIUS,
+    _C_COUPLING,
+    _C_MAX_DRIVE_RATE,
+    _C_MEASURED_WEIGHT,
+    _C_SPRING,
+    _C_DAMPING,
+    _C_VIRTUAL_MASS,
+    _C_SERVO_ACCEL,
+    _C_SERVO_RATE,
+    _C_LIMITED,
+    _C_STEER_RATE,
+    _C_STEER_ACCEL,
+    _C_DRIVE_ACCEL,
+    _C_RHO_JERK,
+    _C_LEAD,
+    _C_RHO_STIFFNESS,
+    _C_RHO_DAMPING,
+    _C_RHO_MASS,
+    _C_MASS,
+    _C_LATERAL_SLIP,
+    _C_SIZE,
+) = range(23)
+
+#: `cycle_k`'s modes: the target is a twist; an ICM (the nearer antipode chosen); an ICM
+#: taken as given.
+MODE_TWIST, MODE_ICM, MODE_ICM_AS_GIVEN = 0, 1, 2
+#: `cycle_k`'s answers: done, or which input was refused (nothing changed).
+CYCLE_OK, BAD_TARGET, BAD_STEER, BAD_DT, BAD_TARGET_ICM = 0, 1, 2, 3, 4
+#: The scalars at the end of a cycle's output (`CycleLayout.scalars`), in this order.
+CYCLE_SCALARS = (
+    "desaturation",
+    "agreement_scale",
+    "steer_inconsistency",
+    "icm_disagreement",
+    "limited",
+    "rho",
+    "rho_rate",
+    "side_slip_per_rho",
+    "hold_wheels",
+    "guard_restart",
+)
+_N_SCALARS = len(CYCLE_SCALARS)
+
+
+@_jit
+def _layout(m: int, n: int) -> tuple[int, int, int, int]:
+    """Offsets in a cycle's output (M wheels, N plan rows): the plan, the first of the six
+    wheel blocks, icm_measured, the scalars; the size is the scalars' offset + _N_SCALARS."""
+    plan = 12
+    wheels = plan + 2 * n
+    measured = wheels + 6 * m
+    return plan, wheels, measured, measured + 2
+
+
+class CycleLayout:
+    """Where each CycleCommand field sits in one cycle's output array (float64):
+    target_icm, icm, icm_rate, twist (3 each), the plan (N, 2) row-major, steer_target,
+    steer_rate_demand, steer_rate_cmd, rolling_cmd, drive_rate_cmd, steer_error (M each),
+    icm_measured (2), then `CYCLE_SCALARS`."""
+
+    def __init__(self, m: int, n: int) -> None:
+        plan, wheels, measured, scalars = (int(x) for x in _layout(m, n))
+        self.m, self.n = m, n
+        self.size = scalars + _N_SCALARS
+        self.plan = slice(plan, wheels)
+        self.wheels = [slice(wheels + b * m, wheels + (b + 1) * m) for b in range(6)]
+        self.measured = slice(measured, measured + 2)
+        self.scalars = slice(scalars, self.size)
+
+
+@_jit
+def _rho_law(
+    rho: float,
+    rate: float,
+    rho_cmd: float,
+    dt: float,
+    stiffness: float,
+    damping: float,
+    mass: float,
+    max_rate: float,
+    max_jerk: float,
+) -> tuple[float, float]:
+    """RhoLaw.step from (rho, rate): the new (rho, rate)."""
+    accel = (stiffness * (rho_cmd - rho) - damping * rate) / mass
+    accel = min(max(accel, -max_jerk), max_jerk)
+    new_rate = rate + dt * accel
+    if math.isfinite(max_rate):
+        gap = rho_cmd - rho
+        if math.isfinite(max_jerk):
+            reach = math.sqrt(2.0 * max_jerk * abs(gap))
+            bound = min(max_rate, reach + max_jerk * dt)
+        else:
+            bound = max_rate
+        new_rate = min(max(new_rate, -bound), bound) if gap * new_rate > 0 else new_rate
+        if math.isfinite(max_jerk):
+            step = max_jerk * dt
+            new_rate = min(max(new_rate, rate - step), rate + step)
+        new_rate = min(max(new_rate, -max_rate), max_rate)
+    return rho + dt * new_rate, new_rate
+
+
+@_jit
+def _cycle_tail(
+    t_rho: float,
+    t_phi: float,
+    t_theta: float,
+    meas: FloatArray,
+    dt: float,
+    force: FloatArray,
+    plan: FloatArray,
+    rho: float,
+    rho_rate: float,
+    side_slip: float,
+    hold_wheels: bool,
+    p: FloatArray,
+    v: FloatArray,
+    steer_target: FloatArray,
+    steer_rate_cmd: FloatArray,
+    demand: FloatArray,
+    axes: FloatArray,
+    relaxation: FloatArray,
+    c: FloatArray,
+    out: FloatArray,
+) -> None:
+    """BaseController.step_icm from the controller's force (2,) and plan (K, 2) on (the
+    target (t_rho, t_phi, t_theta) after the antipode choice): Euler, the rho law within
+    the drive ramps, the wheels (`_finish_compiled` of before: targets, limits, servo,
+    rolling, desaturation) and the measured ICM. The state p, v (2,), steer_target,
+    steer_rate_cmd, demand (M,) is updated in place; everything else goes to `out`
+    (`CycleLayout`; rho, rho', the side slip and the hold flag among the scalars)."""
+    m = axes.shape[0]
+    d_max = c[_C_D_MAX]
+    offset = c[_C_OFFSET]
+    radius = c[_C_RADIUS]
+    limited_mode = c[_C_LIMITED] != 0.0
+    # (phi, theta): explicit Euler as in the controller's prediction model
+    phi = p[0] + dt * v[0]
+    theta = p[1] + dt * v[1]
+    h_m = dt / c[_C_MASS]
+    v0 = v[0] + h_m * force[0]
+    v1 = v[1] + h_m * force[1]
+    phi = _wrap(phi)
+    if abs(theta) >= _PI / 2:  # theta's chart: |theta| <= pi/2, no motion further out
+        theta = math.copysign(_PI / 2, theta)
+        if v1 * theta > 0:
+            v1 = 0.0
+    # rho: the speed target capped while the wheels lag, within the drive ramps
+    if not limited_mode:
+        rho, rho_rate = _rho_law(
+            rho,
+            rho_rate,
+            t_rho,
+            dt,
+            c[_C_RHO_STIFFNESS],
+            c[_C_RHO_DAMPING],
+            c[_C_RHO_MASS],
+            np.inf,
+            np.inf,
+        )
+        agreement = 1.0
+    else:
+        cap = c[_C_LATERAL_SLIP] / max(side_slip, 1e-12)
+        rho_cmd = min(max(t_rho, -cap), cap)
+        agreement = 1.0 if t_rho == 0.0 else abs(rho_cmd / t_rho)
+        max_rate = rho_rate_limit_k(axes, d_max, offset, radius, c[_C_DRIVE_ACCEL], phi, theta)
+        rho, rho_rate = _rho_law(
+            rho,
+            rho_rate,
+            rho_cmd,
+            dt,
+            c[_C_RHO_STIFFNESS],
+            c[_C_RHO_DAMPING],
+            c[_C_RHO_MASS],
+            max_rate,
+            c[_C_RHO_JERK],
+        )
+    # the wheels from the ICM direction (rho = +1)
+    ct = math.cos(theta)
+    direction = np.empty(3)
+    direction[0] = 1.0 * ct * math.cos(phi)
+    direction[1] = 1.0 * ct * math.sin(phi)
+    direction[2] = 1.0 * math.sin(theta) / d_max
+    hold = hold_wheels and t_rho == 0.0 and rho == 0.0
+    targets = np.empty((2, m))
+    wheel_targets_k(
+        axes, offset, radius, c[_C_MEASURED_WEIGHT], direction, steer_target, meas, hold, targets
+    )
+    spring = c[_C_SPRING]
+    damping = c[_C_DAMPING]
+    virtual_mass = c[_C_VIRTUAL_MASS]
+    limited = False
+    if not limited_mode:
+        now = meas
+        jac = steer_rate_jacobian_k(axes, d_max, phi, theta)
+    else:
+        # the measured angles are `measurement_lead` old: where the wheels are now
+        now = np.empty(m)
+        for i in range(m):
+            now[i] = meas[i] + c[_C_LEAD] * steer_rate_cmd[i]
+        jac = mid_step_jacobian_k(axes, d_max, phi, theta, v[0], v[1], dt)
+        feedback = servo_feedback_change_k(
+            spring, damping, virtual_mass, targets[0], now, steer_rate_cmd, demand, dt
+        )
+        lim = np.empty(3)
+        limit_velocity_k(
+            axes,
+            d_max,
+            offset,
+            radius,
+            c[_C_STEER_RATE],
+            c[_C_STEER_ACCEL],
+            c[_C_DRIVE_ACCEL],
+            relaxation,
+            phi,
+            theta,
+            jac,
+            demand,
+            feedback,
+            steer_rate_cmd,
+            rho,
+            rho_rate,
+            dt,
+            v0,
+            v1,
+            lim,
+        )
+        limited = abs(lim[0] - v0) > 1e-12 or abs(lim[1] - v1) > 1e-12
+        v0 = lim[0]
+        v1 = lim[1]
+    p[0] = phi
+    p[1] = theta
+    v[0] = v0
+    v[1] = v1
+    new_demand = demand_k(jac, v0, v1)
+    mid = np.zeros(3)
+    mid_rho = 0.0
+    if not limited_mode:
+        ff = np.zeros(m)
+        ff_prev = np.zeros(m)
+    else:
+        ff = new_demand
+        ff_prev = demand
+        half = 0.5 * dt
+        mid_rho = rho + half * rho_rate
+        mid_phi = phi + half * v0
+        mid_theta = theta + half * v1
+        mct = math.cos(mid_theta)
+        mid[0] = mid_rho * mct * math.cos(mid_phi)
+        mid[1] = mid_rho * mct * math.sin(mid_phi)
+        mid[2] = mid_rho * math.sin(mid_theta) / d_max
+    wheels = np.empty((4, m))
+    side = wheels_k(
+        axes,
+        offset,
+        radius,
+        spring,
+        damping,
+        virtual_mass,
+        c[_C_SERVO_ACCEL],
+        c[_C_SERVO_RATE],
+        direction,
+        targets[0],
+        meas,
+        now,
+        steer_rate_cmd,
+        ff,
+        ff_prev,
+        dt,
+        mid,
+        wheels,
+    )
+    rolling = wheels[1]
+    if hold:
+        rolling[:] = 0.0
+    elif not limited_mode:
+        for i in range(m):
+            rolling[i] = rho * targets[1, i]
+    scale = desaturation_k(rolling, c[_C_MAX_DRIVE_RATE])
+    if scale < 1.0 and limited_mode:
+        # at the drive limit: rho is what the scaled rolling gives, and it stops growing
+        rho = mid_rho * scale
+        rho_rate = rho_rate * scale if rho_rate * rho < 0 else 0.0
+        for i in range(m):
+            rolling[i] = rolling[i] * scale
+    elif scale < 1.0:
+        rho *= scale
+        rho_rate *= scale
+        for i in range(m):
+            rolling[i] = rolling[i] * scale
+    for i in range(m):
+        steer_target[i] = targets[0, i]
+        steer_rate_cmd[i] = wheels[0, i]
+        demand[i] = new_demand[i]
+    # the output (CycleLayout)
+    n = plan.shape[0]
+    o_plan, o_wheels, o_measured, o_scalars = _layout(m, n)
+    out[0] = t_rho
+    out[1] = t_phi
+    out[2] = t_theta
+    out[3] = rho
+    out[4] = phi
+    out[5] = theta
+    out[6] = rho_rate
+    out[7] = v0
+    out[8] = v1
+    out[9] = rho * ct * math.cos(phi)
+    out[10] = rho * ct * math.sin(phi)
+    out[11] = rho * math.sin(theta) / d_max
+    for k in range(n):
+        out[o_plan + 2 * k] = _wrap(plan[k, 0])
+        out[o_plan + 2 * k + 1] = plan[k, 1]
+    coupling = c[_C_COUPLING]
+    for i in range(m):
+        out[o_wheels + i] = targets[0, i]
+        out[o_wheels + m + i] = new_demand[i]
+        out[o_wheels + 2 * m + i] = wheels[0, i]
+        out[o_wheels + 3 * m + i] = rolling[i]
+        out[o_wheels + 4 * m + i] = rolling[i] + coupling * wheels[0, i]
+        out[o_wheels + 5 * m + i] = wheels[3, i]
+    fit = np.empty(3)
+    _icm_fit(axes, d_max, meas, phi, theta, fit)
+    out[o_measured] = fit[0]
+    out[o_measured + 1] = fit[1]
+    out[o_scalars] = scale
+    out[o_scalars + 1] = agreement
+    out[o_scalars + 2] = fit[2]
+    out[o_scalars + 3] = icm_disagreement_k(phi, theta, fit[0], fit[1])
+    out[o_scalars + 4] = 1.0 if limited else 0.0
+    out[o_scalars + 5] = rho
+    out[o_scalars + 6] = rho_rate
+    out[o_scalars + 7] = side
+    out[o_scalars + 8] = 1.0 if hold else 0.0
+    out[o_scalars + 9] = 0.0
+
+
+@_jit
+def cycle_tail_k(
+    t_rho: float,
+    t_phi: float,
+    t_theta: float,
+    meas: FloatArray,
+    dt: float,
+    force: FloatArray,
+    plan: FloatArray,
+    rho: float,
+    rho_rate: float,
+    side_slip: float,
+    hold_wheels: bool,
+    p: FloatArray,
+    v: FloatArray,
+    steer_target: FloatArray,
+    steer_rate_cmd: FloatArray,
+    demand: FloatArray,
+    axes: FloatArray,
+    relaxation: FloatArray,
+    c: FloatArray,
+    out: FloatArray,
+) -> None:
+    """`_cycle_tail` as an entry point: the cycle after a controller that is not compiled
+    (PF, MPC, or any other IcmController) chose its force and plan."""
+    _cycle_tail(
+        t_rho,
+        t_phi,
+        t_theta,
+        meas,
+        dt,
+        force,
+        plan,
+        rho,
+        rho_rate,
+        side_slip,
+        hold_wheels,
+        p,
+        v,
+        steer_target,
+        steer_rate_cmd,
+        demand,
+        axes,
+        relaxation,
+        c,
+        out,
+    )
+
+
+@_jit
+def cycle_k(
+    mode: int,
+    a0: float,
+    a1: float,
+    a2: float,
+    meas: FloatArray,
+    dt: float,
+    rho: float,
+    rho_rate: float,
+    side_slip: float,
+    hold_wheels: bool,
+    p: FloatArray,
+    v: FloatArray,
+    steer_target: FloatArray,
+    steer_rate_cmd: FloatArray,
+    demand: FloatArray,
+    axes: FloatArray,
+    relaxation: FloatArray,
+    c: FloatArray,
+    u: FloatArray,
+    tracking: FloatArray,
+    p1: FloatArray,
+    p2: FloatArray,
+    v_all: FloatArray,
+    period: FloatArray,
+    inv_period: FloatArray,
+    images_m2t: FloatArray,
+    images_sq: FloatArray,
+    images_one: FloatArray,
+    force_scale: FloatArray,
+    inv_ab: FloatArray,
+    ab: FloatArray,
+    ab2: FloatArray,
+    ppf_consts: FloatArray,
+    counts: IntArray,
+    out: FloatArray,
+) -> int:
+    """One whole BaseController cycle with the compiled PPF (BaseController.step for
+    MODE_TWIST, step_icm otherwise): the checks of the inputs (a refused input returns its
+    code before anything changes), the target ICM (icm_from_twist, phi wrapped,
+    nearer_antipode), `_ppf_step` (u and counts: the controller's warm start and monitor),
+    the guard against a non-finite force or plan (restart: u cleared, the streak reset;
+    the guard_restart scalar set), then `_cycle_tail`. Returns CYCLE_OK or a BAD_ code."""
+    if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+        return BAD_TARGET
+    for i in range(meas.shape[0]):
+        if not math.isfinite(meas[i]):
+            return BAD_STEER
+    if not (dt > 0.0 and math.isfinite(dt)):
+        return BAD_DT
+    if mode == MODE_TWIST:  # icm_from_twist
+        z = a2 * c[_C_D_MAX]
+        lin = math.hypot(a0, a1)
+        t_rho = math.hypot(lin, z)
+        t_phi = _wrap(math.atan2(a1, a0))
+        t_theta = math.atan2(z, lin)
+    else:
+        t_rho, t_phi, t_theta = a0, a1, a2
+    if not (math.isfinite(t_rho) and math.isfinite(t_phi) and math.isfinite(t_theta)):
+        return BAD_TARGET_ICM
+    t_phi = _wrap(t_phi)
+    if mode != MODE_ICM_AS_GIVEN:  # nearer_antipode
+        o_phi = _wrap(t_phi + _PI)
+        if math.hypot(_wrap(o_phi - p[0]), -t_theta - p[1]) < math.hypot(
+            _wrap(t_phi - p[0]), t_theta - p[1]
+        ):
+            t_rho, t_phi, t_theta = -t_rho, o_phi, -t_theta
+        if abs(t_rho) == 0.0:
+            t_rho, t_phi, t_theta = 0.0, p[0], p[1]
+    p_cmd = np.empty(2)
+    p_cmd[0] = t_phi
+    p_cmd[1] = t_theta
+    force = np.empty(2)
+    plan = np.empty((u.shape[0], 2))
+    _ppf_step(
+        u,
+        p,
+        v,
+        p_cmd,
+        tracking,
+        p1,
+        p2,
+        v_all,
+        period,
+        inv_period,
+        images_m2t,
+        images_sq,
+        images_one,
+        force_scale,
+        inv_ab,
+        ab,
+        ab2,
+        ppf_consts,
+        counts,
+        force,
+        plan,
+    )
+    guard = not (math.isfinite(force[0]) and math.isfinite(force[1]))
+    for k in range(plan.shape[0]):
+        if not (math.isfinite(plan[k, 0]) and math.isfinite(plan[k, 1])):
+            guard = True
+    if guard:  # a diverged descent must not reach the wheels: restart it
+        u[:, :] = 0.0
+        counts[_REST] = 0
+        counts[_STATE] = _OK
+        force[0] = 0.0
+        force[1] = 0.0
+        for k in range(plan.shape[0]):
+            plan[k, 0] = p[0]
+            plan[k, 1] = p[1]
+    _cycle_tail(
+        t_rho,
+        t_phi,
+        t_theta,
+        meas,
+        dt,
+        force,
+        plan,
+        rho,
+        rho_rate,
+        side_slip,
+        hold_wheels,
+        p,
+        v,
+        steer_target,
+        steer_rate_cmd,
+        demand,
+        axes,
+        relaxation,
+        c,
+        out,
+    )
+    if guard:
+        out[out.shape[0] - 1] = 1.0
+    return CYCLE_OK
+
+
+class CompiledCycle:
+    """The constants of `cycle_k` and `cycle_tail_k` for one BaseController (undercarriage,
+    gains, limits or None) and the output layouts by plan length."""
+
+    def __init__(
+        self,
+        undercarriage: Undercarriage,
+        params: ControllerParams,
+        limits: MotionLimits | None,
+        lateral_slip_allowed: float,
+        measured_weight: float = 0.6,
+    ) -> None:
+        uc = undercarriage
+        g = uc.steer_servo
+        c = np.zeros(_C_SIZE)
+        c[_C_D_MAX] = uc.d_max
+        c[_C_OFFSET] = uc.wheel_offset
+        c[_C_RADIUS] = uc.wheel_radius
+        c[_C_COUPLING] = uc.drive_coupling_factor
+        c[_C_MAX_DRIVE_RATE] = uc.max_drive_rate
+        c[_C_MEASURED_WEIGHT] = measured_weight
+        c[_C_SPRING] = g.spring
+        c[_C_DAMPING] = g.damping
+        c[_C_VIRTUAL_MASS] = g.virtual_mass
+        c[_C_SERVO_ACCEL] = g.max_accel
+        c[_C_SERVO_RATE] = min(g.max_rate, uc.max_steer_rate)
+        c[_C_RHO_STIFFNESS] = params.rho_stiffness
+        c[_C_RHO_DAMPING] = params.rho_damping
+        c[_C_RHO_MASS] = params.rho_mass
+        c[_C_MASS] = params.m
+        c[_C_LATERAL_SLIP] = lateral_slip_allowed
+        if limits is not None:
+            c[_C_LIMITED] = 1.0
+            c[_C_STEER_RATE] = limits.steer_rate
+            c[_C_STEER_ACCEL] = limits.steer_accel
+            c[_C_DRIVE_ACCEL] = limits.drive_accel
+            c[_C_RHO_JERK] = limits.rho_jerk
+            c[_C_LEAD] = limits.measurement_lead
+        self.consts = c
+        self.axes = np.ascontiguousarray(uc.steer_axes, dtype=np.float64)
+        self.relaxation = np.array(SOFT_RELAXATION, dtype=np.float64)
+        self.num_wheels = uc.num_wheels
+        self._layouts: dict[int, CycleLayout] = {}
+
+    def layout(self, n: int) -> CycleLayout:
+        """The output layout for a plan of n rows."""
+        lay = self._layouts.get(n)
+        if lay is None:
+            lay = self._layouts[n] = CycleLayout(self.num_wheels, n)
+        return lay
+
+
 def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     """Compile (or load from numba's cache) every kernel for the types the loop passes;
     returns the seconds it took. Called before a control loop's first cycle."""
@@ -1129,6 +2059,36 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     drive_rates_k(z, z, 1.0)
     slip_residual_k(wheels.axes, 0.0, 1.0, 0.0, z, z, z)
     demand_k(jac, 0.1, 0.1)
+    # the whole cycle (limited; the types are the same unlimited), fused and after a
+    # controller that is not compiled
+    cycle = CompiledCycle(
+        undercarriage, params, MotionLimits.from_undercarriage(undercarriage), 0.03
+    )
+    state = [np.zeros(2), np.zeros(2), np.zeros(m), np.zeros(m), np.zeros(m)]
+    meas = np.zeros(m)
+    out = np.empty(cycle.layout(params.horizon).size)
+    args = (cycle.axes, cycle.relaxation, cycle.consts)
+    cycle_k(
+        MODE_TWIST,
+        0.1,
+        0.0,
+        0.1,
+        meas,
+        0.01,
+        0.0,
+        0.0,
+        0.0,
+        False,
+        *state,
+        *args,
+        *ctl.kernel_args(),
+        out,
+    )
+    out = np.empty(cycle.layout(0).size)
+    plan = np.zeros((0, 2))
+    cycle_tail_k(
+        0.1, 0.0, 0.1, meas, 0.01, np.zeros(2), plan, 0.0, 0.0, 0.0, False, *state, *args, out
+    )
     return time.perf_counter() - start
 
 

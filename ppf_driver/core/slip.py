@@ -20,8 +20,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ppf_driver.core.angles import wrap_angle
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray
+
+#: Within this angle (rad) of theta = +-pi/2 a fitted ICM counts as the pole (`icm_fit`).
+POLE_TOLERANCE = 1e-5
 
 
 def _wheel_array(value: ArrayLike, name: str, m: int) -> FloatArray:
@@ -70,9 +74,19 @@ def slip_fit(
     return twist, rms
 
 
-def icm_fit(undercarriage: Undercarriage, steer: ArrayLike) -> tuple[FloatArray, FloatArray]:
+def icm_fit(
+    undercarriage: Undercarriage, steer: ArrayLike, near: ArrayLike = (0.0, 0.0)
+) -> tuple[FloatArray, FloatArray]:
     """((phi, theta) (..., 2) of the ICM that fits the steering angles (..., M) best, and the
-    largest angle error (rad, modulo pi, in [0, pi/2]) any moving wheel has against it)."""
+    largest angle error (rad, modulo pi, in [0, pi/2]) any moving wheel has against it).
+
+    The angles fit an ICM and its antipode alike (either sign of the SVD's null vector);
+    of the two, (phi, theta) is the one nearer `near` (..., 2) (as `icm.nearer_antipode`
+    chooses; the default (0, 0): vx >= 0), so that the result does not depend on the sign
+    LAPACK happens to return and compiled twins can reproduce it. Within POLE_TOLERANCE
+    (rad) of the pole theta = +-pi/2 (a turn on the spot, where every phi is the same ICM
+    and the fitted phi is rounding noise) the result is (phi of near, pi/2 on the side of
+    near's theta, +pi/2 for theta 0)."""
     uc = undercarriage
     m = uc.num_wheels
     s = _wheel_array(steer, "steer", m)
@@ -90,7 +104,22 @@ def icm_fit(undercarriage: Undercarriage, steer: ArrayLike) -> tuple[FloatArray,
         ratio = np.abs(axis_vx * sn - axis_vy * c) / speed
     err = np.where(moving, np.arcsin(np.clip(ratio, 0.0, 1.0)), 0.0)
     lin = np.hypot(t[..., 0], t[..., 1])
-    icm = np.stack([np.arctan2(t[..., 1], t[..., 0]), np.arctan2(t[..., 2] * uc.d_max, lin)], -1)
+    spin = t[..., 2] * uc.d_max
+    phi = np.arctan2(t[..., 1], t[..., 0])
+    theta = np.arctan2(spin, lin)
+    n = np.asarray(near, dtype=np.float64)
+    n_phi, n_theta = n[..., 0], n[..., 1]
+    o_phi = wrap_angle(phi + np.pi)
+    use_other = np.hypot(wrap_angle(o_phi - n_phi), -theta - n_theta) < np.hypot(
+        wrap_angle(phi - n_phi), theta - n_theta
+    )
+    phi = np.where(use_other, o_phi, phi)
+    theta = np.where(use_other, -theta, theta)
+    # at the pole (a turn on the spot) phi is rounding noise: near's, and theta near's side
+    pole = lin <= POLE_TOLERANCE * np.abs(spin)
+    phi = np.where(pole, n_phi, phi)
+    theta = np.where(pole, np.where(n_theta >= 0.0, np.pi / 2, -np.pi / 2), theta)
+    icm = np.stack(np.broadcast_arrays(phi, theta), -1)
     return np.asarray(icm, dtype=np.float64), np.asarray(np.max(err, axis=-1), dtype=np.float64)
 
 
@@ -148,6 +177,7 @@ INCONSISTENCY_CRITERION = 0.05
 
 __all__ = [
     "INCONSISTENCY_CRITERION",
+    "POLE_TOLERANCE",
     "SLIP_CRITERION",
     "great_circle",
     "icm_disagreement",
