@@ -110,6 +110,13 @@ PARTS = [
 ]
 
 
+#: (attribute of ppf_driver.core.compiled, part): the compiled cycle's kernels.
+KERNELS = [
+    ("cycle_k", "compiled cycle (PPF, limits, wheels, fit)"),
+    ("cycle_tail_k", "compiled cycle after a Python controller"),
+]
+
+
 def make_controller(uc: Undercarriage, rate: float, backend: ControllerBackend) -> BaseController:
     return BaseController(uc, ControllerParams(h=1.0 / rate, backend=backend))
 
@@ -148,6 +155,9 @@ def breakdown(
     import ppf_driver.core.base_controller as bc
 
     ctl = make_controller(uc, rate, backend)
+    saved_kernels: dict[str, Any] = {}
+    if backend is ControllerBackend.COMPILED:
+        from ppf_driver.core import compiled
     timer = Timer()
     saved = {name: getattr(bc, name) for name, _ in PARTS if hasattr(bc, name)}
     try:
@@ -157,22 +167,15 @@ def breakdown(
         ctl.controller.step = timer.wrap("controller: PPF step", ctl.controller.step)  # type: ignore[method-assign]
         ctl.rho_law.step = timer.wrap("controller: rho law", ctl.rho_law.step)  # type: ignore[method-assign]
         if backend is ControllerBackend.COMPILED:
-            ctl._climits.velocity = timer.wrap("limits: compiled block", ctl._climits.velocity)
-            ctl._climits.rho_rate_limit = timer.wrap(
-                "limits: compiled rho_rate_limit", ctl._climits.rho_rate_limit
-            )
-            ctl._climits.mid_step_jacobian = timer.wrap(
-                "limits: compiled mid_step_jacobian", ctl._climits.mid_step_jacobian
-            )
-            ctl._cwheels.targets = timer.wrap(
-                "kinematics: compiled steering targets", ctl._cwheels.targets
-            )
-            ctl._cwheels.feedback_change = timer.wrap(
-                "wheel modules: compiled feedback change", ctl._cwheels.feedback_change
-            )
-            ctl._cwheels.step = timer.wrap("wheel modules: compiled block", ctl._cwheels.step)
-        glue = timer.wrap("cycle glue", ctl.step_icm)
-        ctl.step_icm = glue  # type: ignore[method-assign]
+            # one kernel call per cycle: the PPF step and everything after it
+            for name, part in KERNELS:
+                saved_kernels[name] = getattr(compiled, name)
+                setattr(compiled, name, timer.wrap(part, saved_kernels[name]))
+            glue = timer.wrap("cycle glue", ctl.step)
+            ctl.step = glue  # type: ignore[method-assign]
+        else:
+            glue = timer.wrap("cycle glue", ctl.step_icm)
+            ctl.step_icm = glue  # type: ignore[method-assign]
         dt = 1.0 / rate
         meas = uc.neutral_steer.copy()
         ctl.reset(meas)
@@ -186,6 +189,8 @@ def breakdown(
     finally:
         for name, fn in saved.items():
             setattr(bc, name, fn)
+        for name, fn in saved_kernels.items():
+            setattr(compiled, name, fn)
     skip = len(twists) // 10
     cycles = timer.cycles[skip:]
     names = sorted({k for c in cycles for k in c})

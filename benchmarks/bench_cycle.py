@@ -134,6 +134,11 @@ def instrument(service: Any, timer: StageTimer) -> None:
     patch_attr(timer, c, "step", "controller: glue + checks")
     patch_attr(timer, c.controller, "step", "controller: PPF step")
     patch_attr(timer, c.rho_law, "step", "controller: rho law")
+    if getattr(c, "_cycle", None) is not None:  # the compiled cycle: one kernel call
+        import ppf_driver.core.compiled as compiled
+
+        patch_attr(timer, compiled, "cycle_k", "controller: compiled cycle kernel")
+        patch_attr(timer, compiled, "cycle_tail_k", "controller: compiled cycle kernel")
     for fn, stage in [
         ("wheel_states_from_twist", "kinematics"),
         ("steer_rates_from_icm_rates", "kinematics"),
