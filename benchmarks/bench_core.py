@@ -227,10 +227,8 @@ def ppf_replay(uc: Undercarriage, rate: float, inputs: list[Any]) -> dict[str, n
     n = params.horizon
     out_u, out_z, out_w = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     fixed = (
-        c._tracking,
         c._p1,
         c._p2,
-        c._v_all,
         c._period,
         c._inv_period,
         zones.s_images_m2t,
@@ -240,6 +238,9 @@ def ppf_replay(uc: Undercarriage, rate: float, inputs: list[Any]) -> dict[str, n
         zones.s_inv_ab,
         zones.s_ab,
         zones.s_ab2,
+        params.h,
+        params.h / params.m,
+        params.k_p,
         1.0 / zones.r_0,
         params.v_max * params.k_v,
         compiled.TRUST_SPEED_FACTOR * params.v_max,

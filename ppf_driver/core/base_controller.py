@@ -157,12 +157,18 @@ def icm_from_steer_angles(
     return np.asarray(icm_from_twist(t, undercarriage.d_max)[1:], dtype=np.float64)
 
 
+_COMPILED: Any = None
+
+
 def _kernels() -> Any:
     """The compiled module (imported once a compiled BaseController exists; a module
     function rather than an attribute, so that a BaseController can be deep-copied)."""
-    from ppf_driver.core import compiled
+    global _COMPILED
+    if _COMPILED is None:
+        from ppf_driver.core import compiled
 
-    return compiled
+        _COMPILED = compiled
+    return _COMPILED
 
 
 class BaseController:
@@ -353,14 +359,14 @@ class BaseController:
         (float64 arrays of the right shape and a float dt come in as they are; anything
         else is checked and converted first); a refused input is checked again the numpy
         way, which raises the same ValueError as the numpy backend, and nothing changes."""
-        k = _kernels()
+        k = _COMPILED
         meas = self._meas
         if (
             type(target) is np.ndarray
-            and target.dtype == _F64
+            and target.dtype is _F64
             and target.shape == (3,)
             and type(steer_measured) is np.ndarray
-            and steer_measured.dtype == _F64
+            and steer_measured.dtype is _F64
             and steer_measured.shape == meas.shape
             and type(dt) is float
         ):
@@ -395,7 +401,7 @@ class BaseController:
             self._cycle.axes,
             self._cycle.relaxation,
             self._cycle.consts,
-            *ctl.kernel_args(),
+            *ctl.kernel_args,
             out,
         )
         if code != k.CYCLE_OK:

@@ -71,7 +71,7 @@ from ppf_driver.core.controllers.params import ControllerParams
 from ppf_driver.core.controllers.ppf import PpfController
 from ppf_driver.core.controllers.zones import MIN_DISTANCE, ZoneField
 from ppf_driver.core.kinematics import AXIS_AT_REST_SPEED
-from ppf_driver.core.slip import POLE_TOLERANCE
+from ppf_driver.core.slip import JACOBI_SWEEPS, JACOBI_TOLERANCE, POLE_TOLERANCE
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray
 
@@ -114,17 +114,29 @@ def _matmul(a: FloatArray, x: FloatArray, out: FloatArray, row0: int) -> None:
 
 
 @_jit
-def _peak(v_all: FloatArray, x: FloatArray, ab2: FloatArray) -> float:
-    """descent.peak_speed(v_all @ x, ab2)."""
+def _forward(x: FloatArray, h: float, h_m: float, z: FloatArray, w: FloatArray) -> None:
+    """The prediction of x = [u; z0; w0; ...] (scaled, N + 3 rows): z[k], w[k] for k = 0..N
+    (the p and v rows of the prediction matrix, as the Euler recurrences they encode:
+    z[k+1] = z[k] + h*w[k], w[k+1] = w[k] + (h/m)*u[k])."""
+    n = z.shape[0] - 1
+    for c in range(2):
+        zk = x[n, c]
+        wk = x[n + 1, c]
+        z[0, c] = zk
+        w[0, c] = wk
+        for k in range(n):
+            zk = zk + h * wk
+            wk = wk + h_m * x[k, c]
+            z[k + 1, c] = zk
+            w[k + 1, c] = wk
+
+
+@_jit
+def _peak(w: FloatArray, ab2: FloatArray) -> float:
+    """descent.peak_speed(w, ab2) of scaled velocities w (K, 2)."""
     top = 0.0
-    for r in range(v_all.shape[0]):
-        s0 = 0.0
-        s1 = 0.0
-        for c in range(x.shape[0]):
-            w = v_all[r, c]
-            s0 += w * x[c, 0]
-            s1 += w * x[c, 1]
-        sq = s0 * s0 * ab2[0] + s1 * s1 * ab2[1]
+    for r in range(w.shape[0]):
+        sq = w[r, 0] * w[r, 0] * ab2[0] + w[r, 1] * w[r, 1] * ab2[1]
         if sq > top:
             top = sq
     return math.sqrt(top)
@@ -164,10 +176,8 @@ def ppf_iterate(
     p: FloatArray,
     v: FloatArray,
     p_cmd: FloatArray,
-    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    v_all: FloatArray,
     period: FloatArray,
     inv_period: FloatArray,
     images_m2t: FloatArray,
@@ -177,6 +187,9 @@ def ppf_iterate(
     inv_ab: FloatArray,
     ab: FloatArray,
     ab2: FloatArray,
+    h: float,
+    h_m: float,
+    k_p: float,
     inv_r0: float,
     limit: float,
     trust: float,
@@ -187,7 +200,9 @@ def ppf_iterate(
     out_w: FloatArray,
 ) -> None:
     """The loop of PpfController.step: the final iterate u, plan z = p[1..N], w = v[1..N]
-    (all (N, 2), unscaled) into out_u, out_z, out_w."""
+    (all (N, 2), unscaled) into out_u, out_z, out_w. The products with the tracking matrix
+    and v_all are the recurrences they encode (`_forward`: O(N), not O(N^2)); the
+    preconditioned step is the two dense products P1 @ x - P2 @ force."""
     n = u0.shape[0]
     n1 = n + 1
     x = np.empty((n + 3, 2))
@@ -198,23 +213,31 @@ def ppf_iterate(
         x[n, c] = p[c] * inv_ab[c]
         x[n + 1, c] = v[c] * inv_ab[c]
         x[n + 2, c] = p_cmd[c] * inv_ab[c]
-    out = np.empty((2 * n1, 2))
+    zc0 = x[n + 2, 0]
+    zc1 = x[n + 2, 1]
+    # phi of the plan and of the attraction k_p*(zc - z) wrapped (their periods)
+    period_z = period[0]
+    inv_z = inv_period[0]
+    period_a = period[n1]
+    inv_a = inv_period[n1]
+    z = np.empty((n1, 2))
+    w = np.empty((n1, 2))
     force = np.empty((n1, 2))
     step = np.empty((n, 2))
     tmp = np.empty((n, 2))
-    peak = _peak(v_all, x, ab2)
+    _forward(x, h, h_m, z, w)
+    peak = _peak(w, ab2)
     for _ in range(iterations):
-        # the plan's peak speed at this iterate: the last trust check's, where it kept x
+        # z, w and the peak speed are those of this iterate (the last trust check's)
         before = peak
-        _matmul(tracking, x, out, 0)
-        for r in range(2 * n1):
-            out[r, 0] -= period[r] * np.rint(out[r, 0] * inv_period[r])
         for k in range(n1):
-            r0, r1 = _repulsion(
-                out[k, 0], out[k, 1], images_m2t, images_sq, images_one, force_scale, inv_r0
-            )
-            f0 = r0 + out[n1 + k, 0]
-            f1 = r1 + out[n1 + k, 1]
+            z0 = z[k, 0] - period_z * np.rint(z[k, 0] * inv_z)
+            a0 = k_p * (zc0 - z[k, 0])
+            a0 -= period_a * np.rint(a0 * inv_a)
+            a1 = k_p * (zc1 - z[k, 1])
+            r0, r1 = _repulsion(z0, z[k, 1], images_m2t, images_sq, images_one, force_scale, inv_r0)
+            f0 = r0 + a0
+            f1 = r1 + a1
             norm = math.sqrt(f0 * f0 * ab2[0] + f1 * f1 * ab2[1])
             sc = limit / max(norm, limit)
             force[k, 0] = f0 * sc
@@ -227,7 +250,8 @@ def ppf_iterate(
             x[k, 0] -= step[k, 0]
             x[k, 1] -= step[k, 1]
         for tries in range(halvings + 1):
-            top = _peak(v_all, x, ab2)
+            _forward(x, h, h_m, z, w)
+            top = _peak(w, ab2)
             if top <= trust or top <= before:
                 peak = top
                 break
@@ -235,20 +259,19 @@ def ppf_iterate(
                 for k in range(n):
                     x[k, 0] += step[k, 0]
                     x[k, 1] += step[k, 1]
-                peak = _peak(v_all, x, ab2)
+                _forward(x, h, h_m, z, w)
+                peak = _peak(w, ab2)
             else:
                 for k in range(n):
                     step[k, 0] *= 0.5
                     step[k, 1] *= 0.5
                     x[k, 0] += step[k, 0]
                     x[k, 1] += step[k, 1]
-    _matmul(tracking, x, out_z, 1)
-    _matmul(v_all, x, out_w, 1)
     for k in range(n):
         for c in range(2):
             out_u[k, c] = x[k, c] * ab[c]
-            out_z[k, c] *= ab[c]
-            out_w[k, c] *= ab[c]
+            out_z[k, c] = z[k + 1, c] * ab[c]
+            out_w[k, c] = w[k + 1, c] * ab[c]
 
 
 @_jit
@@ -409,7 +432,8 @@ class ArrayDescentMonitor(DescentMonitor):
     _P_V_MAX,
     _P_H_OVER_M,
     _P_STALL_STEPS,
-) = range(10)
+    _P_H,
+) = range(11)
 
 
 @_jit
@@ -418,10 +442,8 @@ def _ppf_step(
     p: FloatArray,
     v: FloatArray,
     p_cmd: FloatArray,
-    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    v_all: FloatArray,
     period: FloatArray,
     inv_period: FloatArray,
     images_m2t: FloatArray,
@@ -448,10 +470,8 @@ def _ppf_step(
         p,
         v,
         p_cmd,
-        tracking,
         p1,
         p2,
-        v_all,
         period,
         inv_period,
         images_m2t,
@@ -461,6 +481,9 @@ def _ppf_step(
         inv_ab,
         ab,
         ab2,
+        consts[_P_H],
+        consts[_P_H_OVER_M],
+        consts[_P_K_P],
         consts[_P_INV_R0],
         consts[_P_LIMIT],
         consts[_P_TRUST],
@@ -530,10 +553,8 @@ def ppf_step_k(
     p: FloatArray,
     v: FloatArray,
     p_cmd: FloatArray,
-    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    v_all: FloatArray,
     period: FloatArray,
     inv_period: FloatArray,
     images_m2t: FloatArray,
@@ -554,10 +575,8 @@ def ppf_step_k(
         p,
         v,
         p_cmd,
-        tracking,
         p1,
         p2,
-        v_all,
         period,
         inv_period,
         images_m2t,
@@ -582,7 +601,7 @@ class CompiledPpfController(PpfController):
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         super().__init__(zones, params)
         self.monitor = ArrayDescentMonitor(params.v_max, params.h)
-        consts = np.empty(10)
+        consts = np.empty(11)
         consts[_P_INV_R0] = 1.0 / zones.r_0
         consts[_P_LIMIT] = params.v_max * params.k_v
         consts[_P_TRUST] = TRUST_SPEED_FACTOR * params.v_max
@@ -593,23 +612,30 @@ class CompiledPpfController(PpfController):
         consts[_P_V_MAX] = params.v_max
         consts[_P_H_OVER_M] = params.h / params.m
         consts[_P_STALL_STEPS] = self.monitor.stall_steps
+        consts[_P_H] = params.h
         self.consts = consts
         self._u = np.ascontiguousarray(self._u, dtype=np.float64)
+        self._kernel_args: tuple[Any, ...] | None = None
 
     def reset(self) -> None:
         """Forget the warm start (in place: the fused cycle holds no copy) and the streak."""
         self._u[:, :] = 0.0
         self.monitor.reset()
 
+    @property
     def kernel_args(self) -> tuple[Any, ...]:
         """The arrays of `_ppf_step` from u to counts, in its order (u: the warm start)."""
+        args = self._kernel_args
+        if args is None or args[0] is not self._u:  # built again if u was rebound
+            args = self._kernel_args = self._build_kernel_args()
+        return args
+
+    def _build_kernel_args(self) -> tuple[Any, ...]:
         z = self.zones
         return (
             self._u,
-            self._tracking,
             self._p1,
             self._p2,
-            self._v_all,
             self._period,
             self._inv_period,
             z.s_images_m2t,
@@ -632,10 +658,8 @@ class CompiledPpfController(PpfController):
             np.ascontiguousarray(p, dtype=np.float64),
             np.ascontiguousarray(v, dtype=np.float64),
             np.ascontiguousarray(p_cmd, dtype=np.float64),
-            self._tracking,
             self._p1,
             self._p2,
-            self._v_all,
             self._period,
             self._inv_period,
             z.s_images_m2t,
@@ -1176,21 +1200,14 @@ def icm_fit_k(
     out[2] = err
 
 
-#: One-sided Jacobi: a column pair counts as orthogonal below this cosine; at most this
-#: many sweeps (3 columns converge in about 5).
-_JACOBI_TOLERANCE = 1e-15
-_JACOBI_SWEEPS = 30
-
-
 @_jit
 def _null_vector(rows: FloatArray, out: FloatArray) -> None:
-    """The right singular vector (unit, either sign) of rows (M, 3) with the smallest
-    singular value into out (3,): what numpy's SVD gives as vt[-1], by one-sided Jacobi
-    rotations of the columns (Hestenes), accurate to rounding."""
+    """slip.null_vectors of one rows (M, 3) into out (3,): the same rotations in the same
+    order (a sweep without one ends it: further sweeps would change nothing)."""
     m = rows.shape[0]
     a = rows.copy()
     vec = np.eye(3)
-    for _ in range(_JACOBI_SWEEPS):
+    for _ in range(JACOBI_SWEEPS):
         rotated = False
         for j in range(2):
             for k in range(j + 1, 3):
@@ -1201,7 +1218,7 @@ def _null_vector(rows: FloatArray, out: FloatArray) -> None:
                     alpha += a[i, j] * a[i, j]
                     beta += a[i, k] * a[i, k]
                     gamma += a[i, j] * a[i, k]
-                if not abs(gamma) > _JACOBI_TOLERANCE * math.sqrt(alpha * beta):
+                if not abs(gamma) > JACOBI_TOLERANCE * math.sqrt(alpha * beta):
                     continue
                 rotated = True
                 zeta = (beta - alpha) / (2.0 * gamma)
@@ -1864,10 +1881,8 @@ def cycle_k(
     relaxation: FloatArray,
     c: FloatArray,
     u: FloatArray,
-    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    v_all: FloatArray,
     period: FloatArray,
     inv_period: FloatArray,
     images_m2t: FloatArray,
@@ -1923,10 +1938,8 @@ def cycle_k(
         p,
         v,
         p_cmd,
-        tracking,
         p1,
         p2,
-        v_all,
         period,
         inv_period,
         images_m2t,
@@ -2081,7 +2094,7 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
         False,
         *state,
         *args,
-        *ctl.kernel_args(),
+        *ctl.kernel_args,
         out,
     )
     out = np.empty(cycle.layout(0).size)

@@ -74,6 +74,58 @@ def slip_fit(
     return twist, rms
 
 
+#: One-sided Jacobi (`null_vectors`): a column pair counts as orthogonal below this
+#: cosine; this many sweeps over the pairs (3 columns converge in about 5).
+JACOBI_TOLERANCE = 1e-15
+JACOBI_SWEEPS = 8
+
+
+def _sum_products(a: FloatArray, b: FloatArray) -> FloatArray:
+    """sum_i a[..., i]*b[..., i], added in the order of i (as the compiled twin adds)."""
+    total = np.zeros(a.shape[:-1])
+    for i in range(a.shape[-1]):
+        total = total + a[..., i] * b[..., i]
+    return total
+
+
+def null_vectors(rows: FloatArray) -> FloatArray:
+    """The unit right singular vector (either sign) with the smallest singular value of
+    each rows (..., M, 3): vt[..., -1, :] of an SVD, here by one-sided Jacobi rotations of
+    the three columns (Hestenes; JACOBI_SWEEPS sweeps, a pair rotated while its cosine is
+    above JACOBI_TOLERANCE), accurate to rounding. An explicit algorithm rather than
+    LAPACK's so that the compiled twin (`compiled._null_vector`) computes the same vector
+    to the last bits: the angle error of a wheel whose axis barely moves divides by that
+    small speed, and amplifies any difference between two algorithms."""
+    a = [np.array(rows[..., c], dtype=np.float64) for c in range(3)]  # columns (..., M)
+    lead = rows.shape[:-2]
+    vec = [[np.full(lead, 1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for _ in range(JACOBI_SWEEPS):
+            for j, k in ((0, 1), (0, 2), (1, 2)):
+                alpha = _sum_products(a[j], a[j])
+                beta = _sum_products(a[k], a[k])
+                gamma = _sum_products(a[j], a[k])
+                rotate = np.abs(gamma) > JACOBI_TOLERANCE * np.sqrt(alpha * beta)
+                zeta = (beta - alpha) / (2.0 * np.where(rotate, gamma, 1.0))
+                t = np.copysign(1.0, zeta) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                cos = 1.0 / np.sqrt(1.0 + t * t)
+                sin = cos * t
+                # rotated where the pair is not yet orthogonal, else kept exactly
+                cs, sn, keep = cos[..., None], sin[..., None], rotate[..., None]
+                a[j], a[k] = (
+                    np.where(keep, cs * a[j] - sn * a[k], a[j]),
+                    np.where(keep, sn * a[j] + cs * a[k], a[k]),
+                )
+                for i in range(3):
+                    x, y = vec[i][j], vec[i][k]
+                    vec[i][j] = np.where(rotate, cos * x - sin * y, x)
+                    vec[i][k] = np.where(rotate, sin * x + cos * y, y)
+    norms = np.stack([_sum_products(col, col) for col in a], axis=-1)  # (..., 3)
+    best = np.argmin(norms, axis=-1)
+    columns = np.stack([np.stack(vec[i], axis=-1) for i in range(3)], axis=-2)  # (..., 3, 3)
+    return np.take_along_axis(columns, best[..., None, None], axis=-1)[..., 0]
+
+
 def icm_fit(
     undercarriage: Undercarriage, steer: ArrayLike, near: ArrayLike = (0.0, 0.0)
 ) -> tuple[FloatArray, FloatArray]:
@@ -93,8 +145,7 @@ def icm_fit(
     x, y = uc.steer_axes[:, 0], uc.steer_axes[:, 1]
     c, sn = np.cos(s), np.sin(s)
     rows = np.stack([sn, -c, (-y * sn - x * c) / uc.d_max], axis=-1)  # (..., M, 3)
-    _, _, vt = np.linalg.svd(rows)
-    t = vt[..., -1, :] * np.array([1.0, 1.0, 1.0 / uc.d_max])
+    t = null_vectors(rows) * np.array([1.0, 1.0, 1.0 / uc.d_max])
     axis_vx = t[..., None, 0] - t[..., None, 2] * y
     axis_vy = t[..., None, 1] + t[..., None, 2] * x
     speed = np.hypot(axis_vx, axis_vy)
@@ -182,6 +233,7 @@ __all__ = [
     "great_circle",
     "icm_disagreement",
     "icm_fit",
+    "null_vectors",
     "slip_fit",
     "steer_inconsistency",
 ]
