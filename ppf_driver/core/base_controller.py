@@ -210,8 +210,7 @@ class BaseController:
         self._compiled = False
         self._cycle: Any = None
         if self.backend is ControllerBackend.COMPILED:
-            from ppf_driver.core import compiled
-
+            compiled = _kernels()
             self.startup_compile_s = compiled.warm_up(undercarriage, params)
             logger.info(
                 "compiled controller kernels ready in %.2f s (compiled or loaded from the cache)",

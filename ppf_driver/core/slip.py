@@ -17,6 +17,8 @@ vector, as `icm_from_steer_angles` does it) leaves each wheel an angle error mod
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -96,16 +98,22 @@ def null_vectors(rows: FloatArray) -> FloatArray:
     LAPACK's so that the compiled twin (`compiled._null_vector`) computes the same vector
     to the last bits: the angle error of a wheel whose axis barely moves divides by that
     small speed, and amplifies any difference between two algorithms."""
+    if rows.ndim == 2:
+        return _null_vector(rows)
     a = [np.array(rows[..., c], dtype=np.float64) for c in range(3)]  # columns (..., M)
     lead = rows.shape[:-2]
     vec = [[np.full(lead, 1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         for _ in range(JACOBI_SWEEPS):
+            rotated = False
             for j, k in ((0, 1), (0, 2), (1, 2)):
                 alpha = _sum_products(a[j], a[j])
                 beta = _sum_products(a[k], a[k])
                 gamma = _sum_products(a[j], a[k])
                 rotate = np.abs(gamma) > JACOBI_TOLERANCE * np.sqrt(alpha * beta)
+                if not rotate.any():
+                    continue
+                rotated = True
                 zeta = (beta - alpha) / (2.0 * np.where(rotate, gamma, 1.0))
                 t = np.copysign(1.0, zeta) / (np.abs(zeta) + np.sqrt(1.0 + zeta * zeta))
                 cos = 1.0 / np.sqrt(1.0 + t * t)
@@ -120,10 +128,54 @@ def null_vectors(rows: FloatArray) -> FloatArray:
                     x, y = vec[i][j], vec[i][k]
                     vec[i][j] = np.where(rotate, cos * x - sin * y, x)
                     vec[i][k] = np.where(rotate, sin * x + cos * y, y)
+            if not rotated:  # a sweep without a rotation: the next ones change nothing
+                break
     norms = np.stack([_sum_products(col, col) for col in a], axis=-1)  # (..., 3)
     best = np.argmin(norms, axis=-1)
     columns = np.stack([np.stack(vec[i], axis=-1) for i in range(3)], axis=-2)  # (..., 3, 3)
     return np.take_along_axis(columns, best[..., None, None], axis=-1)[..., 0]
+
+
+def _null_vector(rows: FloatArray) -> FloatArray:
+    """`null_vectors` of one rows (M, 3) on Python floats (numpy's per-call cost would be
+    most of it): the same operations in the same order."""
+    a = [rows[:, c].tolist() for c in range(3)]
+    vec = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    m = len(a[0])
+    for _ in range(JACOBI_SWEEPS):
+        rotated = False
+        for j, k in ((0, 1), (0, 2), (1, 2)):
+            aj, ak = a[j], a[k]
+            alpha = beta = gamma = 0.0
+            for i in range(m):
+                alpha += aj[i] * aj[i]
+                beta += ak[i] * ak[i]
+                gamma += aj[i] * ak[i]
+            if not abs(gamma) > JACOBI_TOLERANCE * math.sqrt(alpha * beta):
+                continue
+            rotated = True
+            zeta = (beta - alpha) / (2.0 * gamma)
+            t = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+            cos = 1.0 / math.sqrt(1.0 + t * t)
+            sin = cos * t
+            for i in range(m):
+                x, y = aj[i], ak[i]
+                aj[i] = cos * x - sin * y
+                ak[i] = sin * x + cos * y
+            for row in vec:
+                x, y = row[j], row[k]
+                row[j] = cos * x - sin * y
+                row[k] = sin * x + cos * y
+        if not rotated:
+            break
+    best, low = 0, math.inf
+    for j in range(3):
+        norm = 0.0
+        for x in a[j]:
+            norm += x * x
+        if norm < low:
+            best, low = j, norm
+    return np.array([vec[i][best] for i in range(3)])
 
 
 def icm_fit(
