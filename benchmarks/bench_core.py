@@ -229,8 +229,6 @@ def ppf_replay(uc: Undercarriage, rate: float, inputs: list[Any]) -> dict[str, n
     fixed = (
         c._p1,
         c._p2,
-        c._period,
-        c._inv_period,
         zones.s_images_m2t,
         zones.s_images_sq,
         zones.s_images_one,
@@ -241,6 +239,8 @@ def ppf_replay(uc: Undercarriage, rate: float, inputs: list[Any]) -> dict[str, n
         params.h,
         params.h / params.m,
         params.k_p,
+        float(c._period[0]),
+        float(c._period[-1]),
         1.0 / zones.r_0,
         params.v_max * params.k_v,
         compiled.TRUST_SPEED_FACTOR * params.v_max,

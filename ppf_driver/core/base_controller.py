@@ -227,17 +227,43 @@ class BaseController:
         # After a reset from angles that agree on no ICM the wheels stay where they are until
         # the first motion is commanded.
         self._hold_wheels = False
-        # The state: arrays updated in place (the compiled cycle writes them), never rebound.
+        # The state (p, v, steer_target, steer_rate_cmd, demand; the properties below are
+        # views of it): one array, updated in place (the compiled cycle writes it).
         m = undercarriage.num_wheels
-        self._p = np.zeros(2)
-        self._v = np.zeros(2)
-        self._steer_target = undercarriage.neutral_steer.copy()
-        self._steer_rate_cmd = np.zeros(m)
-        self._demand = np.zeros(m)
+        self._state = np.zeros(4 + 3 * m)
+        self._steer_target[:] = undercarriage.neutral_steer
         self._side_slip_per_rho = 0.0
         self._meas = np.zeros(m)  # the compiled cycle's copy of the measured angles
 
     # ------------------------------------------------------------------ state
+    @property
+    def _p(self) -> FloatArray:
+        """The commanded (phi, theta) (a view of the state)."""
+        return self._state[0:2]
+
+    @property
+    def _v(self) -> FloatArray:
+        """The commanded (phi', theta') (a view of the state)."""
+        return self._state[2:4]
+
+    @property
+    def _steer_target(self) -> FloatArray:
+        """The last steering targets (M,) (a view of the state)."""
+        m = self.undercarriage.num_wheels
+        return self._state[4 : 4 + m]
+
+    @property
+    def _steer_rate_cmd(self) -> FloatArray:
+        """The last steering-rate commands (M,) (a view of the state)."""
+        m = self.undercarriage.num_wheels
+        return self._state[4 + m : 4 + 2 * m]
+
+    @property
+    def _demand(self) -> FloatArray:
+        """The last eq. 4 steering-rate demand (M,) (a view of the state)."""
+        m = self.undercarriage.num_wheels
+        return self._state[4 + 2 * m :]
+
     @property
     def icm_state(self) -> FloatArray:
         """Current commanded (rho, phi, theta) (copy)."""
@@ -392,13 +418,8 @@ class BaseController:
             self.rho_law.rate,
             self._side_slip_per_rho,
             self._hold_wheels,
-            self._p,
-            self._v,
-            self._steer_target,
-            self._steer_rate_cmd,
-            self._demand,
+            self._state,
             self._cycle.axes,
-            self._cycle.relaxation,
             self._cycle.consts,
             *ctl.kernel_args,
             out,
@@ -432,13 +453,8 @@ class BaseController:
             self.rho_law.rate,
             self._side_slip_per_rho,
             self._hold_wheels,
-            self._p,
-            self._v,
-            self._steer_target,
-            self._steer_rate_cmd,
-            self._demand,
+            self._state,
             self._cycle.axes,
-            self._cycle.relaxation,
             self._cycle.consts,
             out,
         )

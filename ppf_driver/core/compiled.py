@@ -178,8 +178,6 @@ def ppf_iterate(
     p_cmd: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    period: FloatArray,
-    inv_period: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
@@ -190,6 +188,8 @@ def ppf_iterate(
     h: float,
     h_m: float,
     k_p: float,
+    period_z: float,
+    period_a: float,
     inv_r0: float,
     limit: float,
     trust: float,
@@ -216,10 +216,8 @@ def ppf_iterate(
     zc0 = x[n + 2, 0]
     zc1 = x[n + 2, 1]
     # phi of the plan and of the attraction k_p*(zc - z) wrapped (their periods)
-    period_z = period[0]
-    inv_z = inv_period[0]
-    period_a = period[n1]
-    inv_a = inv_period[n1]
+    inv_z = 1.0 / period_z
+    inv_a = 1.0 / period_a
     z = np.empty((n1, 2))
     w = np.empty((n1, 2))
     force = np.empty((n1, 2))
@@ -433,7 +431,15 @@ class ArrayDescentMonitor(DescentMonitor):
     _P_H_OVER_M,
     _P_STALL_STEPS,
     _P_H,
-) = range(11)
+    _P_PERIOD_Z,
+    _P_PERIOD_A,
+    _P_FORCE_SCALE,
+    _P_INV_AB,
+    _P_AB,
+    _P_AB2,
+) = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 15, 17, 19)
+#: (2,) vectors at _P_FORCE_SCALE, _P_INV_AB, _P_AB, _P_AB2: the zones' scales.
+_P_SIZE = 21
 
 
 @_jit
@@ -444,15 +450,9 @@ def _ppf_step(
     p_cmd: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    period: FloatArray,
-    inv_period: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
-    force_scale: FloatArray,
-    inv_ab: FloatArray,
-    ab: FloatArray,
-    ab2: FloatArray,
     consts: FloatArray,
     counts: IntArray,
     force: FloatArray,
@@ -465,6 +465,10 @@ def _ppf_step(
     out_u = np.empty((n, 2))
     out_w = np.empty((n, 2))
     terms = np.empty(7)
+    force_scale = consts[_P_FORCE_SCALE : _P_FORCE_SCALE + 2]
+    inv_ab = consts[_P_INV_AB : _P_INV_AB + 2]
+    ab = consts[_P_AB : _P_AB + 2]
+    ab2 = consts[_P_AB2 : _P_AB2 + 2]
     ppf_iterate(
         u,
         p,
@@ -472,8 +476,6 @@ def _ppf_step(
         p_cmd,
         p1,
         p2,
-        period,
-        inv_period,
         images_m2t,
         images_sq,
         images_one,
@@ -484,6 +486,8 @@ def _ppf_step(
         consts[_P_H],
         consts[_P_H_OVER_M],
         consts[_P_K_P],
+        consts[_P_PERIOD_Z],
+        consts[_P_PERIOD_A],
         consts[_P_INV_R0],
         consts[_P_LIMIT],
         consts[_P_TRUST],
@@ -555,15 +559,9 @@ def ppf_step_k(
     p_cmd: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    period: FloatArray,
-    inv_period: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
-    force_scale: FloatArray,
-    inv_ab: FloatArray,
-    ab: FloatArray,
-    ab2: FloatArray,
     consts: FloatArray,
     counts: IntArray,
     force: FloatArray,
@@ -577,15 +575,9 @@ def ppf_step_k(
         p_cmd,
         p1,
         p2,
-        period,
-        inv_period,
         images_m2t,
         images_sq,
         images_one,
-        force_scale,
-        inv_ab,
-        ab,
-        ab2,
         consts,
         counts,
         force,
@@ -601,7 +593,7 @@ class CompiledPpfController(PpfController):
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         super().__init__(zones, params)
         self.monitor = ArrayDescentMonitor(params.v_max, params.h)
-        consts = np.empty(11)
+        consts = np.empty(_P_SIZE)
         consts[_P_INV_R0] = 1.0 / zones.r_0
         consts[_P_LIMIT] = params.v_max * params.k_v
         consts[_P_TRUST] = TRUST_SPEED_FACTOR * params.v_max
@@ -613,6 +605,15 @@ class CompiledPpfController(PpfController):
         consts[_P_H_OVER_M] = params.h / params.m
         consts[_P_STALL_STEPS] = self.monitor.stall_steps
         consts[_P_H] = params.h
+        consts[_P_PERIOD_Z] = self._period[0]
+        consts[_P_PERIOD_A] = self._period[-1]
+        for slot, value in (
+            (_P_FORCE_SCALE, zones.s_force_scale),
+            (_P_INV_AB, zones.s_inv_ab),
+            (_P_AB, zones.s_ab),
+            (_P_AB2, zones.s_ab2),
+        ):
+            consts[slot : slot + 2] = value
         self.consts = consts
         self._u = np.ascontiguousarray(self._u, dtype=np.float64)
         self._kernel_args: tuple[Any, ...] | None = None
@@ -636,15 +637,9 @@ class CompiledPpfController(PpfController):
             self._u,
             self._p1,
             self._p2,
-            self._period,
-            self._inv_period,
             z.s_images_m2t,
             z.s_images_sq,
             z.s_images_one,
-            z.s_force_scale,
-            z.s_inv_ab,
-            z.s_ab,
-            z.s_ab2,
             self.consts,
             self.monitor.counts,
         )
@@ -660,15 +655,9 @@ class CompiledPpfController(PpfController):
             np.ascontiguousarray(p_cmd, dtype=np.float64),
             self._p1,
             self._p2,
-            self._period,
-            self._inv_period,
             z.s_images_m2t,
             z.s_images_sq,
             z.s_images_one,
-            z.s_force_scale,
-            z.s_inv_ab,
-            z.s_ab,
-            z.s_ab2,
             self.consts,
             self.monitor.counts,
             force,
@@ -1547,6 +1536,21 @@ class CycleLayout:
 
 
 @_jit
+def _state_views(
+    state: FloatArray, m: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """p, v (2,), steer_target, steer_rate_cmd, demand (M,) of a BaseController's state
+    array (4 + 3M,), in this order (`BaseController._state`)."""
+    return (
+        state[0:2],
+        state[2:4],
+        state[4 : 4 + m],
+        state[4 + m : 4 + 2 * m],
+        state[4 + 2 * m : 4 + 3 * m],
+    )
+
+
+@_jit
 def _rho_law(
     rho: float,
     rate: float,
@@ -1590,13 +1594,8 @@ def _cycle_tail(
     rho_rate: float,
     side_slip: float,
     hold_wheels: bool,
-    p: FloatArray,
-    v: FloatArray,
-    steer_target: FloatArray,
-    steer_rate_cmd: FloatArray,
-    demand: FloatArray,
+    state: FloatArray,
     axes: FloatArray,
-    relaxation: FloatArray,
     c: FloatArray,
     out: FloatArray,
 ) -> None:
@@ -1607,6 +1606,8 @@ def _cycle_tail(
     steer_rate_cmd, demand (M,) is updated in place; everything else goes to `out`
     (`CycleLayout`; rho, rho', the side slip and the hold flag among the scalars)."""
     m = axes.shape[0]
+    p, v, steer_target, steer_rate_cmd, demand = _state_views(state, m)
+    relaxation = c[_C_SIZE:]
     d_max = c[_C_D_MAX]
     offset = c[_C_OFFSET]
     radius = c[_C_RADIUS]
@@ -1824,13 +1825,8 @@ def cycle_tail_k(
     rho_rate: float,
     side_slip: float,
     hold_wheels: bool,
-    p: FloatArray,
-    v: FloatArray,
-    steer_target: FloatArray,
-    steer_rate_cmd: FloatArray,
-    demand: FloatArray,
+    state: FloatArray,
     axes: FloatArray,
-    relaxation: FloatArray,
     c: FloatArray,
     out: FloatArray,
 ) -> None:
@@ -1848,13 +1844,8 @@ def cycle_tail_k(
         rho_rate,
         side_slip,
         hold_wheels,
-        p,
-        v,
-        steer_target,
-        steer_rate_cmd,
-        demand,
+        state,
         axes,
-        relaxation,
         c,
         out,
     )
@@ -1872,26 +1863,15 @@ def cycle_k(
     rho_rate: float,
     side_slip: float,
     hold_wheels: bool,
-    p: FloatArray,
-    v: FloatArray,
-    steer_target: FloatArray,
-    steer_rate_cmd: FloatArray,
-    demand: FloatArray,
+    state: FloatArray,
     axes: FloatArray,
-    relaxation: FloatArray,
     c: FloatArray,
     u: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
-    period: FloatArray,
-    inv_period: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
-    force_scale: FloatArray,
-    inv_ab: FloatArray,
-    ab: FloatArray,
-    ab2: FloatArray,
     ppf_consts: FloatArray,
     counts: IntArray,
     out: FloatArray,
@@ -1902,6 +1882,7 @@ def cycle_k(
     nearer_antipode), `_ppf_step` (u and counts: the controller's warm start and monitor),
     the guard against a non-finite force or plan (restart: u cleared, the streak reset;
     the guard_restart scalar set), then `_cycle_tail`. Returns CYCLE_OK or a BAD_ code."""
+    p, v = state[0:2], state[2:4]
     if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
         return BAD_TARGET
     for i in range(meas.shape[0]):
@@ -1940,15 +1921,9 @@ def cycle_k(
         p_cmd,
         p1,
         p2,
-        period,
-        inv_period,
         images_m2t,
         images_sq,
         images_one,
-        force_scale,
-        inv_ab,
-        ab,
-        ab2,
         ppf_consts,
         counts,
         force,
@@ -1979,13 +1954,8 @@ def cycle_k(
         rho_rate,
         side_slip,
         hold_wheels,
-        p,
-        v,
-        steer_target,
-        steer_rate_cmd,
-        demand,
+        state,
         axes,
-        relaxation,
         c,
         out,
     )
@@ -2008,7 +1978,9 @@ class CompiledCycle:
     ) -> None:
         uc = undercarriage
         g = uc.steer_servo
-        c = np.zeros(_C_SIZE)
+        relaxation = np.array(SOFT_RELAXATION, dtype=np.float64)
+        c = np.zeros(_C_SIZE + relaxation.size)  # the relaxation factors at the end
+        c[_C_SIZE:] = relaxation
         c[_C_D_MAX] = uc.d_max
         c[_C_OFFSET] = uc.wheel_offset
         c[_C_RADIUS] = uc.wheel_radius
@@ -2034,7 +2006,6 @@ class CompiledCycle:
             c[_C_LEAD] = limits.measurement_lead
         self.consts = c
         self.axes = np.ascontiguousarray(uc.steer_axes, dtype=np.float64)
-        self.relaxation = np.array(SOFT_RELAXATION, dtype=np.float64)
         self.num_wheels = uc.num_wheels
         self._layouts: dict[int, CycleLayout] = {}
 
@@ -2077,10 +2048,10 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     cycle = CompiledCycle(
         undercarriage, params, MotionLimits.from_undercarriage(undercarriage), 0.03
     )
-    state = [np.zeros(2), np.zeros(2), np.zeros(m), np.zeros(m), np.zeros(m)]
+    state = [np.zeros(4 + 3 * m)]
     meas = np.zeros(m)
     out = np.empty(cycle.layout(params.horizon).size)
-    args = (cycle.axes, cycle.relaxation, cycle.consts)
+    args = (cycle.axes, cycle.consts)
     cycle_k(
         MODE_TWIST,
         0.1,
