@@ -473,26 +473,34 @@ class BaseController:
         self._hold_wheels = hold != 0.0
         if guard != 0.0:
             self._count_restart("not finite")
-        w = lay.wheels
-        return CycleCommand(
-            target_icm=out[0:3],
-            icm=out[3:6],
-            icm_rate=out[6:9],
-            twist=out[9:12],
+        target_icm, icm, icm_rate, twist = out[:12].reshape(4, 3)
+        steer_target, demand, steer_rate, rolling, drive_rate, steer_error = out[
+            lay.wheel_block
+        ].reshape(6, lay.m)
+        # The frozen dataclass's __init__ sets each of the 17 fields through
+        # object.__setattr__: a few microseconds a cycle that one dict update avoids (the
+        # fields are the same, `dataclasses.fields` and `replace` work on it as on any).
+        cmd = object.__new__(CycleCommand)
+        cmd.__dict__.update(
+            target_icm=target_icm,
+            icm=icm,
+            icm_rate=icm_rate,
+            twist=twist,
             predicted=out[lay.plan].reshape(lay.n, 2),
-            steer_target=out[w[0]],
-            steer_rate_demand=out[w[1]],
-            steer_rate_cmd=out[w[2]],
-            rolling_cmd=out[w[3]],
-            drive_rate_cmd=out[w[4]],
+            steer_target=steer_target,
+            steer_rate_demand=demand,
+            steer_rate_cmd=steer_rate,
+            rolling_cmd=rolling,
+            drive_rate_cmd=drive_rate,
             desaturation=desat,
-            steer_error=out[w[5]],
+            steer_error=steer_error,
             agreement_scale=agreement,
             icm_measured=out[lay.measured],
             steer_inconsistency=incons,
             icm_disagreement=disagreement,
             limited=limited != 0.0,
         )
+        return cmd
 
     def _step_numpy(
         self, target: FloatArray, meas: FloatArray, step_dt: float, *, choose_antipode: bool

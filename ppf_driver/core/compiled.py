@@ -1531,6 +1531,7 @@ class CycleLayout:
         self.size = scalars + _N_SCALARS
         self.plan = slice(plan, wheels)
         self.wheels = [slice(wheels + b * m, wheels + (b + 1) * m) for b in range(6)]
+        self.wheel_block = slice(wheels, wheels + 6 * m)
         self.measured = slice(measured, measured + 2)
         self.scalars = slice(scalars, self.size)
 
