@@ -227,8 +227,10 @@ def ppf_replay(uc: Undercarriage, rate: float, inputs: list[Any]) -> dict[str, n
     n = params.horizon
     out_u, out_z, out_w = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
     fixed = (
+        c._tracking,
         c._p1,
         c._p2,
+        c._v_all,
         zones.s_images_m2t,
         zones.s_images_sq,
         zones.s_images_one,
@@ -236,9 +238,6 @@ def ppf_replay(uc: Undercarriage, rate: float, inputs: list[Any]) -> dict[str, n
         zones.s_inv_ab,
         zones.s_ab,
         zones.s_ab2,
-        params.h,
-        params.h / params.m,
-        params.k_p,
         float(c._period[0]),
         float(c._period[-1]),
         1.0 / zones.r_0,

@@ -114,29 +114,17 @@ def _matmul(a: FloatArray, x: FloatArray, out: FloatArray, row0: int) -> None:
 
 
 @_jit
-def _forward(x: FloatArray, h: float, h_m: float, z: FloatArray, w: FloatArray) -> None:
-    """The prediction of x = [u; z0; w0; ...] (scaled, N + 3 rows): z[k], w[k] for k = 0..N
-    (the p and v rows of the prediction matrix, as the Euler recurrences they encode:
-    z[k+1] = z[k] + h*w[k], w[k+1] = w[k] + (h/m)*u[k])."""
-    n = z.shape[0] - 1
-    for c in range(2):
-        zk = x[n, c]
-        wk = x[n + 1, c]
-        z[0, c] = zk
-        w[0, c] = wk
-        for k in range(n):
-            zk = zk + h * wk
-            wk = wk + h_m * x[k, c]
-            z[k + 1, c] = zk
-            w[k + 1, c] = wk
-
-
-@_jit
-def _peak(w: FloatArray, ab2: FloatArray) -> float:
-    """descent.peak_speed(w, ab2) of scaled velocities w (K, 2)."""
+def _peak(v_all: FloatArray, x: FloatArray, ab2: FloatArray) -> float:
+    """descent.peak_speed(v_all @ x, ab2)."""
     top = 0.0
-    for r in range(w.shape[0]):
-        sq = w[r, 0] * w[r, 0] * ab2[0] + w[r, 1] * w[r, 1] * ab2[1]
+    for r in range(v_all.shape[0]):
+        s0 = 0.0
+        s1 = 0.0
+        for c in range(x.shape[0]):
+            w = v_all[r, c]
+            s0 += w * x[c, 0]
+            s1 += w * x[c, 1]
+        sq = s0 * s0 * ab2[0] + s1 * s1 * ab2[1]
         if sq > top:
             top = sq
     return math.sqrt(top)
@@ -176,8 +164,10 @@ def ppf_iterate(
     p: FloatArray,
     v: FloatArray,
     p_cmd: FloatArray,
+    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
+    v_all: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
@@ -185,9 +175,6 @@ def ppf_iterate(
     inv_ab: FloatArray,
     ab: FloatArray,
     ab2: FloatArray,
-    h: float,
-    h_m: float,
-    k_p: float,
     period_z: float,
     period_a: float,
     inv_r0: float,
@@ -200,9 +187,11 @@ def ppf_iterate(
     out_w: FloatArray,
 ) -> None:
     """The loop of PpfController.step: the final iterate u, plan z = p[1..N], w = v[1..N]
-    (all (N, 2), unscaled) into out_u, out_z, out_w. The products with the tracking matrix
-    and v_all are the recurrences they encode (`_forward`: O(N), not O(N^2)); the
-    preconditioned step is the two dense products P1 @ x - P2 @ force."""
+    (all (N, 2), unscaled) into out_u, out_z, out_w. The forward pass is the dense product
+    with the tracking matrix, as numpy's (the recurrences it encodes, O(N), were tried: they
+    round differently enough to lose the 1e-10 agreement next to a singular point, where
+    the zones amplify every bit); the plan's peak speed of the last trust check is reused
+    as the next iteration's (the same x, the same number)."""
     n = u0.shape[0]
     n1 = n + 1
     x = np.empty((n + 3, 2))
@@ -213,29 +202,27 @@ def ppf_iterate(
         x[n, c] = p[c] * inv_ab[c]
         x[n + 1, c] = v[c] * inv_ab[c]
         x[n + 2, c] = p_cmd[c] * inv_ab[c]
-    zc0 = x[n + 2, 0]
-    zc1 = x[n + 2, 1]
-    # phi of the plan and of the attraction k_p*(zc - z) wrapped (their periods)
-    inv_z = 1.0 / period_z
+    inv_z = 1.0 / period_z  # as numpy's inv_period = 1/period
     inv_a = 1.0 / period_a
-    z = np.empty((n1, 2))
-    w = np.empty((n1, 2))
+    out = np.empty((2 * n1, 2))
     force = np.empty((n1, 2))
     step = np.empty((n, 2))
     tmp = np.empty((n, 2))
-    _forward(x, h, h_m, z, w)
-    peak = _peak(w, ab2)
+    peak = _peak(v_all, x, ab2)
     for _ in range(iterations):
-        # z, w and the peak speed are those of this iterate (the last trust check's)
+        # the plan's peak speed at this iterate: the last trust check's, where it kept x
         before = peak
+        _matmul(tracking, x, out, 0)
+        for r in range(n1):
+            out[r, 0] -= period_z * np.rint(out[r, 0] * inv_z)
+        for r in range(n1, 2 * n1):
+            out[r, 0] -= period_a * np.rint(out[r, 0] * inv_a)
         for k in range(n1):
-            z0 = z[k, 0] - period_z * np.rint(z[k, 0] * inv_z)
-            a0 = k_p * (zc0 - z[k, 0])
-            a0 -= period_a * np.rint(a0 * inv_a)
-            a1 = k_p * (zc1 - z[k, 1])
-            r0, r1 = _repulsion(z0, z[k, 1], images_m2t, images_sq, images_one, force_scale, inv_r0)
-            f0 = r0 + a0
-            f1 = r1 + a1
+            r0, r1 = _repulsion(
+                out[k, 0], out[k, 1], images_m2t, images_sq, images_one, force_scale, inv_r0
+            )
+            f0 = r0 + out[n1 + k, 0]
+            f1 = r1 + out[n1 + k, 1]
             norm = math.sqrt(f0 * f0 * ab2[0] + f1 * f1 * ab2[1])
             sc = limit / max(norm, limit)
             force[k, 0] = f0 * sc
@@ -248,8 +235,7 @@ def ppf_iterate(
             x[k, 0] -= step[k, 0]
             x[k, 1] -= step[k, 1]
         for tries in range(halvings + 1):
-            _forward(x, h, h_m, z, w)
-            top = _peak(w, ab2)
+            top = _peak(v_all, x, ab2)
             if top <= trust or top <= before:
                 peak = top
                 break
@@ -257,19 +243,20 @@ def ppf_iterate(
                 for k in range(n):
                     x[k, 0] += step[k, 0]
                     x[k, 1] += step[k, 1]
-                _forward(x, h, h_m, z, w)
-                peak = _peak(w, ab2)
+                peak = _peak(v_all, x, ab2)
             else:
                 for k in range(n):
                     step[k, 0] *= 0.5
                     step[k, 1] *= 0.5
                     x[k, 0] += step[k, 0]
                     x[k, 1] += step[k, 1]
+    _matmul(tracking, x, out_z, 1)
+    _matmul(v_all, x, out_w, 1)
     for k in range(n):
         for c in range(2):
             out_u[k, c] = x[k, c] * ab[c]
-            out_z[k, c] = z[k + 1, c] * ab[c]
-            out_w[k, c] = w[k + 1, c] * ab[c]
+            out_z[k, c] *= ab[c]
+            out_w[k, c] *= ab[c]
 
 
 @_jit
@@ -448,8 +435,10 @@ def _ppf_step(
     p: FloatArray,
     v: FloatArray,
     p_cmd: FloatArray,
+    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
+    v_all: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
@@ -474,8 +463,10 @@ def _ppf_step(
         p,
         v,
         p_cmd,
+        tracking,
         p1,
         p2,
+        v_all,
         images_m2t,
         images_sq,
         images_one,
@@ -483,9 +474,6 @@ def _ppf_step(
         inv_ab,
         ab,
         ab2,
-        consts[_P_H],
-        consts[_P_H_OVER_M],
-        consts[_P_K_P],
         consts[_P_PERIOD_Z],
         consts[_P_PERIOD_A],
         consts[_P_INV_R0],
@@ -557,8 +545,10 @@ def ppf_step_k(
     p: FloatArray,
     v: FloatArray,
     p_cmd: FloatArray,
+    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
+    v_all: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
@@ -573,8 +563,10 @@ def ppf_step_k(
         p,
         v,
         p_cmd,
+        tracking,
         p1,
         p2,
+        v_all,
         images_m2t,
         images_sq,
         images_one,
@@ -635,8 +627,10 @@ class CompiledPpfController(PpfController):
         z = self.zones
         return (
             self._u,
+            self._tracking,
             self._p1,
             self._p2,
+            self._v_all,
             z.s_images_m2t,
             z.s_images_sq,
             z.s_images_one,
@@ -653,8 +647,10 @@ class CompiledPpfController(PpfController):
             np.ascontiguousarray(p, dtype=np.float64),
             np.ascontiguousarray(v, dtype=np.float64),
             np.ascontiguousarray(p_cmd, dtype=np.float64),
+            self._tracking,
             self._p1,
             self._p2,
+            self._v_all,
             z.s_images_m2t,
             z.s_images_sq,
             z.s_images_one,
@@ -1868,8 +1864,10 @@ def cycle_k(
     axes: FloatArray,
     c: FloatArray,
     u: FloatArray,
+    tracking: FloatArray,
     p1: FloatArray,
     p2: FloatArray,
+    v_all: FloatArray,
     images_m2t: FloatArray,
     images_sq: FloatArray,
     images_one: FloatArray,
@@ -1920,8 +1918,10 @@ def cycle_k(
         p,
         v,
         p_cmd,
+        tracking,
         p1,
         p2,
+        v_all,
         images_m2t,
         images_sq,
         images_one,
