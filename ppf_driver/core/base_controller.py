@@ -402,7 +402,7 @@ class BaseController:
             a0, a1, a2 = checked.tolist()
             meas[:] = as_finite_array(steer_measured, "steer_measured", meas.shape)
             dt = as_positive_float(dt, "dt")
-        ctl = self.controller
+        ctl: Any = self.controller
         if type(ctl) is not k.CompiledPpfController:
             return self._step_other_compiled(mode, target, steer_measured, dt)
         lay = self._cycle.layout(ctl.params.horizon)

@@ -371,7 +371,7 @@ class ArrayDescentMonitor(DescentMonitor):
         self.counts = np.zeros(4, dtype=np.int64)
         super().__init__(v_max, period)
 
-    @property  # type: ignore[override]
+    @property
     def stalls(self) -> int:
         return int(self.counts[_STALLS])
 
@@ -379,7 +379,7 @@ class ArrayDescentMonitor(DescentMonitor):
     def stalls(self, value: int) -> None:
         self.counts[_STALLS] = value
 
-    @property  # type: ignore[override]
+    @property
     def divergences(self) -> int:
         return int(self.counts[_DIVERGENCES])
 
@@ -387,7 +387,7 @@ class ArrayDescentMonitor(DescentMonitor):
     def divergences(self, value: int) -> None:
         self.counts[_DIVERGENCES] = value
 
-    @property  # type: ignore[override]
+    @property
     def state(self) -> DescentState:
         return _STATES[int(self.counts[_STATE])]
 
@@ -395,7 +395,7 @@ class ArrayDescentMonitor(DescentMonitor):
     def state(self, value: DescentState) -> None:
         self.counts[_STATE] = _STATES.index(value)
 
-    @property  # type: ignore[override]
+    @property
     def _rest_steps(self) -> int:
         return int(self.counts[_REST])
 
@@ -584,7 +584,7 @@ class CompiledPpfController(PpfController):
 
     def __init__(self, zones: ZoneField, params: ControllerParams) -> None:
         super().__init__(zones, params)
-        self.monitor = ArrayDescentMonitor(params.v_max, params.h)
+        self.monitor: ArrayDescentMonitor = ArrayDescentMonitor(params.v_max, params.h)
         consts = np.empty(_P_SIZE)
         consts[_P_INV_R0] = 1.0 / zones.r_0
         consts[_P_LIMIT] = params.v_max * params.k_v
