@@ -16,10 +16,11 @@
 `limits=None` with `unlimited=True` runs the chain without the limits (for comparisons).
 
 Backend (`params.backend`, `ppf_driver.core.backend`): numpy runs the functions named above;
-compiled runs their numba twins (`ppf_driver.core.compiled`: the PPF step, the Jacobian (at
-the mid-step ICM when limited), the steering targets, the servo's feedback change, the limits
-block, the wheel-module block, the disagreement), compiled or loaded from numba's
-cache in the constructor (`startup_compile_s`), so no cycle waits for a compiler.
+compiled runs their numba twins (`ppf_driver.core.compiled`), with the PPF the whole cycle in
+one kernel call (`compiled.cycle_k`: inputs checked there, the state updated in place, the
+command's arrays views of one new output array; `_step_compiled`), with another controller its
+step and then `compiled.cycle_tail_k`; compiled or loaded from numba's cache in the
+constructor (`startup_compile_s`), so no cycle waits for a compiler.
 
 Pure: no clock, no I/O; dt is passed in. Angles rad, rates rad/s, rho and twist m/s (wz rad/s).
 The steering targets come from the ICM direction (rho = +1), so a reversal (rho changing
@@ -105,10 +106,14 @@ class CycleCommand:
     steer_error (M,): wrap(steer_target - measured angle) (rad).
     agreement_scale: the factor on the speed target this cycle because the wheels lag their
     targets (1.0 = none; `LATERAL_SLIP_ALLOWED`).
-    icm_measured (2,): (phi, theta) that fits the measured angles best; steer_inconsistency:
+    icm_measured (2,): (phi, theta) that fits the measured angles best (of its two
+    representations the one nearer the commanded ICM, `slip.icm_fit`); steer_inconsistency:
     the largest angle error of a wheel against it (rad); icm_disagreement: the angle between
     the commanded and that ICM direction, modulo the antipode (rad).
     limited: whether the servo/drive limits changed the ICM velocity the controller chose.
+
+    On the compiled backend the arrays are views of one array made for this cycle (never
+    written again: a command may be kept); treat them as read-only on either backend.
     """
 
     target_icm: FloatArray
