@@ -382,3 +382,76 @@ def test_the_comparison_can_fail() -> None:
     """The tolerance check itself rejects a difference above 1e-10."""
     with pytest.raises(AssertionError):
         close(np.array([1.0, 2.0]), np.array([1.0, 2.0 + 1e-8]), "x")
+
+
+# ----------------------------------------------------------------------------- the fused cycle
+@pytest.mark.parametrize(
+    ("twist", "steer", "dt", "word"),
+    [
+        ((float("nan"), 0.0, 0.0), np.zeros(M), PARAMS.h, "target_twist"),
+        ((0.0, float("inf"), 0.0), np.zeros(M), PARAMS.h, "target_twist"),
+        ((1.5e308, 1.5e308, 0.0), np.zeros(M), PARAMS.h, "target_icm"),  # rho overflows
+        ((0.3, 0.0, 0.1), np.array([0.0, np.nan, 0.0, 0.0]), PARAMS.h, "steer_measured"),
+        ((0.3, 0.0, 0.1), np.zeros(M), 0.0, "dt"),
+        ((0.3, 0.0, 0.1), np.zeros(M), float("nan"), "dt"),
+    ],
+)
+def test_refused_input_changes_nothing(
+    twist: tuple[float, float, float], steer: np.ndarray, dt: float, word: str
+) -> None:
+    """The compiled cycle refuses what the numpy one refuses, with the same error, and its
+    state is as if the call had not been made."""
+    ref, com = both(ControllerKind.PPF, False)
+    untouched = BaseController(UC, PARAMS.replace(backend="compiled"), ControllerKind.PPF, LIMITS)
+    meas = np.zeros(M)
+    for ctl in (ref, com, untouched):
+        ctl.reset(meas)
+        ctl.step(np.array([0.3, 0.1, 0.2]), meas, PARAMS.h)
+    for ctl in (ref, com):
+        with pytest.raises(ValueError, match=word):
+            ctl.step(np.array(twist), steer, dt)
+    same_command(
+        untouched.step(np.array([0.3, 0.1, 0.2]), meas, PARAMS.h),
+        com.step(np.array([0.3, 0.1, 0.2]), meas, PARAMS.h),
+    )
+    assert com.controller.monitor.counters() == untouched.controller.monitor.counters()
+
+
+def test_a_kept_command_is_not_overwritten() -> None:
+    """Each compiled cycle's arrays are its own (telemetry keeps a command for later)."""
+    _, com = both(ControllerKind.PPF, False)
+    meas = np.zeros(M)
+    com.reset(meas)
+    first = com.step(np.array([0.3, 0.1, 0.2]), meas, PARAMS.h)
+    kept = {name: np.array(getattr(first, name)) for name in first.__dataclass_fields__}
+    for _ in range(5):
+        com.step(np.array([-0.2, 0.3, -0.4]), meas, PARAMS.h)
+    for name, value in kept.items():
+        assert np.array_equal(np.asarray(getattr(first, name)), value), name
+
+
+def test_lists_and_tuples_take_the_checked_path() -> None:
+    """Inputs that are not float64 arrays are checked and converted, with the same result."""
+    ref, com = both(ControllerKind.PPF, False)
+    for ctl in (ref, com):
+        ctl.reset(np.zeros(M))
+    for _ in range(3):
+        same_command(
+            ref.step((0.3, 0.1, 0.2), [0.0] * M, PARAMS.h),
+            com.step([0.3, 0.1, 0.2], (0, 0, 0, 0), np.float64(PARAMS.h)),
+        )
+
+
+def test_a_huge_finite_twist_is_followed_within_the_limits() -> None:
+    """A finite twist far beyond the drives (rho 1.4e308): both backends accept it and
+    command the same finite, capped motion."""
+    ref, com = both(ControllerKind.PPF, False)
+    meas = np.zeros(M)
+    for ctl in (ref, com):
+        ctl.reset(meas)
+    for _ in range(20):
+        a = ref.step(np.array([1e308, 1e308, 0.0]), meas, PARAMS.h)
+        b = com.step(np.array([1e308, 1e308, 0.0]), meas, PARAMS.h)
+        same_command(a, b)
+        assert np.all(np.isfinite(b.drive_rate_cmd)) and np.all(np.isfinite(b.steer_rate_cmd))
+        meas = meas + PARAMS.h * a.steer_rate_cmd
