@@ -36,7 +36,7 @@ import zenoh
 
 from hw.driver import UndercarriageDriver
 from hw.types import DriveChainState
-from ppf_driver.core import rolling_from_drive_rates, singular_points
+from ppf_driver.core import singular_points
 from ppf_driver.core.base_controller import BaseController, CycleCommand
 from ppf_driver.errors import PpfError
 from ppf_driver.service.arbitration import Arbiter
@@ -79,9 +79,12 @@ from ppf_driver.service.zenoh_io import ZenohIO, ZenohKeys
 
 log = logging.getLogger(__name__)
 
-#: Seconds between refreshes of the ppf/status snapshot (and of the loop's percentiles):
-#: every 10 cycles at 50 Hz, as before, and no more often at higher rates.
+#: Seconds the loop's jitter percentiles are kept before they are recomputed (for ppf/state
+#: and ppf/status): every 10 cycles at 50 Hz, and no more often at higher rates.
 _STATUS_PERIOD_S = 0.2
+#: Longest a ppf/status query waits for the loop to build a fresh snapshot (s); past it (a
+#: stalled loop) it is answered with the last one.
+_STATUS_WAIT_S = 0.5
 
 
 def ros_sample(
@@ -95,21 +98,24 @@ def ros_sample(
 ) -> OdometrySample:
     """The OdometrySample of one cycle: pose (telemetry.Pose2D), measured twist (3,), the
     measured wheel states (hw.types.WheelMeasurements) and rolling rates (M,) (rad/s)."""
-    wheel_angle = rolling_from_drive_rates(undercarriage, meas.drive_angle, meas.steer_angle)
+    # the rolling angle of each wheel (coupling removed), as rolling_from_drive_rates does
+    # for the rates (the driver's measurements are finite)
+    wheel_angle = meas.drive_angle - undercarriage.drive_coupling_factor * meas.steer_angle
+    vx, vy, wz = twist.tolist()
     return OdometrySample(
         stamp_ns=stamp_ns,
         x=pose.x,
         y=pose.y,
         yaw=pose.yaw,
-        vx=float(twist[0]),
-        vy=float(twist[1]),
-        wz=float(twist[2]),
+        vx=vx,
+        vy=vy,
+        wz=wz,
         distance=odometry.distance,
         turned=odometry.turned,
-        steer_position=tuple(float(v) for v in meas.steer_angle),
-        steer_velocity=tuple(float(v) for v in meas.steer_rate),
-        wheel_position=tuple(float(v) for v in wheel_angle),
-        wheel_velocity=tuple(float(v) for v in rolling),
+        steer_position=tuple(meas.steer_angle.tolist()),
+        steer_velocity=tuple(meas.steer_rate.tolist()),
+        wheel_position=tuple(wheel_angle.tolist()),
+        wheel_velocity=tuple(rolling.tolist()),
     )
 
 
@@ -198,8 +204,12 @@ class DriverService:
         self._zero_wheels = np.zeros(uc.num_wheels)
         self._zero_wheels.setflags(write=False)
         self._config_summary = config.summary()  # fixed for the service's life
-        self._status_due = -math.inf
         self._status_snapshot: dict[str, Any] = {"mode": self.mode.value}
+        # ppf/status on demand: a query (on a Zenoh thread) asks, the loop builds the snapshot
+        # at the end of its next cycle and counts it; the query waits for that count.
+        self._status_cond = threading.Condition()
+        self._status_wanted = False
+        self._status_builds = 0
         self._cycle_count = 0
         self._held_for_fault = False
         self._reset = ResetWorker(
@@ -214,7 +224,6 @@ class DriverService:
         self._error: BaseException | None = None
         self._timing_cache: dict[str, Any] | None = None
         self._timing_due = -math.inf
-        self._status_key: tuple[DriveChainState, bool] | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -246,7 +255,6 @@ class DriverService:
             self.mode = ServiceMode.FAILED
             self._close_all()
             raise
-        self._refresh_status()
         self.notifier.ready(
             f"running at {self.config.service.rate_hz:g} Hz on {self.config.hw.bus.spec}"
         )
@@ -379,6 +387,8 @@ class DriverService:
         if now < self._ros_due:
             return
         self._ros_due = max(self._ros_due + self._ros_period, now)
+        if not self.zenoh.ros_wanted():
+            return  # nobody reads odom, tf nor joint_states: no sample built
         self.zenoh.publish_ros(
             ros_sample(
                 self._wall_clock_ns(),
@@ -449,13 +459,10 @@ class DriverService:
         )
 
     def _keep_status(self, now: float) -> None:
-        """The ppf/status snapshot every status period, and at once when the drive chain or
-        the e-stop changes (ppf/status never reports a healthy base for a period after a
-        fault); the systemd watchdog."""
-        if now >= self._status_due or self._status_key != (
-            self.driver.state,
-            self.filter.estop,
-        ):
+        """The ppf/status snapshot when a query asked for one (built in this cycle, after
+        its drive chain and e-stop: a status never reports a healthy base after a fault);
+        the systemd watchdog."""
+        if self._status_wanted:
             self._refresh_status()
         if self._cycle_count % self._watchdog_every == 0:
             self.notifier.watchdog()
@@ -470,6 +477,7 @@ class DriverService:
         if (self._zero_cycles_left <= 0 and still) or now >= self._shutdown_deadline:
             self.loop.stop()
             self._done.set()
+            self._wake_status_queries()
 
     def _limit_speed(self, twist: np.ndarray) -> None:
         """Clamp the controller's |rho| (m/s) to the rho of `twist` (3,), the filter's output."""
@@ -521,7 +529,6 @@ class DriverService:
         self, state: ResetState, command: ResetCommand, now: float, detail: str
     ) -> None:
         self._reset_report = ResetReport(state, command.source, now, detail)
-        self._refresh_status()
 
     def _persist_estop(self) -> None:
         """Hand the e-stop latch to the state writer (after every change)."""
@@ -558,12 +565,13 @@ class DriverService:
         except Exception:
             log.exception("stop_all after a loop error failed")
         self._done.set()
+        self._wake_status_queries()
 
     # ------------------------------------------------------------------ status
     def _refresh_status(self) -> None:
+        """Build the ppf/status snapshot (in the loop thread while it runs) and wake the
+        queries waiting for it."""
         now = self._clock()
-        self._status_due = now + _STATUS_PERIOD_S
-        self._status_key = (self.driver.state, self.filter.estop)
         faults = [str(f) for f in self.driver.faults()]
         self._status_snapshot = {
             "mode": self.mode.value,
@@ -606,6 +614,26 @@ class DriverService:
             "agreement": self.agreement.summary(),
             "configuration": self._config_summary,
         }
+        with self._status_cond:
+            self._status_wanted = False
+            self._status_builds += 1
+            self._status_cond.notify_all()
+
+    def _wake_status_queries(self) -> None:
+        """The loop ends: a waiting query takes the last snapshot now."""
+        with self._status_cond:
+            self._status_builds += 1
+            self._status_cond.notify_all()
 
     def _status(self) -> dict[str, Any]:
-        return self._status_snapshot
+        """The ppf/status snapshot for a query (called on a Zenoh thread): built by the loop
+        at the end of its next cycle; the last one (with the current mode) when the loop
+        does not run or does not answer within _STATUS_WAIT_S."""
+        loop = self.loop
+        if self._done.is_set() or not loop.running or threading.current_thread() is loop.thread:
+            return self._status_snapshot | {"mode": self.mode.value}
+        with self._status_cond:
+            builds = self._status_builds
+            self._status_wanted = True
+            self._status_cond.wait_for(lambda: self._status_builds != builds, _STATUS_WAIT_S)
+        return self._status_snapshot | {"mode": self.mode.value}

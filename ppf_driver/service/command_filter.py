@@ -181,6 +181,7 @@ class FilterOutput:
     twist: (3,) target (vx, vy, wz) for the controller this cycle (m/s, m/s, rad/s), ramped.
     requested: (3,) the command in force before the ramp (zero when stale, stopped or none).
     command_age: s since the command in force arrived (inf if none). source: its sender.
+    The two arrays are read-only (a cycle's may be the same object as the one before).
     """
 
     twist: np.ndarray
@@ -225,7 +226,11 @@ class CommandFilter:
         self._disarmed_at: float | None = None  # None: no gate; else since when (s)
         self._armed: set[str] = set()
         self._last_from: dict[str, float] = {}  # arrival of each source's last twist (s)
-        self._out = np.zeros(3)
+        self._out: tuple[float, float, float] = _ZERO  # the ramped output (vx, vy, wz)
+        # read-only arrays of the output and the request, rebuilt only when they change
+        self._out_array = _frozen_array(_ZERO)
+        self._requested_key: tuple[float, float, float] = _ZERO
+        self._requested_array = self._out_array
         self._counts: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
         self._accepted = 0
         self._logs: dict[RejectReason, _ReasonLog] = {r: _ReasonLog() for r in RejectReason}
@@ -270,14 +275,18 @@ class CommandFilter:
         """Close the re-arm gate as of `at` (s): after a release or a fault reset, no sender
         moves the base before it has sent a zero twist or gone stale (rule 1a)."""
         self._held = None
-        self._out = np.zeros(3)  # the base stands (a fault or stop): the ramp starts at rest
+        self._set_out(_ZERO)  # the base stands (a fault or stop): the ramp starts at rest
         self._disarmed_at = at
         self._armed.clear()
         _log.info("%s: velocity commands wait for a zero twist (or silence) per sender", why)
 
     def restart_ramp(self) -> None:
         """The base stands (a fault reset is done): the output ramps up from rest."""
-        self._out = np.zeros(3)
+        self._set_out(_ZERO)
+
+    def _set_out(self, values: tuple[float, float, float]) -> None:
+        self._out = values
+        self._out_array = _frozen_array(values)
 
     def _seen(self, source: str, at: float) -> float:
         """Record a twist of `source` at `at`; returns the arrival of its previous one."""
@@ -350,15 +359,20 @@ class CommandFilter:
             state = CommandState.STALE
         else:
             state = CommandState.ACTIVE
-        requested = np.array(held.twist) if state is CommandState.ACTIVE and held else np.zeros(3)
+        requested = held.twist if state is CommandState.ACTIVE and held is not None else _ZERO
         if state is CommandState.ESTOP:
             lin, ang = self.config.estop_linear_decel, self.config.estop_angular_decel
         else:
             lin, ang = self.config.linear_accel, self.config.angular_accel
-        self._out = ramp_twist(self._out, requested, lin * dt, ang * dt)
+        out = self._out
+        if out is not requested:  # identical once the ramp has reached the request
+            self._set_out(_ramp_floats(out, requested, lin * dt, ang * dt))
+        if requested is not self._requested_key:
+            self._requested_key = requested
+            self._requested_array = _frozen_array(requested)
         return FilterOutput(
-            twist=self._out.copy(),
-            requested=requested,
+            twist=self._out_array,
+            requested=self._requested_array,
             state=state,
             command_age=age,
             source=None if held is None else held.source,
@@ -426,6 +440,35 @@ class CommandFilter:
         else:
             log.suppressed += count
         return reason
+
+
+_ZERO: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _frozen_array(values: tuple[float, float, float]) -> np.ndarray:
+    out = np.array(values, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
+def _ramp_floats(
+    current: tuple[float, float, float],
+    target: tuple[float, float, float],
+    max_linear_step: float,
+    max_angular_step: float,
+) -> tuple[float, float, float]:
+    """`ramp_twist` on floats (the same arithmetic); `target` itself once it is reached."""
+    d0, d1, d2 = target[0] - current[0], target[1] - current[1], target[2] - current[2]
+    lin = math.hypot(d0, d1)
+    ang = abs(d2)
+    scale = 1.0
+    if lin > max_linear_step:
+        scale = max_linear_step / lin
+    if ang > max_angular_step:
+        scale = min(scale, max_angular_step / ang)
+    if scale >= 1.0:
+        return target
+    return (current[0] + scale * d0, current[1] + scale * d1, current[2] + scale * d2)
 
 
 def ramp_twist(

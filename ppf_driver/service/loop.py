@@ -59,6 +59,11 @@ class FixedRateLoop:
         return self._thread.is_alive()
 
     @property
+    def thread(self) -> threading.Thread:
+        """The loop's thread (to tell whether a caller runs in it)."""
+        return self._thread
+
+    @property
     def error(self) -> BaseException | None:
         return self._error
 

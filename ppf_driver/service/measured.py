@@ -48,41 +48,62 @@ class MeasuredMotion:
         uc = undercarriage
         self.undercarriage = uc
         self._m = uc.num_wheels
-        self._x = np.ascontiguousarray(uc.steer_axes[:, 0], dtype=np.float64)
-        self._y = np.ascontiguousarray(uc.steer_axes[:, 1], dtype=np.float64)
+        x = np.ascontiguousarray(uc.steer_axes[:, 0], dtype=np.float64)
+        y = np.ascontiguousarray(uc.steer_axes[:, 1], dtype=np.float64)
         self._off = float(uc.wheel_offset)
         self._radius = float(uc.wheel_radius)
         self._coupling = float(uc.drive_coupling_factor)
-        self._sum_x = float(np.sum(self._x))
-        self._sum_y = float(np.sum(self._y))
-        self._r_const = float(np.sum(self._x**2 + self._y**2)) + self._m * self._off**2
-        self._2off_x = 2.0 * self._off * self._x
-        self._2off_y = 2.0 * self._off * self._y
+        self._sum_x = float(np.sum(x))
+        self._sum_y = float(np.sum(y))
+        self._r_const = float(np.sum(x**2 + y**2)) + self._m * self._off**2
+        # per wheel (x, y, 2 off x, 2 off y): the fit runs on floats, a few wheels do not
+        # pay for numpy's per-call overhead
+        self._wheels = tuple(
+            zip(
+                x.tolist(),
+                y.tolist(),
+                (2.0 * self._off * x).tolist(),
+                (2.0 * self._off * y).tolist(),
+                strict=True,
+            )
+        )
 
     def step(self, steer: FloatArray, steer_rate: FloatArray, drive_rate: FloatArray) -> Motion:
         """steer (M,) rad, steer_rate and drive_rate (M,) rad/s at the wheel (measured)."""
         rolling = drive_rate - self._coupling * steer_rate
-        c = np.cos(steer)
-        s = np.sin(steer)
-        x, y, off, m = self._x, self._y, self._off, self._m
-        k_along = s * x - c * y + off  # third column of the "along" rows
-        k_across = s * y + c * x  # third column of the "across" rows
-        speed = rolling * self._radius  # right-hand side of the "along" rows
-        g0 = float(c @ speed)
-        g1 = float(s @ speed)
-        g2 = float(k_along @ speed)
-        p = off * float(c.sum()) - self._sum_y
-        q = off * float(s.sum()) + self._sum_x
-        r = self._r_const + float(self._2off_x @ s - self._2off_y @ c)
+        off, m, radius = self._off, self._m, self._radius
+        cos, sin = math.cos, math.sin
+        rows = []  # per wheel: cos, sin, third columns of the along / across rows, speed
+        g0 = g1 = g2 = sum_c = sum_s = r_var = 0.0
+        for (x, y, off2x, off2y), heading, roll in zip(
+            self._wheels, steer.tolist(), rolling.tolist(), strict=True
+        ):
+            c = cos(heading)
+            s = sin(heading)
+            k_along = s * x - c * y + off
+            speed = roll * radius  # right-hand side of the "along" row
+            g0 += c * speed
+            g1 += s * speed
+            g2 += k_along * speed
+            sum_c += c
+            sum_s += s
+            r_var += off2x * s - off2y * c
+            rows.append((c, s, k_along, s * y + c * x, speed))
+        p = off * sum_c - self._sum_y
+        q = off * sum_s + self._sum_x
+        r = self._r_const + r_var
         schur = r - (p * p + q * q) / m
         if not schur > 1e-9 * max(r, 1e-300):
             return self._fallback(steer, rolling, steer_rate, drive_rate)
         wz = (g2 - (p * g0 + q * g1) / m) / schur
         vx = (g0 - p * wz) / m
         vy = (g1 - q * wz) / m
-        along = c * vx + s * vy + k_along * wz - speed
-        across = c * vy - s * vx + k_across * wz
-        slip = math.sqrt((float(along @ along) + float(across @ across)) / (2 * m))
+        sq = 0.0
+        for c, s, k_along, k_across, speed in rows:
+            along = c * vx + s * vy + k_along * wz - speed
+            across = c * vy - s * vx + k_across * wz
+            sq += along * along + across * across
+        slip = math.sqrt(sq / (2 * m))
         return Motion(rolling, np.array([vx, vy, wz]), slip)
 
     def _fallback(

@@ -18,6 +18,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from enum import Enum
+from functools import partial
 from typing import Any
 
 import zenoh
@@ -86,9 +87,11 @@ class RosEdge:
         self.joint_states = RosTopic(settings.topic("joint_states"), RosType.JOINT_STATE)
         self._lock = threading.Lock()
         self._rejected = dict.fromkeys(RosReject, 0)
+        self._unread = 0  # samples not built: no reader of any output (wanted)
         self._last_log = dict.fromkeys(RosReject, -_LOG_INTERVAL)
         self._last_seq: OrderedDict[bytes, int] = OrderedDict()
         self._tokens: list[Any] = []
+        self._listeners: list[Any] = []
         self._thread: _RosPublisher | None = None
         self.graph: RosGraph | None = None
 
@@ -114,11 +117,24 @@ class RosEdge:
             entity = self.graph.publisher(topic)
             rmw = session.declare_publisher(topic.key(self.publish_domain), congestion_control=drop)
             bridge = session.declare_publisher(topic.bridge_key, congestion_control=drop)
-            outputs.append(_Output(topic, entity, rmw, bridge))
+            output = _Output(topic, entity, rmw, bridge)
+            # Who reads, kept by Zenoh's matching listeners (listener first, then the current
+            # status, so no change between the two is lost): a put for no reader is skipped
+            # (Zenoh would route it nowhere); the graph tokens stay, so ROS tools see the
+            # topics and their types whether or not anybody subscribes.
+            for which, pub in (("rmw", rmw), ("bridge", bridge)):
+                self._listeners.append(
+                    pub.declare_matching_listener(partial(output.on_matching, which))
+                )
+                output.on_matching(which, pub.matching_status)
+            outputs.append(output)
         self._thread = _RosPublisher(outputs, self._encode, self._wall_ns)
         self._thread.start()
 
     def close(self) -> None:
+        for listener in self._listeners:
+            listener.undeclare()
+        self._listeners = []
         if self._thread is not None:
             self._thread.stop()
             self._thread.undeclare()
@@ -192,6 +208,16 @@ class RosEdge:
         return True
 
     # ------------------------------------------------------------------ outputs
+    def wanted(self) -> bool:
+        """Whether any subscriber (rmw_zenoh, the bridge, a Zenoh client) matches one of the
+        outputs now, so that the loop builds a sample only for a reader (counted in
+        stats()["unread"] when not); True before open(), so that such a submit still runs."""
+        thread = self._thread
+        if thread is None or any(o.matching for o in thread.outputs):
+            return True
+        self._unread += 1
+        return False
+
     def submit(self, sample: OdometrySample) -> None:
         """Hand one sample to the publisher thread (latest wins; never blocks long)."""
         if self._thread is not None:
@@ -215,6 +241,7 @@ class RosEdge:
             "rejected": rejected,
             "keys": {t.name: t.key(self.publish_domain) for t in self.publications},
         }
+        out["unread"] = self._unread
         if self._thread is not None:
             out["published"] = dict(self._thread.published)
             out["replaced"] = self._thread.replaced
@@ -230,6 +257,19 @@ class _Output:
         self.rmw = rmw
         self.bridge = bridge
         self.sequence = 0
+        self.rmw_matching = True  # a subscriber matches (matching listener; True: unknown)
+        self.bridge_matching = True
+
+    @property
+    def matching(self) -> bool:
+        return self.rmw_matching or self.bridge_matching
+
+    def on_matching(self, which: str, status: Any) -> None:
+        matching = bool(getattr(status, "matching", status))  # a MatchingStatus (or a bool)
+        if which == "rmw":
+            self.rmw_matching = matching
+        else:
+            self.bridge_matching = matching
 
 
 class _RosPublisher(threading.Thread):
@@ -242,7 +282,7 @@ class _RosPublisher(threading.Thread):
         wall_ns: Callable[[], int],
     ) -> None:
         super().__init__(name="ppf-ros-pub", daemon=True)
-        self._outputs = outputs
+        self.outputs = outputs
         self._encode = encode
         self._wall_ns = wall_ns
         self._lock = threading.Lock()
@@ -267,10 +307,10 @@ class _RosPublisher(threading.Thread):
             self.join(timeout)
 
     def undeclare(self) -> None:
-        for o in self._outputs:
+        for o in self.outputs:
             o.rmw.undeclare()
             o.bridge.undeclare()
-        self._outputs = []
+        self.outputs = []
 
     def run(self) -> None:
         try:
@@ -280,12 +320,16 @@ class _RosPublisher(threading.Thread):
                 with self._lock:
                     sample, self._pending = self._pending, None
                 if sample is not None:
-                    for o in self._outputs:
+                    for o in self.outputs:
+                        if not (o.rmw_matching or o.bridge_matching):
+                            continue  # nobody reads this topic: not encoded, not put
                         payload = self._encode(o.topic, sample)
-                        o.sequence += 1
-                        meta = Attachment(o.sequence, self._wall_ns(), o.entity.gid)
-                        o.rmw.put(payload, attachment=meta.encode())
-                        o.bridge.put(payload)
+                        if o.rmw_matching:
+                            o.sequence += 1
+                            meta = Attachment(o.sequence, self._wall_ns(), o.entity.gid)
+                            o.rmw.put(payload, attachment=meta.encode())
+                        if o.bridge_matching:
+                            o.bridge.put(payload)
                         self.published[o.topic.name] += 1
                 if self._stopping:
                     return

@@ -117,7 +117,10 @@ class OdometryIntegrator:
 
     def step(self, twist: ArrayLike, dt: float) -> Pose2D:
         """Advance by dt (s) with the measured twist (3,) (m/s, m/s, rad/s); returns the pose."""
-        vx, vy, wz = _vec(twist, "twist", 3)
+        if type(twist) is np.ndarray and twist.shape == (3,):  # the loop's (fast path)
+            vx, vy, wz = twist.tolist()
+        else:
+            vx, vy, wz = _vec(twist, "twist", 3)
         self.pose = _pose_step(self.pose, vx, vy, wz, dt)
         self.distance += math.hypot(vx, vy) * dt
         self.turned += abs(wz) * dt

@@ -377,6 +377,11 @@ class ZenohIO:
         self._estop = _EstopSlot()
         self._reset = LatestSlot[tuple[ResetCommand, float]]()
         self._rejects = _RejectTally()
+        # Set (after the put) by every callback that fills one of the four input slots above,
+        # cleared by take_inputs before it empties them: while it is False there is nothing
+        # to take, and feed() skips the locks and the batch (a set that races with the clear
+        # is seen by the next take).
+        self._inputs_pending = False
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
@@ -483,6 +488,7 @@ class ZenohIO:
 
     def take_inputs(self) -> InputBatch:
         """Everything received since the last call (newest twist, e-stop events, rejections)."""
+        self._inputs_pending = False
         zero = self._zero.take()
         twist = self._twist.take()
         return InputBatch(
@@ -490,8 +496,10 @@ class ZenohIO:
         )
 
     def feed(self, command_filter: CommandFilter, now: float) -> None:
-        """take_inputs() into `command_filter` (shorthand for the loop)."""
-        command_filter.ingest(self.take_inputs(), now)
+        """take_inputs() into `command_filter` (shorthand for the loop); nothing to do when
+        nothing arrived since the last take (the filter's stale timer runs in its step)."""
+        if self._inputs_pending:
+            command_filter.ingest(self.take_inputs(), now)
 
     def take_reset(self) -> tuple[ResetCommand, float] | None:
         """The newest valid reset request since the last call (and its arrival time), or None."""
@@ -502,6 +510,7 @@ class ZenohIO:
             fn()
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
+            self._inputs_pending = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
@@ -524,6 +533,7 @@ class ZenohIO:
         rejection = self._twist_screen(command) if self._twist_screen is not None else None
         if rejection is not None:
             self._rejects.add(*rejection)
+            self._inputs_pending = True
             return
         if self._arbiter is None:
             self._put_accepted((command, self._clock()))
@@ -538,6 +548,7 @@ class ZenohIO:
         if not any(event[0].as_tuple()):
             self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
         self._twist.put(event)
+        self._inputs_pending = True
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
         self._guard(
@@ -582,6 +593,7 @@ class ZenohIO:
         except Exception as err:  # still a stop, whatever failed
             command = EstopCommand(True, ANONYMOUS_ESTOP, f"undecodable ({type(err).__name__})")
         self._estop.put(command, at)
+        self._inputs_pending = True
         with self._lock:
             self._received["estop"] += 1
             if command.failsafe is not None:
@@ -693,6 +705,10 @@ class ZenohIO:
         """Publish a ``{prefix}/state`` message: a telemetry.StateMessage (shaped to JSON by
         the publisher thread, only if no newer one replaced it) or its dict."""
         self._publish("state", message)
+
+    def ros_wanted(self) -> bool:
+        """Whether anybody reads odom, tf or joint_states for ROS 2 (ros_io.RosEdge.wanted)."""
+        return self._ros.wanted()
 
     def publish_ros(self, sample: OdometrySample) -> None:
         """Publish odom, tf and joint_states for ROS 2 (ros_io.RosEdge, off-thread)."""

@@ -35,6 +35,7 @@ from ppf_driver.service.command_filter import (
     RejectReason,
     screen_twist,
 )
+from ppf_driver.service.ros_messages import OdometrySample
 from ppf_driver.service.telemetry import Pose2D, odom_message
 from ppf_driver.service.zenoh_config import loopback_config
 from ppf_driver.service.zenoh_io import LatestSlot, ZenohIO, ZenohKeys, _EstopSlot
@@ -347,6 +348,45 @@ def test_json_command_through_filter_goes_stale(service: ZenohIO, client: PpfCli
     assert not stale.twist.any()
 
 
+def test_feed_with_nothing_new_skips_the_slots_and_still_goes_stale(
+    service: ZenohIO, client: PpfClient
+) -> None:
+    """The loop's early-out: feed() takes nothing while nothing arrived, and the filter's
+    stale timer still runs on its own (the base stops when the sender goes quiet)."""
+    f = CommandFilter(FilterConfig(stale_timeout_s=0.3, linear_accel=1e6))
+    wait_for(
+        lambda: service.feed(f, time.monotonic()) or f.accepted > 0,
+        "a twist through feed",
+        lambda: client.send_twist(0.3, 0.0, 0.0),
+    )
+    assert f.step(time.monotonic(), 0.02).state is CommandState.ACTIVE
+    states = []
+
+    def stale() -> bool:
+        service.feed(f, time.monotonic())  # late repeats of the send, then nothing
+        states.append(f.step(time.monotonic(), 0.02))
+        return states[-1].state is CommandState.STALE
+
+    wait_for(stale, "the command to go stale")
+    assert not states[-1].twist.any()
+    assert not service._inputs_pending  # nothing arrived since the last take
+    assert service.take_inputs() == type(service.take_inputs())()  # and nothing is left
+
+
+def test_feed_takes_an_estop_after_a_quiet_spell(service: ZenohIO, client: PpfClient) -> None:
+    """No input is lost to the early-out: an e-stop after cycles with nothing new engages."""
+    f = CommandFilter(FilterConfig())
+    for _ in range(3):
+        service.feed(f, time.monotonic())
+        f.step(time.monotonic(), 0.02)
+    wait_for(
+        lambda: service.feed(f, time.monotonic()) or f.step(time.monotonic(), 0.02).estop,
+        "the e-stop through feed",
+        lambda: client.estop(True),
+    )
+    assert f.step(time.monotonic(), 0.02).state is CommandState.ESTOP
+
+
 # ------------------------------------------------------------------------ status, liveliness
 
 
@@ -507,10 +547,31 @@ def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
 
     three = (0.0, 0.0, 0.0)  # 3 wheels for 8 joint names: a loop bug
     bad = OdometrySample(1, 0, 0, 0, 0, 0, 0, 0, 0, three, three, three, three)
+    # a reader of joint_states (the outputs nobody reads are not encoded)
+    reader = service.session.declare_subscriber("joint_states", lambda _s: None)
+    wait_for(service.ros_wanted, "a matching reader of the ROS outputs")
     service.publish_ros(bad)
     wait_for(lambda: service._ros.error is not None, "the ROS publisher thread to fail")
     with pytest.raises(PpfError, match=r"ROS publisher thread failed.*8 names for 6 positions"):
         service.check()
+    reader.undeclare()
+
+
+def test_ros_outputs_built_only_for_a_reader(service: ZenohIO) -> None:
+    """Without a subscriber of odom, tf or joint_states the loop builds no sample (counted);
+    with one it does, and only the topics read are put."""
+    unread = service.stats()["ros"]["unread"]
+    assert not service.ros_wanted()
+    assert service.stats()["ros"]["unread"] == unread + 1
+    got: list[Any] = []
+    reader = service.session.declare_subscriber("tf", got.append)
+    wait_for(service.ros_wanted, "a matching reader of tf")
+    sample = OdometrySample(1, 0.5, 0, 0, 0, 0, 0, 0, 0, *([(0.0,) * 4] * 4))
+    wait_for(lambda: bool(got), "a tf message", lambda: service.publish_ros(sample))
+    published = service.stats()["ros"]["published"]
+    assert published["/tf"] > 0
+    assert published["/odom"] == published["/joint_states"] == 0
+    reader.undeclare()
 
 
 def test_callback_error_is_not_lost(port: int) -> None:
