@@ -187,6 +187,8 @@ class DriverService:
             num_wheels=uc.num_wheels,
         )
         self._wall_clock_ns = wall_clock_ns
+        self._period = config.service.period_s  # looked up once, used every cycle
+        self._telemetry_divisor = config.service.telemetry_divisor
         self._ros_period = 1.0 / config.zenoh.ros_rate_hz
         self._ros_due = -math.inf
         self.loop = FixedRateLoop(
@@ -343,7 +345,7 @@ class DriverService:
     def _take_command(self, now: float) -> FilterOutput:
         """Zenoh inputs into the command filter; its output this cycle (e-stop persisted)."""
         self.zenoh.feed(self.filter, now)
-        command = self.filter.step(now, self.config.service.period_s)
+        command = self.filter.step(now, self._period)
         if self.filter.latch.version != self._estop_version:
             self._persist_estop()
         return command
@@ -373,7 +375,7 @@ class DriverService:
             self._held_for_fault = False
         if decision.limit_speed:
             self._limit_speed(command.twist)
-        return self.controller.step(decision.target, steer_angle, self.config.service.period_s)
+        return self.controller.step(decision.target, steer_angle, self._period)
 
     def _send_setpoints(self, decision: TargetDecision, cycle: CycleCommand, now: float) -> None:
         if decision.setpoints is SetPoints.COMMAND:
@@ -421,7 +423,7 @@ class DriverService:
     ) -> None:
         """ppf/odom and ppf/state every telemetry_divisor-th cycle, each only for a reader
         (no message building for nobody)."""
-        if self._cycle_count % self.config.service.telemetry_divisor != 0:
+        if self._cycle_count % self._telemetry_divisor != 0:
             return
         if self.zenoh.wanted("odom"):
             self.zenoh.publish_odom(odom_message(now, pose, motion.twist))

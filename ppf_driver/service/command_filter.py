@@ -345,13 +345,16 @@ class CommandFilter:
             raise ValueError(f"CommandFilter.step: dt must be a finite number > 0, got {dt!r}")
         if inputs is not None:
             self.ingest(inputs, now)
-        self.latch.watch(now)
-        if self.latch.engaged:
+        latch = self.latch
+        latch.watch(now)
+        engaged = latch.engaged
+        if engaged:
             self._held = None
-        self._lift_gate(now)
+        if self._disarmed_at is not None:
+            self._lift_gate(now)
         held = self._held
         age = math.inf if held is None else max(0.0, now - held.received_at)
-        if self.latch.engaged:
+        if engaged:
             state = CommandState.ESTOP
         elif held is None:
             state = CommandState.NO_COMMAND
@@ -376,7 +379,7 @@ class CommandFilter:
             state=state,
             command_age=age,
             source=None if held is None else held.source,
-            estop=self.latch.engaged,
+            estop=engaged,
             clamped=bool(held is not None and held.clamped and state is CommandState.ACTIVE),
         )
 

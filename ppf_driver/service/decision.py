@@ -82,7 +82,8 @@ def decide_target(
     """The decision of one cycle (see the module's table). twist: the filter's output (3,);
     held: the controller is held for a fault since an earlier cycle."""
     operational = chain is DriveChainState.OPERATIONAL and not resetting
-    limit = command_state in STOPPING_STATES
+    # identity tests: the same as `in STOPPING_STATES`, without Enum.__hash__ (Python code)
+    limit = command_state is CommandState.ESTOP or command_state is CommandState.STALE
     if operational:
         return TargetDecision(
             target=ZERO_TWIST if stop_requested else twist,

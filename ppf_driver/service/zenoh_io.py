@@ -203,6 +203,8 @@ class LatestSlot(Generic[T]):
             self._value = value
 
     def take(self) -> T | None:
+        if self._value is None:  # empty (a put racing with this is taken the next time)
+            return None
         with self._lock:
             value, self._value = self._value, None
             return value
@@ -231,6 +233,8 @@ class _EstopSlot:
 
     def take(self) -> tuple[tuple[EstopCommand, float], ...]:
         """The events, oldest first."""
+        if not self._events:  # none (a put racing with this is taken the next time)
+            return ()
         with self._lock:
             events, self._events = self._events, {}
         return tuple(sorted(events.values(), key=lambda e: e[1]))
@@ -249,6 +253,8 @@ class _RejectTally:
             self._pending[reason] = (count + 1, detail)
 
     def take(self) -> tuple[tuple[RejectReason, int, str], ...]:
+        if not self._pending:  # none (an add racing with this is taken the next time)
+            return ()
         with self._lock:
             pending, self._pending = self._pending, {}
         return tuple((r, n, d) for r, (n, d) in pending.items())
