@@ -347,6 +347,7 @@ class Arbiter:
         self._warn = _RateLimit(self.config.log_interval_s)
         self._info = _RateLimit(self.config.log_interval_s)
         self._driver: tuple[str, str] | None = None
+        self._accepted: Decision | None = None  # the last ACCEPTED decision
         self._takeovers = 0
 
     # -------------------------------------------------------------------------------- core
@@ -377,6 +378,9 @@ class Arbiter:
                 Verdict.OVERRIDDEN, inp.name, source, winner, self._state[winner].holder
             )
         count.accepted += 1
+        last = self._accepted
+        if last is not None and last.input == inp.name and last.source == source:
+            return last  # the same answer as the last time (immutable, so shared)
         if self._driver != (inp.name, source):
             was = "nobody"
             if self._driver is not None:
@@ -387,7 +391,8 @@ class Arbiter:
                 _log.info,
             )
             self._driver = (inp.name, source)
-        return Decision(Verdict.ACCEPTED, inp.name, source)
+        self._accepted = Decision(Verdict.ACCEPTED, inp.name, source)
+        return self._accepted
 
     def _winner(self, now: float) -> str | None:
         """The active input that drives: highest priority, then earliest held, then name."""
@@ -412,7 +417,10 @@ class Arbiter:
 
     def _count(self, name: str, source: str) -> _SourceCount:
         counts = self._counts[name]
-        if source not in counts and len(counts) >= self.config.max_sources:
+        count = counts.get(source)
+        if count is not None:
+            return count
+        if len(counts) >= self.config.max_sources:
             source = OTHER_SOURCES
         return counts.setdefault(source, _SourceCount())
 

@@ -174,10 +174,28 @@ def _decoder(what: str) -> Callable[[Callable[[bytes], _T]], Callable[[bytes], _
     return wrap
 
 
+#: The C scanner of json's default decoder (what json.loads runs, without its Python layers).
+_SCAN_JSON = json.JSONDecoder().scan_once
+
+
+def _parse_json(text: str) -> Any:
+    """json.loads(text): the C scanner called directly for a document that starts at once
+    (a command arrives on a thread with cold caches, where json.loads' layers cost three
+    times the scan); anything else (leading blanks, bad JSON) takes json.loads itself, which
+    raises the same errors."""
+    try:
+        obj, end = _SCAN_JSON(text, 0)
+    except (StopIteration, ValueError, RecursionError):
+        return json.loads(text)
+    if end != len(text) and not text[end:].isspace():
+        return json.loads(text)  # extra data: json.loads says so
+    return obj
+
+
 def _load_json_object(payload: bytes, what: str) -> dict[str, Any]:
     check_size(len(payload), MAX_JSON_BYTES, what)
     try:
-        obj = json.loads(bytes(payload).decode("utf-8"))
+        obj = _parse_json(bytes(payload).decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError) as err:
         raise MalformedCommandError(f"{what}: not JSON: {payload[:80]!r}") from err
     if not isinstance(obj, dict):
@@ -186,6 +204,13 @@ def _load_json_object(payload: bytes, what: str) -> dict[str, Any]:
 
 
 def _number(obj: Mapping[str, Any], key: str, what: str) -> float:
+    value = obj.get(key)
+    if type(value) is float and math.isfinite(value):  # the usual case, in one test
+        return value
+    return _checked_number(obj, key, what)
+
+
+def _checked_number(obj: Mapping[str, Any], key: str, what: str) -> float:
     if key not in obj:
         raise MalformedCommandError(f"{what}: missing {key!r} in {dict(obj)!r:.120}")
     value = obj[key]
@@ -225,7 +250,7 @@ def twist_from_json(payload: bytes) -> TwistCommand:
     """
     what = "cmd_vel JSON"
     obj = _load_json_object(payload, what)
-    vx, vy, wz = (_number(obj, k, what) for k in ("vx", "vy", "wz"))
+    vx, vy, wz = _number(obj, "vx", what), _number(obj, "vy", what), _number(obj, "wz", what)
     stamp = _number(obj, "stamp", what) if "stamp" in obj else None
     source = _source(obj, CommandEncoding.JSON.value, what)
     return TwistCommand(vx, vy, wz, CommandEncoding.JSON, source, stamp)

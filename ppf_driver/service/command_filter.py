@@ -145,11 +145,14 @@ def screen_twist(config: FilterConfig, command: TwistCommand) -> tuple[RejectRea
     Stateless, so the Zenoh edge screens each command before it enters the latest-value slot:
     a rejected command must not displace a valid one that the loop has not taken yet.
     """
-    values = command.as_tuple()
-    if not all(math.isfinite(v) for v in values):
+    vx, vy, wz = command.vx, command.vy, command.wz
+    isfinite = math.isfinite
+    if not (isfinite(vx) and isfinite(vy) and isfinite(wz)):
+        values = (vx, vy, wz)
         return RejectReason.NON_FINITE, f"{log_safe(command.source)}: {values} is not finite"
-    ratio = limit_ratio(config, values)
+    ratio = max(math.hypot(vx, vy) / config.max_linear_speed, abs(wz) / config.max_angular_speed)
     if ratio > 1.0 + config.clamp_margin:
+        values = (vx, vy, wz)
         return (
             RejectReason.OUT_OF_RANGE,
             f"{log_safe(command.source)}: {values} is {ratio:.3g} times the twist limits "

@@ -92,6 +92,8 @@ INPUT_CAPS = {
     "reset": MAX_JSON_BYTES,
     "status query": MAX_JSON_BYTES,
 }
+_JSON_TWIST_CAP = INPUT_CAPS["cmd_vel"]
+
 #: E-stop events kept per cycle (per source the newest engage and the newest release).
 _MAX_ESTOP_SOURCES = 32
 
@@ -534,8 +536,9 @@ class ZenohIO:
 
     def _put_twist(self, command: TwistCommand, sender: str | None = None) -> None:
         """sender: the rmw GID (hex) if known; else the command's own source names it."""
+        encoding = command.encoding
         with self._lock:
-            self._received[command.encoding.value] += 1
+            self._received[encoding._value_] += 1  # .value: a Python-level property
         rejection = self._twist_screen(command) if self._twist_screen is not None else None
         if rejection is not None:
             self._rejects.add(*rejection)
@@ -547,19 +550,35 @@ class ZenohIO:
         with self._arb_lock:
             now = self._clock()
             source = sender if sender is not None else command.source
-            if self._arbiter.offer(command.encoding, source, now).accepted:
+            if self._arbiter.offer(encoding, source, now).accepted:
                 self._put_accepted((command, now))
 
     def _put_accepted(self, event: tuple[TwistCommand, float]) -> None:
-        if not any(event[0].as_tuple()):
+        command = event[0]
+        if not (command.vx or command.vy or command.wz):
             self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
         self._twist.put(event)
         self._inputs_pending = True
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
-        self._guard(
-            "cmd_vel", lambda: self._put_twist(twist_from_json(self._payload(sample, "cmd_vel")))
-        )
+        # _guard and _payload written out: a twist arrives every 50 ms or so, on a thread whose
+        # caches are cold by then, where every call layer costs (the same checks, in order)
+        try:
+            payload = sample.payload
+            size = len(payload)
+            if size > _JSON_TWIST_CAP:
+                with self._lock:
+                    self._oversize["cmd_vel"] += 1
+                check_size(size, _JSON_TWIST_CAP, "cmd_vel")
+            self._put_twist(twist_from_json(payload.to_bytes()))
+        except CommandError as err:
+            self._rejects.add(reason_for(err), log_safe(str(err), 200))
+            self._inputs_pending = True
+            with self._lock:
+                self._decode_failures += 1
+        except Exception as err:  # a bug: keep it for check(), never lose it
+            _log.exception("zenoh callback cmd_vel failed")
+            self._callback_error = err
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         self._guard(
