@@ -29,11 +29,9 @@ from ppf_driver.service.ros_graph import Entity, RosGraph, RosSettings, RosTopic
 from ppf_driver.service.ros_messages import (
     Attachment,
     OdometrySample,
+    RosEncoder,
     RosType,
     attachment_from_bytes,
-    joint_state_to_cdr,
-    odometry_to_cdr,
-    tf_to_cdr,
     twist_command_from_stamped,
 )
 
@@ -79,6 +77,7 @@ class RosEdge:
         self.domain = domain
         self.publish_domain = 0 if domain is None else domain
         self.joint_names = settings.joints(num_wheels)
+        self._encoder = RosEncoder(settings.odom_frame, settings.base_frame, self.joint_names)
         self._wall_ns = wall_clock_ns
         cmd = "/" + cmd_vel_topic.strip("/")
         self.subscriptions = (RosTopic(cmd, RosType.TWIST), RosTopic(cmd, RosType.TWIST_STAMPED))
@@ -224,12 +223,11 @@ class RosEdge:
             self._thread.submit(sample)
 
     def _encode(self, topic: RosTopic, sample: OdometrySample) -> bytes:
-        s = self.settings
         if topic is self.odom:
-            return odometry_to_cdr(sample, s.odom_frame, s.base_frame)
+            return self._encoder.odometry(sample)
         if topic is self.tf:
-            return tf_to_cdr(sample, s.odom_frame, s.base_frame)
-        return joint_state_to_cdr(sample, self.joint_names)
+            return self._encoder.tf(sample)
+        return self._encoder.joint_state(sample)
 
     def stats(self) -> dict[str, Any]:
         """JSON-ready counters: rejects per reason, published per topic, the keys."""

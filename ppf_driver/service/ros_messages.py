@@ -150,9 +150,12 @@ class _CdrWriter:
         self._align(4)
         self._buf += struct.pack("<i", value)
 
-    def f64s(self, *values: float) -> None:
+    def f64s(self, *values: float) -> int:
+        """Append float64 values; returns the offset of the first (for a template)."""
         self._align(8)
+        at = len(self._buf)
         self._buf += struct.pack(f"<{len(values)}d", *values)
+        return at
 
     def string(self, value: str) -> None:
         data = value.encode("utf-8")
@@ -165,10 +168,12 @@ class _CdrWriter:
         self.u32(nanosec)
         self.string(frame_id)
 
-    def f64_sequence(self, values: tuple[float, ...]) -> None:
+    def f64_sequence(self, values: tuple[float, ...]) -> int:
+        """Append a sequence of float64; returns the offset of the first value."""
         self.u32(len(values))
         if values:
-            self.f64s(*values)
+            return self.f64s(*values)
+        return len(self._buf)
 
     def bytes(self) -> bytes:
         return bytes(self._buf)
@@ -272,6 +277,114 @@ def joint_state_to_cdr(sample: OdometrySample, names: tuple[str, ...]) -> bytes:
     w.f64_sequence(velocity)
     w.f64_sequence(())
     return w.bytes()
+
+
+# --------------------------------------------------------------------------- fixed layouts
+
+_STAMP = struct.Struct("<iI")  # builtin_interfaces/Time: sec, nanosec
+_F64 = struct.Struct("<d")
+_POSE = struct.Struct("<7d")  # x, y, z and the quaternion x, y, z, w
+_TWIST = struct.Struct("<6d")
+#: Offsets (in float64s) of the measured entries on a 6x6 covariance's diagonal: x, y, yaw.
+_DIAGONAL = (0, 7, 35)
+#: The header stamp right after the 4-byte encapsulation header (int32 alignment holds).
+_STAMP_AT = 4
+
+
+class RosEncoder:
+    """The ROS outputs of one RosEdge (frames and joint names fixed for its life), encoded
+    into templates laid out once: each message's bytes are a copy of its template with the
+    sample's values packed in at fixed offsets. Byte for byte what odometry_to_cdr, tf_to_cdr
+    and joint_state_to_cdr write (a test checks), at a fraction of their cost on the
+    publisher thread."""
+
+    def __init__(self, frame_id: str, child_frame_id: str, joint_names: tuple[str, ...]) -> None:
+        self.frame_id = frame_id
+        self.child_frame_id = child_frame_id
+        self.joint_names = joint_names
+        # nav_msgs/Odometry: header, child frame, pose (7), its covariance (36), twist (6),
+        # its covariance (36); the template carries the unmeasured variances
+        zero_pose = pose_covariance(0.0, 0.0)
+        zero_twist = twist_covariance(0.0, 0.0, 0.0)
+        w = _CdrWriter()
+        w.header(0, frame_id)
+        w.string(child_frame_id)
+        self._odom_pose = w.f64s(*([0.0] * 7))
+        self._odom_pose_cov = w.f64s(*zero_pose)
+        self._odom_twist = w.f64s(*([0.0] * 6))
+        self._odom_twist_cov = w.f64s(*zero_twist)
+        self._odom = w.bytes()
+        # tf2_msgs/TFMessage with one transform
+        w = _CdrWriter()
+        w.u32(1)
+        w.header(0, frame_id)
+        w.string(child_frame_id)
+        self._tf_stamp = 8  # after the encapsulation header and the sequence count
+        self._tf_pose = w.f64s(*([0.0] * 7))
+        self._tf = w.bytes()
+        # sensor_msgs/JointState: positions and velocities of the 2M joints, no effort
+        n = len(joint_names)
+        w = _CdrWriter()
+        w.header(0, "")
+        w.u32(n)
+        for name in joint_names:
+            w.string(name)
+        self._js_position = w.f64_sequence((0.0,) * n)
+        self._js_velocity = w.f64_sequence((0.0,) * n)
+        w.f64_sequence(())
+        self._js = w.bytes()
+        self._js_values = struct.Struct(f"<{n}d")
+
+    def odometry(self, sample: OdometrySample) -> bytes:
+        """``nav_msgs/Odometry`` (odometry_to_cdr with this encoder's frames)."""
+        buf = bytearray(self._odom)
+        _STAMP.pack_into(buf, _STAMP_AT, *divmod(int(sample.stamp_ns), 1_000_000_000))
+        qz, qw = math.sin(sample.yaw / 2.0), math.cos(sample.yaw / 2.0)
+        _POSE.pack_into(buf, self._odom_pose, sample.x, sample.y, 0.0, 0.0, 0.0, qz, qw)
+        xy = POSE_STD_MIN + POSE_XY_STD_PER_M * abs(sample.distance)
+        yaw = (
+            POSE_STD_MIN
+            + POSE_YAW_STD_PER_RAD * abs(sample.turned)
+            + POSE_YAW_STD_PER_M * abs(sample.distance)
+        )
+        self._diagonal(buf, self._odom_pose_cov, xy * xy, yaw * yaw)
+        vx, vy, wz = sample.vx, sample.vy, sample.wz
+        _TWIST.pack_into(buf, self._odom_twist, vx, vy, 0.0, 0.0, 0.0, wz)
+        lin = TWIST_LINEAR_STD_MIN + TWIST_STD_PER_SPEED * math.hypot(vx, vy)
+        ang = TWIST_ANGULAR_STD_MIN + TWIST_STD_PER_SPEED * abs(wz)
+        self._diagonal(buf, self._odom_twist_cov, lin * lin, ang * ang)
+        return bytes(buf)
+
+    @staticmethod
+    def _diagonal(buf: bytearray, at: int, planar: float, angular: float) -> None:
+        x, y, yaw = _DIAGONAL
+        _F64.pack_into(buf, at + 8 * x, planar)
+        _F64.pack_into(buf, at + 8 * y, planar)
+        _F64.pack_into(buf, at + 8 * yaw, angular)
+
+    def tf(self, sample: OdometrySample) -> bytes:
+        """``tf2_msgs/TFMessage`` (tf_to_cdr with this encoder's frames)."""
+        buf = bytearray(self._tf)
+        _STAMP.pack_into(buf, self._tf_stamp, *divmod(int(sample.stamp_ns), 1_000_000_000))
+        qz, qw = math.sin(sample.yaw / 2.0), math.cos(sample.yaw / 2.0)
+        _POSE.pack_into(buf, self._tf_pose, sample.x, sample.y, 0.0, 0.0, 0.0, qz, qw)
+        return bytes(buf)
+
+    def joint_state(self, sample: OdometrySample) -> bytes:
+        """``sensor_msgs/JointState`` (joint_state_to_cdr with this encoder's names)."""
+        position = (*sample.steer_position, *sample.wheel_position)
+        velocity = (*sample.steer_velocity, *sample.wheel_velocity)
+        n = len(self.joint_names)
+        if not n == len(position) == len(velocity):
+            raise ValueError(
+                f"joint_state_to_cdr: {n} names for {len(position)} positions and "
+                f"{len(velocity)} velocities"
+            )
+        buf = bytearray(self._js)
+        _STAMP.pack_into(buf, _STAMP_AT, *divmod(int(sample.stamp_ns), 1_000_000_000))
+        self._js_values.pack_into(buf, self._js_position, *position)
+        self._js_values.pack_into(buf, self._js_velocity, *velocity)
+        return bytes(buf)
 
 
 # --------------------------------------------------------------------------- CDR reader

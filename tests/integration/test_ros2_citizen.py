@@ -288,20 +288,34 @@ def test_a_twist_stamped_drives_the_base_and_the_outputs_follow(outside: Outside
 def test_ros_outputs_follow_ros_rate_hz_and_the_node_leaves_with_the_service(
     make_rig: Callable[..., Rig],
 ) -> None:
-    """At 50 Hz with ros_rate_hz = 10, one ROS publication per 5 cycles (counts, not times)."""
+    """At 50 Hz with ros_rate_hz = 10, one ROS publication per 5 cycles (counts, not times),
+    for a reader; with none, no sample is built (counted as unread)."""
     rig = make_rig("cia402", service={"rate_hz": 50.0}, zenoh={"ros_rate_hz": 10.0})
-    first = rig.status()
-    time.sleep(2.0)
-    last = rig.status()
-    cycles = last["health"]["loop"]["cycles"] - first["health"]["loop"]["cycles"]
-    published = last["zenoh"]["ros"]["published"]
-    before = first["zenoh"]["ros"]["published"]
-    for topic in ("/odom", "/tf", "/joint_states"):
-        n = published[topic] - before[topic]
-        assert cycles / 5 - 3 <= n <= cycles / 5 + 3, (topic, n, cycles)
-    # The node leaves the ROS graph with the service: its tokens are withdrawn.
+    unread = rig.status()["zenoh"]["ros"]["unread"]
+    wait_for(lambda: rig.status()["zenoh"]["ros"]["unread"] > unread, "unread ROS samples")
+    assert not any(rig.status()["zenoh"]["ros"]["published"].values())
     session = zenoh.open(loopback_config(connect=[rig.port]))
     try:
+        readers = [
+            session.declare_subscriber(key, lambda _s: None)
+            for key in ("odom", "tf", "joint_states")  # the bridge keys
+        ]
+        wait_for(
+            lambda: all(rig.status()["zenoh"]["ros"]["published"].values()),
+            "publications for the readers",
+        )
+        first = rig.status()
+        time.sleep(2.0)
+        last = rig.status()
+        cycles = last["health"]["loop"]["cycles"] - first["health"]["loop"]["cycles"]
+        published = last["zenoh"]["ros"]["published"]
+        before = first["zenoh"]["ros"]["published"]
+        for topic in ("/odom", "/tf", "/joint_states"):
+            n = published[topic] - before[topic]
+            assert cycles / 5 - 3 <= n <= cycles / 5 + 3, (topic, n, cycles)
+        for reader in readers:
+            reader.undeclare()
+        # The node leaves the ROS graph with the service: its tokens are withdrawn.
 
         def tokens() -> int:
             replies = session.liveliness().get("@ros2_lv/0/**", timeout=2.0)

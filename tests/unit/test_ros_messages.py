@@ -21,6 +21,7 @@ from ppf_driver.service.ros_messages import (
     UNMEASURED_VARIANCE,
     Attachment,
     OdometrySample,
+    RosEncoder,
     RosType,
     attachment_from_bytes,
     joint_state_to_cdr,
@@ -197,3 +198,54 @@ def test_pose_covariance_grows_with_path_and_rotation() -> None:
     assert still[0] > 0 and still[35] > 0
     assert driven[0] == pytest.approx((0.001 + 0.02 * 10.0) ** 2)
     assert driven[35] > still[35] and turned[35] > still[35] and turned[0] == still[0]
+
+
+finite = st.floats(-1e6, 1e6, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    stamp=st.integers(0, 2**31 * 1_000_000_000 - 1),  # int32 seconds (ROS 2 Time)
+    pose=st.tuples(finite, finite, finite),
+    twist=st.tuples(finite, finite, finite),
+    path=st.tuples(finite, finite),
+    joints=st.lists(finite, min_size=16, max_size=16),
+)
+def test_the_template_encoder_writes_the_reference_bytes(
+    stamp: int,
+    pose: tuple[float, float, float],
+    twist: tuple[float, float, float],
+    path: tuple[float, float],
+    joints: list[float],
+) -> None:
+    """RosEncoder (templates laid out once) == odometry_to_cdr, tf_to_cdr, joint_state_to_cdr."""
+    s = sample(
+        stamp_ns=stamp,
+        x=pose[0],
+        y=pose[1],
+        yaw=pose[2],
+        vx=twist[0],
+        vy=twist[1],
+        wz=twist[2],
+        distance=path[0],
+        turned=path[1],
+        steer_position=tuple(joints[0:4]),
+        steer_velocity=tuple(joints[4:8]),
+        wheel_position=tuple(joints[8:12]),
+        wheel_velocity=tuple(joints[12:16]),
+    )
+    for frames in (("odom", "base_link"), ("robot1/odom", "robot1/base_footprint")):
+        enc = RosEncoder(*frames, NAMES)
+        assert enc.odometry(s) == odometry_to_cdr(s, *frames)
+        assert enc.tf(s) == tf_to_cdr(s, *frames)
+        assert enc.joint_state(s) == joint_state_to_cdr(s, NAMES)
+    with pytest.raises(ValueError, match="8 names for 6 positions"):
+        three = (0.0, 0.0, 0.0)
+        RosEncoder("odom", "base_link", NAMES).joint_state(
+            sample(
+                steer_position=three,
+                steer_velocity=three,
+                wheel_position=three,
+                wheel_velocity=three,
+            )
+        )
