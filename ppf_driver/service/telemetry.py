@@ -337,10 +337,11 @@ class AgreementMonitor:
         if window < 1:
             raise ValueError(f"AgreementMonitor window: must be >= 1, got {window!r}")
         self.undercarriage = undercarriage
-        self._slip: collections.deque[float] = collections.deque(maxlen=window)
-        self._disagreement: collections.deque[float] = collections.deque(maxlen=window)
-        self._inconsistency: collections.deque[float] = collections.deque(maxlen=window)
-        self._slowed: collections.deque[bool] = collections.deque(maxlen=window)
+        # per cycle (slip, disagreement, inconsistency, speed scale): one append per cycle,
+        # the columns are taken apart only for summary() (a ppf/status query)
+        self._window: collections.deque[tuple[float, float, float, float]] = collections.deque(
+            maxlen=window
+        )
         self._last_cycle: tuple[Any, float, float, float, float] | None = None
 
     def update(
@@ -364,10 +365,7 @@ class AgreementMonitor:
         disagreement = float(getattr(cycle, "icm_disagreement", math.nan))
         inconsistency = float(getattr(cycle, "steer_inconsistency", math.nan))
         scale = float(getattr(cycle, "agreement_scale", 1.0))
-        self._slip.append(slip)
-        self._disagreement.append(disagreement)
-        self._inconsistency.append(inconsistency)
-        self._slowed.append(scale < 1.0)
+        self._window.append((slip, disagreement, inconsistency, scale))
         # kept as is; section() shapes it, only for a cycle whose ppf/state is sent
         self._last_cycle = (cycle, slip, disagreement, inconsistency, scale)
 
@@ -390,18 +388,19 @@ class AgreementMonitor:
 
     def summary(self) -> dict[str, Any]:
         """ppf/status ``agreement`` over the last cycles (empty before the first)."""
-        if not self._slip:
+        if not self._window:
             return {"cycles": 0}
-        slip = np.asarray(self._slip)
+        columns = np.array(self._window, dtype=np.float64)
+        slip, disagreement, inconsistency = columns[:, 0], columns[:, 1], columns[:, 2]
         return {
             "cycles": int(slip.size),
             "slip_residual_p99": float(np.percentile(slip, 99)),
             "slip_residual_max": float(np.max(slip)),
-            "icm_disagreement_max": float(np.nanmax(self._disagreement))
-            if np.any(np.isfinite(self._disagreement))
+            "icm_disagreement_max": float(np.nanmax(disagreement))
+            if np.any(np.isfinite(disagreement))
             else None,
-            "steer_inconsistency_max": float(np.nanmax(self._inconsistency))
-            if np.any(np.isfinite(self._inconsistency))
+            "steer_inconsistency_max": float(np.nanmax(inconsistency))
+            if np.any(np.isfinite(inconsistency))
             else None,
-            "slowed_share": float(np.mean(self._slowed)),
+            "slowed_share": float(np.mean(columns[:, 3] < 1.0)),
         }
