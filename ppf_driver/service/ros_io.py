@@ -34,6 +34,7 @@ from ppf_driver.service.ros_messages import (
     attachment_from_bytes,
     twist_command_from_stamped,
 )
+from ppf_driver.service.wake import Wake
 
 _log = logging.getLogger(__name__)
 
@@ -285,7 +286,7 @@ class _RosPublisher(threading.Thread):
         self._wall_ns = wall_ns
         self._lock = threading.Lock()
         self._pending: OdometrySample | None = None
-        self._wake = threading.Event()
+        self._wake = Wake()
         self._stopping = False
         self.error: BaseException | None = None
         self.published = {o.topic.name: 0 for o in outputs}
@@ -314,7 +315,6 @@ class _RosPublisher(threading.Thread):
         try:
             while True:
                 self._wake.wait()
-                self._wake.clear()
                 with self._lock:
                     sample, self._pending = self._pending, None
                 if sample is not None:

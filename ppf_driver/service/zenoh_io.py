@@ -73,6 +73,7 @@ from ppf_driver.service.ros_messages import (
     twist_command_from_bridge,
 )
 from ppf_driver.service.telemetry import StateMessage
+from ppf_driver.service.wake import Wake
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 
 _log = logging.getLogger(__name__)
@@ -274,7 +275,7 @@ class _Publisher(threading.Thread):
         self._publishers = dict(publishers)
         self._lock = threading.Lock()
         self._pending: dict[str, Message] = {}
-        self._wake = threading.Event()
+        self._wake = Wake()
         self._stopping = False
         self.error: BaseException | None = None
         self.published = dict.fromkeys(publishers, 0)
@@ -297,7 +298,6 @@ class _Publisher(threading.Thread):
         try:
             while True:
                 self._wake.wait()
-                self._wake.clear()
                 with self._lock:
                     pending, self._pending = self._pending, {}
                 for name, message in pending.items():

@@ -46,3 +46,25 @@ def test_cycles_repeat_and_an_exception_is_kept() -> None:
     assert isinstance(loop.error, RuntimeError) and errors == [loop.error]
     with pytest.raises(RuntimeError, match="boom"):
         loop.raise_if_failed()
+
+
+def test_wake_counts_sets_once_and_wakes_another_thread() -> None:
+    from ppf_driver.service.wake import Wake
+
+    wake = Wake()
+    assert not wake.wait(0.0)  # nothing set
+    wake.set()
+    wake.set()  # two sets before the wait count once
+    assert wake.wait(0.0)
+    assert not wake.wait(0.0)
+    woke = threading.Event()
+
+    def waiter() -> None:
+        if wake.wait(10.0):
+            woke.set()
+
+    t = threading.Thread(target=waiter)
+    t.start()
+    wake.set()
+    t.join(10.0)
+    assert woke.is_set()
