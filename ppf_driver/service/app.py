@@ -82,9 +82,11 @@ log = logging.getLogger(__name__)
 #: Seconds the loop's jitter percentiles are kept before they are recomputed (for ppf/state
 #: and ppf/status): every 10 cycles at 50 Hz, and no more often at higher rates.
 _STATUS_PERIOD_S = 0.2
-#: Longest a ppf/status query waits for the loop to build a fresh snapshot (s); past it (a
-#: stalled loop) it is answered with the last one.
+#: Longest a ppf/status query waits for the loop to build a fresh snapshot (s): at least
+#: this, and at least 1.5 periods at low rates (at most 1.5 s, within a client's 2 s
+#: timeout); past it (a stalled loop) it is answered with the last one.
 _STATUS_WAIT_S = 0.5
+_STATUS_WAIT_MAX_S = 1.5
 
 
 def ros_sample(
@@ -212,6 +214,9 @@ class DriverService:
         self._status_cond = threading.Condition()
         self._status_wanted = False
         self._status_builds = 0
+        self._status_wait_s = min(
+            _STATUS_WAIT_MAX_S, max(_STATUS_WAIT_S, 1.5 * config.service.period_s)
+        )
         self._cycle_count = 0
         self._held_for_fault = False
         self._reset = ResetWorker(
@@ -257,6 +262,7 @@ class DriverService:
             self.mode = ServiceMode.FAILED
             self._close_all()
             raise
+        self._status_wanted = True  # a first full snapshot, at the end of the next cycle
         self.notifier.ready(
             f"running at {self.config.service.rate_hz:g} Hz on {self.config.hw.bus.spec}"
         )
@@ -630,12 +636,14 @@ class DriverService:
     def _status(self) -> dict[str, Any]:
         """The ppf/status snapshot for a query (called on a Zenoh thread): built by the loop
         at the end of its next cycle; the last one (with the current mode) when the loop
-        does not run or does not answer within _STATUS_WAIT_S."""
+        does not run or does not answer in time (_STATUS_WAIT_S, more at low rates)."""
         loop = self.loop
         if self._done.is_set() or not loop.running or threading.current_thread() is loop.thread:
             return self._status_snapshot | {"mode": self.mode.value}
         with self._status_cond:
             builds = self._status_builds
             self._status_wanted = True
-            self._status_cond.wait_for(lambda: self._status_builds != builds, _STATUS_WAIT_S)
+            self._status_cond.wait_for(
+                lambda: self._status_builds != builds, self._status_wait_s
+            )
         return self._status_snapshot | {"mode": self.mode.value}

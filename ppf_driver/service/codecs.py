@@ -175,7 +175,7 @@ def _decoder(what: str) -> Callable[[Callable[[bytes], _T]], Callable[[bytes], _
 
 
 #: The C scanner of json's default decoder (what json.loads runs, without its Python layers).
-_SCAN_JSON = json.JSONDecoder().scan_once
+_SCAN_JSON: Callable[[str, int], tuple[Any, int]] = json.JSONDecoder().scan_once  # type: ignore[attr-defined]
 
 
 def _parse_json(text: str) -> Any:

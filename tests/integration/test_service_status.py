@@ -72,6 +72,20 @@ def test_status_answers_configuration_health_and_drives(rig: Rig) -> None:
     assert rig.status()["health"]["loop"]["cycles"] > cycles
 
 
+def test_status_is_built_by_the_loop_only_for_a_query(rig: Rig) -> None:
+    """No query, no snapshot (the loop's cycles build none); each query gets one the loop
+    built after the query arrived: its loop counters are newer than the last answer's."""
+    first = rig.status()
+    builds = rig.service._status_builds
+    cycles = rig.service.loop.timing.cycles
+    rig.wait_for(lambda: rig.service.loop.timing.cycles > cycles + 20, "20 cycles")
+    assert rig.service._status_builds == builds  # nobody asked
+    second = rig.status()
+    assert rig.service._status_builds == builds + 1
+    assert second["health"]["loop"]["cycles"] > first["health"]["loop"]["cycles"] + 20
+    assert second["mode"] == "running" and second["health"]["ok"] is True
+
+
 def test_status_reports_rate_and_telemetry_divisor(make_rig: Callable[..., Rig]) -> None:
     rig = make_rig(service={"rate_hz": 100.0, "telemetry_divisor": 4})
     cfg = rig.status()["configuration"]["service"]
