@@ -643,7 +643,5 @@ class DriverService:
         with self._status_cond:
             builds = self._status_builds
             self._status_wanted = True
-            self._status_cond.wait_for(
-                lambda: self._status_builds != builds, self._status_wait_s
-            )
+            self._status_cond.wait_for(lambda: self._status_builds != builds, self._status_wait_s)
         return self._status_snapshot | {"mode": self.mode.value}
