@@ -73,6 +73,7 @@ from ppf_driver.service.ros_messages import (
     twist_command_from_bridge,
 )
 from ppf_driver.service.telemetry import StateMessage
+from ppf_driver.service.wake import Wake
 from ppf_driver.service.zenoh_config import default_robot_config, load_config
 
 _log = logging.getLogger(__name__)
@@ -92,6 +93,8 @@ INPUT_CAPS = {
     "reset": MAX_JSON_BYTES,
     "status query": MAX_JSON_BYTES,
 }
+_JSON_TWIST_CAP = INPUT_CAPS["cmd_vel"]
+
 #: E-stop events kept per cycle (per source the newest engage and the newest release).
 _MAX_ESTOP_SOURCES = 32
 
@@ -203,6 +206,8 @@ class LatestSlot(Generic[T]):
             self._value = value
 
     def take(self) -> T | None:
+        if self._value is None:  # empty (a put racing with this is taken the next time)
+            return None
         with self._lock:
             value, self._value = self._value, None
             return value
@@ -231,6 +236,8 @@ class _EstopSlot:
 
     def take(self) -> tuple[tuple[EstopCommand, float], ...]:
         """The events, oldest first."""
+        if not self._events:  # none (a put racing with this is taken the next time)
+            return ()
         with self._lock:
             events, self._events = self._events, {}
         return tuple(sorted(events.values(), key=lambda e: e[1]))
@@ -249,6 +256,8 @@ class _RejectTally:
             self._pending[reason] = (count + 1, detail)
 
     def take(self) -> tuple[tuple[RejectReason, int, str], ...]:
+        if not self._pending:  # none (an add racing with this is taken the next time)
+            return ()
         with self._lock:
             pending, self._pending = self._pending, {}
         return tuple((r, n, d) for r, (n, d) in pending.items())
@@ -266,7 +275,7 @@ class _Publisher(threading.Thread):
         self._publishers = dict(publishers)
         self._lock = threading.Lock()
         self._pending: dict[str, Message] = {}
-        self._wake = threading.Event()
+        self._wake = Wake()
         self._stopping = False
         self.error: BaseException | None = None
         self.published = dict.fromkeys(publishers, 0)
@@ -289,7 +298,6 @@ class _Publisher(threading.Thread):
         try:
             while True:
                 self._wake.wait()
-                self._wake.clear()
                 with self._lock:
                     pending, self._pending = self._pending, {}
                 for name, message in pending.items():
@@ -377,6 +385,11 @@ class ZenohIO:
         self._estop = _EstopSlot()
         self._reset = LatestSlot[tuple[ResetCommand, float]]()
         self._rejects = _RejectTally()
+        # Set (after the put) by every callback that fills one of the four input slots above,
+        # cleared by take_inputs before it empties them: while it is False there is nothing
+        # to take, and feed() skips the locks and the batch (a set that races with the clear
+        # is seen by the next take).
+        self._inputs_pending = False
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
@@ -483,6 +496,7 @@ class ZenohIO:
 
     def take_inputs(self) -> InputBatch:
         """Everything received since the last call (newest twist, e-stop events, rejections)."""
+        self._inputs_pending = False
         zero = self._zero.take()
         twist = self._twist.take()
         return InputBatch(
@@ -490,8 +504,10 @@ class ZenohIO:
         )
 
     def feed(self, command_filter: CommandFilter, now: float) -> None:
-        """take_inputs() into `command_filter` (shorthand for the loop)."""
-        command_filter.ingest(self.take_inputs(), now)
+        """take_inputs() into `command_filter` (shorthand for the loop); nothing to do when
+        nothing arrived since the last take (the filter's stale timer runs in its step)."""
+        if self._inputs_pending:
+            command_filter.ingest(self.take_inputs(), now)
 
     def take_reset(self) -> tuple[ResetCommand, float] | None:
         """The newest valid reset request since the last call (and its arrival time), or None."""
@@ -502,6 +518,7 @@ class ZenohIO:
             fn()
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
+            self._inputs_pending = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
@@ -519,11 +536,13 @@ class ZenohIO:
 
     def _put_twist(self, command: TwistCommand, sender: str | None = None) -> None:
         """sender: the rmw GID (hex) if known; else the command's own source names it."""
+        encoding = command.encoding
         with self._lock:
-            self._received[command.encoding.value] += 1
+            self._received[encoding._value_] += 1  # .value: a Python-level property
         rejection = self._twist_screen(command) if self._twist_screen is not None else None
         if rejection is not None:
             self._rejects.add(*rejection)
+            self._inputs_pending = True
             return
         if self._arbiter is None:
             self._put_accepted((command, self._clock()))
@@ -531,18 +550,35 @@ class ZenohIO:
         with self._arb_lock:
             now = self._clock()
             source = sender if sender is not None else command.source
-            if self._arbiter.offer(command.encoding, source, now).accepted:
+            if self._arbiter.offer(encoding, source, now).accepted:
                 self._put_accepted((command, now))
 
     def _put_accepted(self, event: tuple[TwistCommand, float]) -> None:
-        if not any(event[0].as_tuple()):
+        command = event[0]
+        if not (command.vx or command.vy or command.wz):
             self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
         self._twist.put(event)
+        self._inputs_pending = True
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
-        self._guard(
-            "cmd_vel", lambda: self._put_twist(twist_from_json(self._payload(sample, "cmd_vel")))
-        )
+        # _guard and _payload written out: a twist arrives every 50 ms or so, on a thread whose
+        # caches are cold by then, where every call layer costs (the same checks, in order)
+        try:
+            payload = sample.payload
+            size = len(payload)
+            if size > _JSON_TWIST_CAP:
+                with self._lock:
+                    self._oversize["cmd_vel"] += 1
+                check_size(size, _JSON_TWIST_CAP, "cmd_vel")
+            self._put_twist(twist_from_json(payload.to_bytes()))
+        except CommandError as err:
+            self._rejects.add(reason_for(err), log_safe(str(err), 200))
+            self._inputs_pending = True
+            with self._lock:
+                self._decode_failures += 1
+        except Exception as err:  # a bug: keep it for check(), never lose it
+            _log.exception("zenoh callback cmd_vel failed")
+            self._callback_error = err
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         self._guard(
@@ -582,6 +618,7 @@ class ZenohIO:
         except Exception as err:  # still a stop, whatever failed
             command = EstopCommand(True, ANONYMOUS_ESTOP, f"undecodable ({type(err).__name__})")
         self._estop.put(command, at)
+        self._inputs_pending = True
         with self._lock:
             self._received["estop"] += 1
             if command.failsafe is not None:
@@ -693,6 +730,10 @@ class ZenohIO:
         """Publish a ``{prefix}/state`` message: a telemetry.StateMessage (shaped to JSON by
         the publisher thread, only if no newer one replaced it) or its dict."""
         self._publish("state", message)
+
+    def ros_wanted(self) -> bool:
+        """Whether anybody reads odom, tf or joint_states for ROS 2 (ros_io.RosEdge.wanted)."""
+        return self._ros.wanted()
 
     def publish_ros(self, sample: OdometrySample) -> None:
         """Publish odom, tf and joint_states for ROS 2 (ros_io.RosEdge, off-thread)."""
