@@ -80,6 +80,9 @@ class Cia402Protocol(DriveProtocol):
     """
 
     layout: ClassVar[PdoLayout] = PdoLayout()
+    #: Whether a TPDO1 also counts as the drive's status answer to the SYNC (Elmo: yes, its
+    #: status comes by interpreter polls; CiA 402: no, TPDO2 carries the statusword).
+    TPDO1_ANSWERS_STATUS: ClassVar[bool] = False
 
     #: The private methods a subclass may override, each with its contract:
     #: _configure(i): SDO set-up of motor i (before NMT start);
@@ -100,13 +103,21 @@ class Cia402Protocol(DriveProtocol):
         self.nodes: list[canopen.RemoteNode] = []
         self._lock = threading.Lock()
         self._raw_pos = np.zeros(n, dtype=np.int64)
-        self._pos = np.zeros(n, dtype=np.int64)
-        self._vel = np.zeros(n, dtype=np.int64)
-        self._pos_time = np.full(n, -np.inf)
-        self._pos_count = np.zeros(n, dtype=np.int64)
-        self._status_count = np.zeros(n, dtype=np.int64)
-        self._hb_time = np.full(n, -np.inf)
-        self._hb_count = np.zeros(n, dtype=np.int64)
+        # The feedback arrays are rows of two blocks, so that a snapshot is two copies:
+        # position, velocity, position_count, status_count, heartbeat_count (int64) and
+        # position_time, heartbeat_time (float64, -inf before the first frame).
+        self._ints = np.zeros((5, n), dtype=np.int64)
+        self._times = np.full((2, n), -np.inf)
+        self._pos, self._vel, self._pos_count, self._status_count, self._hb_count = self._ints
+        self._pos_time, self._hb_time = self._times
+        # The receive thread writes single elements through memoryviews of those rows
+        # (a fraction of numpy's per-element cost); readers copy the arrays under the lock.
+        self._pos_mv = memoryview(self._pos)
+        self._vel_mv = memoryview(self._vel)
+        self._raw_pos_mv = memoryview(self._raw_pos)
+        self._pos_time_mv = memoryview(self._pos_time)
+        self._pos_count_mv = memoryview(self._pos_count)
+        self._status_count_mv = memoryview(self._status_count)
         self._statusword = [0] * n
         self._state = [c.Cia402State.UNKNOWN] * n
         self._nmt = [c.NmtState.UNKNOWN] * n
@@ -133,13 +144,14 @@ class Cia402Protocol(DriveProtocol):
             self.network.add_node(node)
             node.nmt.add_heartbeat_callback(functools.partial(self._on_heartbeat, i))
             node.emcy.add_callback(functools.partial(self._on_emcy, i))
-            self.network.subscribe(
-                c.TPDO_BASE[0] + mc.node_id, functools.partial(self._on_tpdo1, i)
-            )
-            self.network.subscribe(
-                c.TPDO_BASE[1] + mc.node_id, functools.partial(self._on_tpdo2, i)
-            )
             self.nodes.append(node)
+        #: The cyclic feedback COB-IDs -> (hook, motor index): `receive_frame` hands these
+        #: frames to `_on_tpdo1` / `_on_tpdo2` with one dict lookup, not through canopen
+        #: (`_malformed` has nothing to check in a TPDO; the hooks check the length).
+        self._cyclic: dict[int, tuple[Callable[[int, int, bytes, float], None], int]] = {}
+        for i, mc in enumerate(self.motors):
+            self._cyclic[c.TPDO_BASE[0] + mc.node_id] = (self._on_tpdo1, i)
+            self._cyclic[c.TPDO_BASE[1] + mc.node_id] = (self._on_tpdo2, i)
 
     # ------------------------------------------------------------------ seams
     def _network_send(self, can_id: int, data: bytes, remote: bool = False) -> None:
@@ -148,12 +160,28 @@ class Cia402Protocol(DriveProtocol):
     def receive(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame:
             return
-        cob, data = msg.arbitration_id, msg.data
-        why = self._malformed(cob, msg.is_extended_id, bytes(data))
+        cob, data = msg.arbitration_id, bytes(msg.data)
+        if not msg.is_extended_id:
+            self.receive_frame(cob, data, msg.timestamp)
+            return
+        why = self._malformed(cob, True, data)
         if why is not None:
-            self._count_malformed(cob, bytes(data), why)
+            self._count_malformed(cob, data, why)
             return
         self.network.notify(cob, data, msg.timestamp)
+
+    def receive_frame(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        """A plain data frame: the cyclic TPDOs straight to their hook, everything else
+        (SDO, EMCY, heartbeat, NMT, frames of other nodes) checked, then to canopen."""
+        hit = self._cyclic.get(cob_id)
+        if hit is not None:
+            hit[0](hit[1], cob_id, data, timestamp)
+            return
+        why = self._malformed(cob_id, False, data)
+        if why is not None:
+            self._count_malformed(cob_id, data, why)
+            return
+        self.network.notify(cob_id, data, timestamp)
 
     def _malformed(self, cob: int, extended: bool, data: bytes) -> str | None:
         """Why a frame may not reach canopen's handlers (None: it may).
@@ -214,15 +242,19 @@ class Cia402Protocol(DriveProtocol):
             logger.warning("%s: TPDO1 0x%03X too short: %s", self._who(i), can_id, data.hex())
             return
         pos, vel = self._unpack_tpdo1(data)
+        now = self.clock()
         with self._lock:
-            if self._pos_count[i] == 0:
-                self._pos[i] = pos
+            count = self._pos_count_mv[i]
+            if count == 0:
+                self._pos_mv[i] = pos
             else:  # unwrap int32 overflow
-                self._pos[i] += ((pos - int(self._raw_pos[i]) + 2**31) % 2**32) - 2**31
-            self._raw_pos[i] = pos
-            self._vel[i] = vel
-            self._pos_time[i] = self.clock()
-            self._pos_count[i] += 1
+                self._pos_mv[i] += ((pos - self._raw_pos_mv[i] + 2**31) % 2**32) - 2**31
+            self._raw_pos_mv[i] = pos
+            self._vel_mv[i] = vel
+            self._pos_time_mv[i] = now
+            self._pos_count_mv[i] = count + 1
+            if self.TPDO1_ANSWERS_STATUS:
+                self._status_count_mv[i] += 1
 
     def _on_tpdo2(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
         if len(data) < c.TPDO2.size:
@@ -232,7 +264,7 @@ class Cia402Protocol(DriveProtocol):
         with self._lock:
             self._statusword[i] = sw
             self._state[i] = c.state_from_statusword(sw)
-            self._status_count[i] += 1
+            self._status_count_mv[i] += 1
 
     def _on_heartbeat(self, i: int, state: int) -> None:
         nmt = c.nmt_state_from_heartbeat(bytes([state]))
@@ -297,21 +329,26 @@ class Cia402Protocol(DriveProtocol):
 
     def feedback(self) -> Feedback:
         with self._lock:
-            return Feedback(
-                position=self._pos.copy(),
-                velocity=self._vel.copy(),
-                position_time=self._pos_time.copy(),
-                position_count=self._pos_count.copy(),
-                status_count=self._status_count.copy(),
-                heartbeat_time=self._hb_time.copy(),
-                heartbeat_count=self._hb_count.copy(),
-                motor_state=self._motor_states(),
-                comm_ok=tuple(n is c.NmtState.OPERATIONAL for n in self._nmt),
-            )
+            ints, times = self._ints.copy(), self._times.copy()
+            states = self._motor_states()
+            comm_ok = tuple([n is c.NmtState.OPERATIONAL for n in self._nmt])
+        pos, vel, pos_count, status_count, hb_count = ints
+        return Feedback(
+            position=pos,
+            velocity=vel,
+            position_time=times[0],
+            position_count=pos_count,
+            status_count=status_count,
+            heartbeat_time=times[1],
+            heartbeat_count=hb_count,
+            motor_state=states,
+            comm_ok=comm_ok,
+        )
 
     def answer_counts(self) -> tuple[IntArray, IntArray]:
         with self._lock:
-            return self._pos_count.copy(), self._status_count.copy()
+            counts = self._ints[2:4].copy()
+        return counts[0], counts[1]
 
     def describe(self, i: int) -> str:
         with self._lock:

@@ -18,6 +18,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
@@ -26,6 +27,7 @@ from numpy.typing import ArrayLike
 
 from hw import cia402_codec
 from hw.bus import describe_error_frame, health_from_error_frame, open_bus
+from hw.frame_io import ReceiveThread, raw_sender
 from hw.config import HwConfig, MotorKind
 from hw.protocol import ClockFn, DriveProtocol, Feedback, make_protocol
 from hw.types import (
@@ -77,22 +79,6 @@ class TrafficStats:
     clipped_setpoints: int = 0
 
 
-class _Listener(can.Listener):
-    def __init__(self, driver: UndercarriageDriver):
-        self._driver = driver
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._driver._on_message(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        if isinstance(exc, can.CanError | OSError):  # the bus failed, not our code
-            self._driver._on_receive_failure(exc)
-            time.sleep(0.05)  # python-can retries at once: do not spin on a dead bus
-            return
-        self._driver._store_background_error(exc)
-        raise NotImplementedError  # not handled: the receive thread ends, cycle() re-raises
-
-
 class UndercarriageDriver:
     """The drive chain of the undercarriage on one CAN bus (protocol from the configuration).
 
@@ -116,7 +102,8 @@ class UndercarriageDriver:
         self._clock = clock
         self._lock = threading.RLock()  # the service side: cycle, start, reset, stop
         self._rx_lock = threading.Lock()  # what the receive thread hands over (never waits long)
-        self._notifier: can.Notifier | None = None
+        self._receiver: ReceiveThread | None = None
+        self._raw_send: Callable[[int, bytes], None] | None = None
         self._state = DriveChainState.STOPPED
         self._protocol: DriveProtocol = make_protocol(config, self._send, clock)
         self._motors = config.drives.motors
@@ -133,6 +120,12 @@ class UndercarriageDriver:
         self._frames: dict[int, can.Message] = {}
         self._loop_thread: int | None = None
         self._vmax = np.array([mc.max_velocity for mc in self._motors])
+        # the set point scaling in plain floats (8 values: cheaper than numpy's calls)
+        self._scale_cpr = list(
+            zip(self._scale.tolist(), self._cpr.tolist(), self._vmax.tolist(), strict=True)
+        )
+        self._setpoint_limits = [int(v) for v in self._vmax.tolist()]
+        self._any_missed = False
         self._hb_timeout = np.array([mc.heartbeat_timeout_ms / 1000.0 for mc in self._motors])
         self._active: dict[tuple[int | None, FaultCause], Fault] = {}
         self._fault_log: deque[Fault] = deque(maxlen=_FAULT_LOG_LEN)
@@ -155,6 +148,17 @@ class UndercarriageDriver:
         bus = self._bus
         if bus is None:
             raise BusError(f"{self.config.bus.spec}: not open")
+        raw = self._raw_send
+        if raw is not None:  # SocketPairBus / SocketCAN: the frame's bytes onto the socket
+            try:
+                raw(cob_id, data)
+            except OSError as err:
+                raise BusError(
+                    f"{self.config.bus.spec}: send of 0x{cob_id:03X} failed: {err}"
+                ) from err
+            self.stats.tx_frames += 1
+            self.stats.tx_bits += _FRAME_BITS[len(data)]
+            return
         if threading.get_ident() == self._loop_thread:
             # The cycle's frames (set points, SYNC, heartbeat) reuse one Message per COB-ID:
             # python-can buses serialise (or copy, the virtual bus) a frame inside send().
@@ -176,12 +180,11 @@ class UndercarriageDriver:
 
     # ------------------------------------------------------------------ the receive seam
     def _on_message(self, msg: can.Message) -> None:
+        """A frame as a can.Message (the receive thread counted it in `stats`)."""
         try:
             if msg.is_error_frame:
                 self._on_error_frame(msg)
                 return
-            self.stats.rx_frames += 1
-            self.stats.rx_bits += _FRAME_BITS[min(msg.dlc, 8)]
             self._protocol.receive(msg)
         except Exception as exc:  # stored, re-raised by the next cycle()
             self._store_background_error(exc)
@@ -226,8 +229,16 @@ class UndercarriageDriver:
             try:
                 if self._bus is None:
                     self._bus = open_bus(self.config.bus)
-                if self._notifier is None:
-                    self._notifier = can.Notifier(self._bus, [_Listener(self)], timeout=0.1)
+                if self._receiver is None:
+                    self._receiver = ReceiveThread(
+                        self._bus,
+                        on_frame=self._protocol.receive_frame,
+                        on_message=self._on_message,
+                        on_failure=self._on_receive_failure,
+                        on_bug=self._store_background_error,
+                        stats=self.stats,
+                    ).start()
+                self._raw_send = raw_sender(self._bus)
                 self._protocol.start(self._clock() + timeout_s)
             except BaseException:
                 self._state = DriveChainState.STOPPED
@@ -344,9 +355,10 @@ class UndercarriageDriver:
             self._close_bus()
 
     def _close_bus(self) -> None:
-        if self._notifier is not None:
-            self._notifier.stop()
-            self._notifier = None
+        self._raw_send = None
+        if self._receiver is not None:
+            self._receiver.stop()
+            self._receiver = None
         if self._own_bus and self._bus is not None:
             self._bus.shutdown()
             self._bus = None

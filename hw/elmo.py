@@ -57,6 +57,10 @@ _BG = e.pack_execute("BG")
 class ElmoProtocol(Cia402Protocol):
     """Elmo Harmonica velocity control of all motors; see `hw.protocol.DriveProtocol`."""
 
+    #: TPDO1 (position and velocity) is also the drive's status answer to the SYNC: whether
+    #: or not the drive echoes set commands, the answer to every SYNC is supervised.
+    TPDO1_ANSWERS_STATUS = True
+
     def __init__(self, config: HwConfig, send: SendFn, clock: ClockFn = time.monotonic):
         if config.drives.elmo is None:
             raise ConfigError(f"{config.source}: drives.protocol is not 'elmo'")
@@ -69,7 +73,7 @@ class ElmoProtocol(Cia402Protocol):
         self._mf: list[int | None] = [None] * n
         self._mf_wanted: set[int] = set()
         self._motor_state = [MotorState.UNKNOWN] * n
-        self._replies: list[dict[tuple[str, int], tuple[int, e.InterpreterFrame]]] = [
+        self._replies: list[dict[tuple[str, int], tuple[int, bytes]]] = [
             {} for _ in range(n)
         ]
         self._reply_seq = 0
@@ -98,20 +102,25 @@ class ElmoProtocol(Cia402Protocol):
 
     # ------------------------------------------------------------------ receive
     def _on_tpdo2(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
+        data = bytes(data)
         try:
-            frame = e.decode(bytes(data))
+            command, index, value, error = e.split(data)
         except ValueError as err:
-            self._count_malformed(can_id, bytes(data), str(err))
+            self._count_malformed(can_id, data, str(err))
             return
+        # a reply is kept as its bytes (decoded when read, `_reply`): most are echoes of the
+        # cycle's JV and BG that nobody reads
+        frame: e.InterpreterFrame | None = None
         with self._lock:
             self._reply_seq += 1
-            self._replies[i][(frame.command, frame.index)] = (self._reply_seq, frame)
-            self._status_count[i] += 1
-            if frame.error:
+            self._replies[i][(command, index)] = (self._reply_seq, data)
+            self._status_count_mv[i] += 1
+            if error:
+                frame = e.InterpreterFrame(command, index, value, error)
                 self.interpreter_errors += 1
                 self._last_error[i] = frame
-            elif frame.command == "SR" and frame.value is not None:
-                sr = e.decode_sr(frame.value)
+            elif command == "SR" and value is not None:
+                sr = e.decode_sr(value)
                 self._sr[i] = sr
                 if sr.failure_latched and self._mf[i] is None:
                     self._mf_wanted.add(i)  # FAULT once MF tells which failure
@@ -119,22 +128,21 @@ class ElmoProtocol(Cia402Protocol):
                     self._motor_state[i] = e.motor_state(sr)
                 if not sr.failure_latched:
                     self._mf[i] = None
-            elif frame.command == "MF" and frame.value is not None:
-                self._mf[i] = frame.value
+            elif command == "MF" and value is not None:
+                self._mf[i] = value
                 self._mf_wanted.discard(i)
                 sr_now = self._sr[i]
                 if sr_now is not None:
                     self._motor_state[i] = e.motor_state(sr_now)
-        if frame.error:
+        if frame is not None:
             logger.warning("%s: %s", self._who(i), frame)
 
-    def _on_tpdo1(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
-        """Position and velocity; also the drive's status answer to the SYNC (whether or not
-        the drive echoes set commands, the answer to every SYNC is supervised)."""
-        super()._on_tpdo1(i, can_id, data, timestamp)
-        if len(data) >= c.TPDO1.size:
-            with self._lock:
-                self._status_count[i] += 1
+    def _reply(self, i: int, command: str, index: int) -> tuple[int, e.InterpreterFrame] | None:
+        """Motor i's latest reply to (command, index): (reply number, frame); lock held."""
+        got = self._replies[i].get((command, index))
+        if got is None:
+            return None
+        return got[0], e.decode(got[1])
 
     def _on_heartbeat(self, i: int, state: int) -> None:
         super()._on_heartbeat(i, state)
@@ -194,7 +202,7 @@ class ElmoProtocol(Cia402Protocol):
         until = self.clock() + wait
         while True:
             with self._lock:
-                got = self._replies[i].get((command, index))
+                got = self._reply(i, command, index)
             if got is not None and got[0] > seq0:
                 reply = got[1]
                 if reply.error:
@@ -366,7 +374,7 @@ class ElmoProtocol(Cia402Protocol):
         """DriveError when motor i answered one of `sent` (after reply number seq0) with an
         error reply (detail: with SR and MF in words)."""
         with self._lock:
-            got = [self._replies[i].get((cmd, idx)) for cmd, idx, _ in sent]
+            got = [self._reply(i, cmd, idx) for cmd, idx, _ in sent]
         for (cmd, idx, value), reply in zip(sent, got, strict=True):
             if reply is not None and reply[0] > seq0 and reply[1].error:
                 what = f"{cmd}[{idx}]={value}" if idx else f"{cmd}={value}"
@@ -446,7 +454,7 @@ class ElmoProtocol(Cia402Protocol):
                     self._raise_refused(w, posted[w], armed_at)
                 with self._lock:
                     for w in sorted(searching):
-                        got = self._replies[w].get(("HM", int(e.HomingIndex.ARM)))
+                        got = self._reply(w, "HM", int(e.HomingIndex.ARM))
                         if got and got[0] > armed_at and not got[1].error and got[1].value == 0:
                             searching.discard(w)
                             logger.info("%s: homing event", self._who(w))

@@ -195,22 +195,33 @@ def pack_reply(command: str, index: int, value: int | None, *, error: bool = Fal
     return _FULL.pack(_letters(command), _index(index) | flags, value)
 
 
-def decode(data: bytes) -> InterpreterFrame:
-    """A frame (command or reply) -> InterpreterFrame; ValueError naming the bad bytes."""
-    if len(data) not in (4, 8):
-        raise ValueError(f"interpreter frame {bytes(data).hex()}: length {len(data)}, not 4 or 8")
-    letters, raw_index = _HEAD.unpack_from(data)
-    if not letters.isalpha() or not letters.isascii():
+_ALPHA = [bytes([ch]) for ch in range(256) if bytes([ch]).isalpha() and bytes([ch]).isascii()]
+#: Every two ASCII letters -> the command they name (upper case): decoding is one lookup.
+_COMMAND_OF = {a + b: (a + b).decode("ascii").upper() for a in _ALPHA for b in _ALPHA}
+
+
+def split(data: bytes) -> tuple[str, int, int | None, bool]:
+    """A frame -> (command, index, value or None, error flag), as `decode` but without
+    building the InterpreterFrame (the host's receive path); ValueError as `decode`."""
+    length = len(data)
+    if length == 8:
+        letters, raw_index, value = _FULL.unpack(data)
+    elif length == 4:
+        letters, raw_index = _HEAD.unpack(data)
+        value = None
+    else:
+        raise ValueError(f"interpreter frame {bytes(data).hex()}: length {length}, not 4 or 8")
+    command = _COMMAND_OF.get(letters)
+    if command is None:
         raise ValueError(f"interpreter frame {bytes(data).hex()}: {letters!r} are no letters")
     if raw_index & FLOAT_FLAG:
         raise ValueError(f"interpreter frame {bytes(data).hex()}: float values are not used")
-    value = _FULL.unpack_from(data)[2] if len(data) == 8 else None
-    return InterpreterFrame(
-        letters.decode("ascii").upper(),
-        raw_index & INDEX_MASK,
-        None if value is None else int(value),
-        bool(raw_index & ERROR_FLAG),
-    )
+    return command, raw_index & INDEX_MASK, value, bool(raw_index & ERROR_FLAG)
+
+
+def decode(data: bytes) -> InterpreterFrame:
+    """A frame (command or reply) -> InterpreterFrame; ValueError naming the bad bytes."""
+    return InterpreterFrame(*split(bytes(data)))
 
 
 # ---------------------------------------------------------------- status register SR

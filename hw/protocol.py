@@ -4,7 +4,10 @@ A protocol speaks to the N = 2M motor controllers (steering motors, then drive m
 `hw.config.DrivesConfig.motors`) through exactly one seam each way:
 
 * out: the `send(cob_id, data)` callable given to the constructor (the only way to the bus);
-* in: `receive(msg)` (every non-error frame from the bus goes here).
+* in: `receive(msg)` (every non-error frame from the bus goes here), or its fast form
+  `receive_frame(cob_id, data, timestamp)` for a plain data frame with an 11-bit identifier
+  (the driver's raw reader, `hw.frame_io`, has no can.Message to give; by default it builds
+  one for `receive`).
 
 So protocol tests run on scripted frame exchanges without threads or a bus. The
 implementations are listed in the registry `hw.protocols.PROTOCOLS` (this module imports none
@@ -66,6 +69,16 @@ class DriveProtocol(abc.ABC):
     @abc.abstractmethod
     def receive(self, msg: can.Message) -> None:
         """The receive seam: one frame from the bus (never an error frame)."""
+
+    def receive_frame(self, cob_id: int, data: bytes, timestamp: float) -> None:
+        """The receive seam for a plain data frame (11-bit identifier, neither remote nor an
+        error frame): the same as `receive` of that frame. A protocol may override it with a
+        cheaper path for its cyclic frames (`hw.cia402.Cia402Protocol` does)."""
+        self.receive(
+            can.Message(
+                timestamp=timestamp, arbitration_id=cob_id, data=data, is_extended_id=False
+            )
+        )
 
     @abc.abstractmethod
     def start(self, deadline: float) -> None:

@@ -31,8 +31,12 @@ from typing import Any
 
 import can
 
-_FRAME = struct.Struct("<IBB8s")
-_EXTENDED, _REMOTE, _ERROR = 0x01, 0x02, 0x04
+#: One frame on the wire (one datagram) and its flag bits (public: `hw.frame_io` reads and
+#: writes the socket directly, without building can.Message objects).
+FRAME = struct.Struct("<IBB8s")
+FRAME_EXTENDED, FRAME_REMOTE, FRAME_ERROR = 0x01, 0x02, 0x04
+_FRAME = FRAME
+_EXTENDED, _REMOTE, _ERROR = FRAME_EXTENDED, FRAME_REMOTE, FRAME_ERROR
 
 
 def socket_pair() -> tuple[socket.socket, socket.socket]:
@@ -73,6 +77,11 @@ class SocketPairBus(can.BusABC):
 
     def fileno(self) -> int:
         return self._sock.fileno()
+
+    @property
+    def socket(self) -> socket.socket:
+        """This end's socket (for `hw.frame_io`'s raw reader and sender; the bus owns it)."""
+        return self._sock
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd or msg.dlc > 8:

@@ -230,7 +230,7 @@ def test_silent_host_makes_every_drive_quick_stop_after_its_consumer_time(rig: R
     rig.step(drive=np.full(M, 5.0), n=40)
     assert np.all(np.abs(rig.sim.ground_truth().motor_velocity[M:]) > 100)
     # the host dies: no goodbye, no more frames
-    rig.drv._notifier.stop()  # type: ignore[union-attr]
+    rig.drv._receiver.stop()  # type: ignore[union-attr]
     rig.drv._bus.shutdown()  # type: ignore[union-attr]
     rig.drv._bus = None
     until = time.monotonic() + 5.0

@@ -1,0 +1,289 @@
+"""The driver's CAN frame I/O: its receive thread and its raw send, without python-can's
+per-frame objects where the bus's socket can be read and written directly.
+
+python-can's Notifier builds a `can.Message` per frame in its own thread and calls a listener
+with it; at ~25 frames per cycle (8 TPDO1, the interpreter replies or TPDO2s, heartbeats)
+that thread cost the service process more CPU than the whole budget of its CAN path. For the
+two buses whose socket is at hand the driver reads and writes the frames itself:
+
+* `hw.socket_bus.SocketPairBus` (the simulator in its own process): 14-byte datagrams;
+* python-can's SocketCAN bus (`bus.socket`, classic CAN only): `struct can_frame`, 16 bytes,
+  with the flags in the identifier (CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG).
+
+`ReceiveThread` waits in select() on the socket, then takes every frame already queued
+without blocking (MSG_DONTWAIT): the drives' answers to one SYNC arrive as a burst and cost
+one wake-up. A plain data frame (11-bit identifier, no flag) goes to `on_frame(cob_id, data,
+timestamp)` as bytes; every other frame (error, remote, 29-bit: rare) is built into a
+`can.Message` for `on_message`, the checked path. Every other bus type (python-can's virtual
+bus in the tests, vendor interfaces) is read with `bus.recv()` and goes to `on_message`.
+
+Failures keep their old meaning: a bus that fails (`can.CanError`, `OSError`, the other end
+of a socket pair closed, a datagram of the wrong size) goes to `on_failure` (the driver
+faults the chain) and the thread retries every 0.05 s; an exception of a frame's handler goes
+to `on_bug` and the thread goes on; any other exception goes to `on_bug` and ends the thread
+(`UndercarriageDriver.cycle` re-raises it).
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import struct
+import threading
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import can
+
+from hw import cia402_codec
+from hw.socket_bus import FRAME as PAIR_FRAME
+from hw.socket_bus import FRAME_ERROR, FRAME_EXTENDED, FRAME_REMOTE, SocketPairBus
+
+logger = logging.getLogger(__name__)
+
+FrameFn = Callable[[int, bytes, float], None]
+MessageFn = Callable[[can.Message], None]
+ErrorFn = Callable[[BaseException], None]
+SendFn = Callable[[int, bytes], None]
+
+
+class RxCounters(Protocol):
+    """Where the thread counts received frames (`hw.driver.TrafficStats`)."""
+
+    rx_frames: int
+    rx_bits: int
+
+#: struct can_frame (linux/can.h): can_id (u32, host order), len (u8), 3 bytes pad, data[8].
+CAN_FRAME = struct.Struct("=IB3x8s")
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+_CAN_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
+#: Bits on the wire per data length (47 + 8 * dlc), for the traffic counters.
+FRAME_BITS = tuple(cia402_codec.frame_bits(dlc) for dlc in range(9))
+#: After a bus failure the thread tries again after this long (s): no spinning on a dead bus.
+RETRY_S = 0.05
+
+
+def _socketcan_bus_class() -> type | None:
+    try:
+        from can.interfaces.socketcan import SocketcanBus
+    except ImportError:  # pragma: no cover - python-can always ships it (Linux only in use)
+        return None
+    return SocketcanBus  # type: ignore[no-any-return]
+
+
+def raw_kind(bus: can.BusABC) -> str | None:
+    """"socketpair" or "socketcan" when the driver may read and write `bus`'s socket itself,
+    else None (the python-can path). Only these exact classes (a subclass or a wrapper may
+    change what send/recv do), SocketCAN only for classic CAN without software filters."""
+    if type(bus) is SocketPairBus:
+        return "socketpair"
+    cls = _socketcan_bus_class()
+    if cls is not None and type(bus) is cls:
+        if bus.protocol is not can.CanProtocol.CAN_20 or bus.filters:
+            return None
+        return "socketcan"
+    return None
+
+
+def decode_socketcan(raw: bytes, timestamp: float) -> tuple[int, bytes] | can.Message:
+    """One struct can_frame -> (cob_id, data) of a plain 11-bit data frame, or a can.Message
+    (as python-can's SocketCAN bus builds it) for an error, remote or 29-bit frame;
+    can.CanOperationError for a datagram that is no classic frame."""
+    if len(raw) != CAN_FRAME.size:
+        raise can.CanOperationError(
+            f"SocketCAN: frame of {len(raw)} bytes (want {CAN_FRAME.size}, classic CAN)"
+        )
+    can_id, dlc, data = CAN_FRAME.unpack(raw)
+    if not can_id & _CAN_FLAGS:
+        return can_id, data[: min(dlc, 8)]
+    remote = bool(can_id & CAN_RTR_FLAG)
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=can_id & CAN_EFF_MASK,
+        is_extended_id=bool(can_id & CAN_EFF_FLAG),
+        is_remote_frame=remote,
+        is_error_frame=bool(can_id & CAN_ERR_FLAG),
+        dlc=dlc,
+        data=b"" if remote else data[: min(dlc, 8)],
+    )
+
+
+def decode_socketpair(raw: bytes, timestamp: float) -> tuple[int, bytes] | can.Message:
+    """One SocketPairBus datagram -> as `decode_socketcan` (the same split, the same Message
+    that `SocketPairBus.recv` gives); can.CanOperationError when the other end closed or the
+    datagram has the wrong size."""
+    if len(raw) != PAIR_FRAME.size:
+        if not raw:
+            raise can.CanOperationError("SocketPairBus: the other end closed")
+        raise can.CanOperationError(
+            f"SocketPairBus: malformed frame of {len(raw)} bytes (want {PAIR_FRAME.size})"
+        )
+    cob, flags, dlc, data = PAIR_FRAME.unpack(raw)
+    if not flags:
+        return cob, data[: min(dlc, 8)]
+    remote = bool(flags & FRAME_REMOTE)
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=cob,
+        is_extended_id=bool(flags & FRAME_EXTENDED),
+        is_remote_frame=remote,
+        is_error_frame=bool(flags & FRAME_ERROR),
+        dlc=dlc,
+        data=b"" if remote else data[: min(dlc, 8)],
+    )
+
+
+def raw_sender(bus: can.BusABC) -> SendFn | None:
+    """send(cob_id, data) of a classic 11-bit data frame straight onto `bus`'s socket (None:
+    use bus.send). OSError when the socket fails; SocketCAN does not block on a full
+    transmit queue (BlockingIOError), as python-can's send with no timeout."""
+    kind = raw_kind(bus)
+    if kind == "socketpair":
+        assert isinstance(bus, SocketPairBus)
+        pair_send, pair_pack = bus.socket.send, PAIR_FRAME.pack
+
+        def send_pair(cob_id: int, data: bytes) -> None:
+            pair_send(pair_pack(cob_id, 0, len(data), data))  # one datagram: atomic
+
+        return send_pair
+    if kind == "socketcan":
+        sock: socket.socket = bus.socket  # type: ignore[attr-defined]
+        can_send, can_pack, dontwait = sock.send, CAN_FRAME.pack, socket.MSG_DONTWAIT
+
+        def send_can(cob_id: int, data: bytes) -> None:
+            can_send(can_pack(cob_id, len(data), data), dontwait)
+
+        return send_can
+    return None
+
+
+class ReceiveThread:
+    """The driver's receive thread on `bus` (see the module docstring). It counts every
+    frame but the error frames in `stats` (rx_frames, rx_bits: 47 + 8 * dlc each)."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        on_frame: FrameFn,
+        on_message: MessageFn,
+        on_failure: ErrorFn,
+        on_bug: ErrorFn,
+        stats: RxCounters,
+        name: str = "ppf-can-rx",
+        poll_s: float = 0.1,
+    ) -> None:
+        self.bus = bus
+        self.kind = raw_kind(bus)
+        self._on_frame = on_frame
+        self._on_message = on_message
+        self._on_failure = on_failure
+        self._on_bug = on_bug
+        self._poll_s = poll_s
+        self._running = False
+        self.stats = stats
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> ReceiveThread:
+        self._running = True
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._running = False
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def _run(self) -> None:
+        pump: Callable[[], None]
+        if self.kind == "socketpair":
+            assert isinstance(self.bus, SocketPairBus)
+            pump = self._raw_pump(self.bus.socket, decode_socketpair, PAIR_FRAME.size)
+        elif self.kind == "socketcan":
+            pump = self._raw_pump(self.bus.socket, decode_socketcan, CAN_FRAME.size)  # type: ignore[attr-defined]
+        else:
+            pump = self._recv_pump
+        while self._running:
+            try:
+                pump()
+            except (can.CanError, OSError, ValueError) as exc:  # the bus failed, not our code
+                if not self._running:
+                    break  # closed under us by stop(): no fault
+                self._on_failure(exc)
+                time.sleep(RETRY_S)
+            except Exception as exc:
+                self._on_bug(exc)
+                return  # not handled: the thread ends, cycle() re-raises
+
+    def _raw_pump(
+        self,
+        sock: socket.socket,
+        decode: Callable[[bytes, float], tuple[int, bytes] | can.Message],
+        size: int,
+    ) -> Callable[[], None]:
+        """One wake-up: wait for the socket, then every queued frame without blocking."""
+        recv, dontwait, poll_s = sock.recv, socket.MSG_DONTWAIT, self._poll_s
+        on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
+        bits_of, stats = FRAME_BITS, self.stats
+        bufsize = size + 1  # a longer datagram shows as too long, not cut to size
+
+        def pump() -> None:
+            ready, _, _ = select.select([sock], [], [], poll_s)
+            if not ready:
+                return
+            now = time.time()
+            frames = bits = 0
+            try:
+                while True:
+                    try:
+                        raw = recv(bufsize, dontwait)
+                    except BlockingIOError:
+                        return
+                    got = decode(raw, now)
+                    if type(got) is tuple:
+                        cob, data = got
+                        frames += 1
+                        bits += bits_of[len(data)]
+                        try:
+                            on_frame(cob, data, now)
+                        except Exception as exc:  # stored, re-raised by the next cycle()
+                            on_bug(exc)
+                    else:
+                        assert isinstance(got, can.Message)
+                        if not got.is_error_frame:
+                            frames += 1
+                            bits += bits_of[min(got.dlc, 8)]
+                        try:
+                            on_message(got)
+                        except Exception as exc:
+                            on_bug(exc)
+            finally:
+                stats.rx_frames += frames
+                stats.rx_bits += bits
+
+        return pump
+
+    def _recv_pump(self) -> None:
+        """python-can's recv: one frame (waiting up to poll_s), then whatever is queued."""
+        msg = self.bus.recv(self._poll_s)
+        while msg is not None:
+            if not msg.is_error_frame:
+                self.stats.rx_frames += 1
+                self.stats.rx_bits += FRAME_BITS[min(msg.dlc, 8)]
+            try:
+                self._on_message(msg)
+            except Exception as exc:
+                self._on_bug(exc)
+            if not self._running:
+                return
+            msg = self.bus.recv(0)
+
