@@ -259,6 +259,7 @@ class UndercarriageDriver:
         self._watch_since = self._clock()
         self._synced = False
         self._missed[:] = 0
+        self._any_missed = False
         self._status_count_at_arm = fb.status_count.copy()
         self._hb_count_at_arm = fb.heartbeat_count.copy()
         self._protocol.drain_faults()
@@ -276,14 +277,7 @@ class UndercarriageDriver:
         `state` and `faults()`. Raises ValueError for bad set points, DriveError before
         `start()`, and re-raises an exception from the receive thread.
         """
-        wheel = _setpoints(steer_rate, drive_rate, self._m)
-        # motor = wheel * (sign * gear), counts = rint(motor * cpr): as MotorScaling rounds it
-        counts = np.rint(wheel * self._scale * self._cpr)
-        clipped = np.abs(counts) > self._vmax
-        if clipped.any():
-            self.stats.clipped_setpoints += int(clipped.sum())
-            counts = np.clip(counts, -self._vmax, self._vmax)
-        velocity = counts.astype(np.int64)
+        velocity = self._counts(steer_rate, drive_rate)
         with self._lock:
             self._raise_background_error()
             if self._state in (DriveChainState.STOPPED, DriveChainState.STARTING):
@@ -291,6 +285,52 @@ class UndercarriageDriver:
             self._loop_thread = threading.get_ident()
             self._supervise(now)
             self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
+
+    def _counts(self, steer_rate: ArrayLike, drive_rate: ArrayLike) -> np.ndarray:
+        """(2M,) int64 set points (counts/s) of the motors, clipped to max_velocity; a
+        ValueError (nothing sent) for a wrong shape or a value that is not finite.
+
+        motor = wheel * (sign * gear), counts = rint(motor * cpr) as MotorScaling rounds it,
+        in plain floats: the same IEEE operations as numpy's, and Python's round() is also
+        round-half-even; it raises for NaN and inf, so the finite check costs nothing.
+        """
+        m = self._m
+        if (
+            type(steer_rate) is np.ndarray
+            and type(drive_rate) is np.ndarray
+            and steer_rate.shape == (m,)
+            and drive_rate.shape == (m,)
+            and steer_rate.dtype == np.float64
+            and drive_rate.dtype == np.float64
+        ):
+            wheel = steer_rate.tolist() + drive_rate.tolist()
+        else:
+            wheel = _setpoints(steer_rate, drive_rate, m).tolist()
+        counts = []
+        clipped = 0
+        try:
+            for w, (scale, cpr, vmax), limit in zip(
+                wheel, self._scale_cpr, self._setpoint_limits, strict=True
+            ):
+                k = round(w * scale * cpr)
+                if k > vmax or k < -vmax:
+                    clipped += 1
+                    k = limit if k > 0 else -limit
+                counts.append(k)
+        except (ValueError, OverflowError):  # NaN or inf (the check names it), or a huge value
+            return self._counts_numpy(_setpoints(steer_rate, drive_rate, m))
+        if clipped:
+            self.stats.clipped_setpoints += clipped
+        return np.array(counts, dtype=np.int64)
+
+    def _counts_numpy(self, wheel: np.ndarray) -> np.ndarray:
+        """`_counts` for finite set points whose counts overflow a float (then clipped)."""
+        counts = np.rint(wheel * self._scale * self._cpr)
+        clipped = np.abs(counts) > self._vmax
+        if clipped.any():
+            self.stats.clipped_setpoints += int(clipped.sum())
+            counts = np.clip(counts, -self._vmax, self._vmax)
+        return counts.astype(np.int64)
 
     def _send_cycle(self, velocity: np.ndarray, enable: bool, now: float) -> None:
         self._pos_count_at_sync, self._status_count_at_sync = self._protocol.answer_counts()
@@ -372,27 +412,35 @@ class UndercarriageDriver:
     def _supervise(self, now: float) -> None:
         fb = self._protocol.feedback()
         found = self._protocol.drain_faults()
-        with self._rx_lock:
-            found += self._pending
-            self._pending = []
+        if self._pending:  # (read without the lock: a list's truth is atomic)
+            with self._rx_lock:
+                found += self._pending
+                self._pending = []
         pdo_max = self.config.drives.pdo_max_missed
         if self._synced:
             # an answer is missing once pdo_answer_timeout_ms passed since its SYNC; a cycle
             # that comes sooner (a loop catching up) judges nothing
             late = now - self._sync_time >= self._answer_timeout
             answered = self._answered(fb)
-            # Answers missing: before calling it a fault, yield briefly once; on a loaded
-            # machine this process' receive thread (or an in-process simulator) may simply
-            # not have run since the SYNC. Costs nothing when every drive answered.
-            if (
-                late
-                and not answered.all()
-                and self._state is not DriveChainState.FAULT
-                and self.wait_for_feedback(_STALL_GRACE_S)
-            ):
-                fb = self._protocol.feedback()
-                answered = self._answered(fb)
-            self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
+            if answered.all():  # the healthy cycle: nothing missed
+                if self._any_missed:
+                    self._missed[:] = 0
+                    self._any_missed = False
+            else:
+                # Answers missing: before calling it a fault, yield briefly once; on a loaded
+                # machine this process' receive thread (or an in-process simulator) may
+                # simply not have run since the SYNC.
+                if (
+                    late
+                    and self._state is not DriveChainState.FAULT
+                    and self.wait_for_feedback(_STALL_GRACE_S)
+                ):
+                    fb = self._protocol.feedback()
+                    answered = self._answered(fb)
+                self._missed = np.where(
+                    answered, 0, np.where(late, self._missed + 1, self._missed)
+                )
+                self._any_missed = bool(self._missed.any())
         hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
         operational = self._state is DriveChainState.OPERATIONAL
         if not self._all_well(fb, hb_age, pdo_max, operational):
@@ -412,13 +460,14 @@ class UndercarriageDriver:
         no missed answers or heartbeats over the limits, every drive that sent a heartbeat in
         NMT operational, every drive that reported a state in ENABLED (or, outside operation,
         none in FAULT)."""
-        if (self._missed >= pdo_max).any() or (hb_age > self._hb_timeout).any():
+        if self._any_missed and (self._missed >= pdo_max).any():  # pdo_max >= 1
             return False
-        if not all(fb.comm_ok):
+        if (hb_age > self._hb_timeout).any() or False in fb.comm_ok:
             return False
+        states = fb.motor_state
         if operational:
-            return all(st is MotorState.ENABLED for st in fb.motor_state)
-        return all(st is not MotorState.FAULT for st in fb.motor_state)
+            return states.count(MotorState.ENABLED) == len(states)
+        return MotorState.FAULT not in states
 
     def _find_motor_faults(
         self,

@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import struct
 import time
 from collections.abc import Callable
 
@@ -52,6 +53,11 @@ PX_ECHO_TIMEOUT_S = 3.0
 #: TPDO1 mapping: position actual (i32), velocity sensor actual (i32).
 TPDO1_MAPPING = ((c.POSITION_ACTUAL, 0, 32), (e.VELOCITY_SENSOR_ACTUAL, 0, 32))
 _BG = e.pack_execute("BG")
+_SR_QUERY = e.pack_query("SR")
+_MF_QUERY = e.pack_query("MF")
+#: JV[0] = value, packed without pack_set's checks (the driver's counts are int32-clipped
+#: by max_velocity); the same bytes as e.pack_set("JV", value).
+_JV = struct.Struct("<2sHi")
 
 
 class ElmoProtocol(Cia402Protocol):
@@ -154,8 +160,13 @@ class ElmoProtocol(Cia402Protocol):
     def write_setpoints(self, velocity: IntArray, enable: bool) -> None:
         send = self.send
         values = velocity.tolist() if enable else [0] * len(self._cmd_ids)
+        pack_jv = _JV.pack
         for cob, v in zip(self._cmd_ids, values, strict=True):
-            send(cob, e.pack_set("JV", int(v)))
+            try:
+                jv = pack_jv(b"JV", 0, v)
+            except struct.error:  # not an int32: pack_set says so
+                jv = e.pack_set("JV", int(v))
+            send(cob, jv)
             send(cob, _BG)
         self._poll_status()
 
@@ -163,14 +174,16 @@ class ElmoProtocol(Cia402Protocol):
         """SR of the next motor(s) round-robin; MF instead for a motor with a latched failure."""
         n = len(self.motors)
         for _ in range(self.elmo.status_polls_per_cycle):
-            with self._lock:
-                wanted = min(self._mf_wanted) if self._mf_wanted else None
-                if wanted is not None:
-                    self._mf_wanted.discard(wanted)
+            wanted = None
+            if self._mf_wanted:  # (read without the lock: a set's truth is atomic)
+                with self._lock:
+                    wanted = min(self._mf_wanted) if self._mf_wanted else None
+                    if wanted is not None:
+                        self._mf_wanted.discard(wanted)
             if wanted is not None:
-                self.send(self._cmd_ids[wanted], e.pack_query("MF"))
+                self.send(self._cmd_ids[wanted], _MF_QUERY)
             else:
-                self.send(self._cmd_ids[self._poll_next], e.pack_query("SR"))
+                self.send(self._cmd_ids[self._poll_next], _SR_QUERY)
                 self._poll_next = (self._poll_next + 1) % n
 
     def _motor_states(self) -> tuple[MotorState, ...]:

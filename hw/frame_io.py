@@ -55,8 +55,9 @@ class RxCounters(Protocol):
     rx_frames: int
     rx_bits: int
 
-#: struct can_frame (linux/can.h): can_id (u32, host order), len (u8), 3 bytes pad, data[8].
-CAN_FRAME = struct.Struct("=IB3x8s")
+#: struct can_frame (linux/can.h): can_id (u32, host order), len (u8), 2 bytes pad, len8_dlc
+#: (u8; python-can writes the DLC there, the kernel reads it only in CC_LEN8_DLC mode), data[8].
+CAN_FRAME = struct.Struct("=IB2xB8s")
 CAN_EFF_FLAG = 0x80000000
 CAN_RTR_FLAG = 0x40000000
 CAN_ERR_FLAG = 0x20000000
@@ -98,7 +99,7 @@ def decode_socketcan(raw: bytes, timestamp: float) -> tuple[int, bytes] | can.Me
         raise can.CanOperationError(
             f"SocketCAN: frame of {len(raw)} bytes (want {CAN_FRAME.size}, classic CAN)"
         )
-    can_id, dlc, data = CAN_FRAME.unpack(raw)
+    can_id, dlc, _, data = CAN_FRAME.unpack(raw)
     if not can_id & _CAN_FLAGS:
         return can_id, data[: min(dlc, 8)]
     remote = bool(can_id & CAN_RTR_FLAG)
@@ -138,6 +139,12 @@ def decode_socketpair(raw: bytes, timestamp: float) -> tuple[int, bytes] | can.M
     )
 
 
+def encode_socketcan(cob_id: int, data: bytes) -> bytes:
+    """A classic data frame with an 11-bit identifier as struct can_frame (as python-can's
+    build_can_frame packs it)."""
+    return CAN_FRAME.pack(cob_id, len(data), len(data), data)
+
+
 def raw_sender(bus: can.BusABC) -> SendFn | None:
     """send(cob_id, data) of a classic 11-bit data frame straight onto `bus`'s socket (None:
     use bus.send). OSError when the socket fails; SocketCAN does not block on a full
@@ -153,10 +160,10 @@ def raw_sender(bus: can.BusABC) -> SendFn | None:
         return send_pair
     if kind == "socketcan":
         sock: socket.socket = bus.socket  # type: ignore[attr-defined]
-        can_send, can_pack, dontwait = sock.send, CAN_FRAME.pack, socket.MSG_DONTWAIT
+        can_send, dontwait = sock.send, socket.MSG_DONTWAIT
 
         def send_can(cob_id: int, data: bytes) -> None:
-            can_send(can_pack(cob_id, len(data), data), dontwait)
+            can_send(encode_socketcan(cob_id, data), dontwait)
 
         return send_can
     return None
