@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike
 
 from hw import cia402_codec
 from hw.bus import describe_error_frame, health_from_error_frame, open_bus
-from hw.frame_io import ReceiveThread, raw_sender
+from hw.frame_io import ReceiveThread, batch_sender, raw_sender
 from hw.config import HwConfig, MotorKind
 from hw.protocol import ClockFn, DriveProtocol, Feedback, make_protocol
 from hw.types import (
@@ -104,6 +104,9 @@ class UndercarriageDriver:
         self._rx_lock = threading.Lock()  # what the receive thread hands over (never waits long)
         self._receiver: ReceiveThread | None = None
         self._raw_send: Callable[[int, bytes], None] | None = None
+        # SocketPairBus: the cycle's frames (set points, SYNC, heartbeat) in one datagram
+        self._send_batch: Callable[[list[tuple[int, bytes]]], None] | None = None
+        self._batch: list[tuple[int, bytes]] | None = None
         self._state = DriveChainState.STOPPED
         self._protocol: DriveProtocol = make_protocol(config, self._send, clock)
         self._motors = config.drives.motors
@@ -148,6 +151,12 @@ class UndercarriageDriver:
         bus = self._bus
         if bus is None:
             raise BusError(f"{self.config.bus.spec}: not open")
+        batch = self._batch
+        if batch is not None and threading.get_ident() == self._loop_thread:
+            batch.append((cob_id, data))  # sent by _send_cycle, after the SYNC
+            self.stats.tx_frames += 1
+            self.stats.tx_bits += _FRAME_BITS[len(data)]
+            return
         raw = self._raw_send
         if raw is not None:  # SocketPairBus / SocketCAN: the frame's bytes onto the socket
             try:
@@ -239,6 +248,7 @@ class UndercarriageDriver:
                         stats=self.stats,
                     ).start()
                 self._raw_send = raw_sender(self._bus)
+                self._send_batch = batch_sender(self._bus)
                 self._protocol.start(self._clock() + timeout_s)
             except BaseException:
                 self._state = DriveChainState.STOPPED
@@ -335,13 +345,32 @@ class UndercarriageDriver:
     def _send_cycle(self, velocity: np.ndarray, enable: bool, now: float) -> None:
         self._pos_count_at_sync, self._status_count_at_sync = self._protocol.answer_counts()
         self._sync_time = now
+        send_batch = self._send_batch
+        if send_batch is not None and threading.get_ident() == self._loop_thread:
+            self._batch = []
         try:
             self._protocol.write_setpoints(velocity, enable)
             self._protocol.sync()
+            if self._batch:
+                frames, self._batch = self._batch, None
+                self._flush(frames)
         except BusError as err:
             self._add_faults([Fault(None, None, FaultCause.BUS_ERROR, str(err), now)])
+        finally:
+            self._batch = None
         self._synced = True
         self.stats.cycles += 1
+
+    def _flush(self, frames: list[tuple[int, bytes]]) -> None:
+        send_batch = self._send_batch
+        if send_batch is None or self._bus is None:
+            raise BusError(f"{self.config.bus.spec}: not open")
+        try:
+            send_batch(frames)
+        except OSError as err:
+            raise BusError(
+                f"{self.config.bus.spec}: send of {len(frames)} frames failed: {err}"
+            ) from err
 
     def stop_all(self) -> None:
         """Command every motor to stop together (quick stop), now; stays HALTED until
@@ -395,7 +424,7 @@ class UndercarriageDriver:
             self._close_bus()
 
     def _close_bus(self) -> None:
-        self._raw_send = None
+        self._raw_send = self._send_batch = None
         if self._receiver is not None:
             self._receiver.stop()
             self._receiver = None

@@ -39,7 +39,7 @@ import can
 
 from hw import cia402_codec
 from hw.socket_bus import FRAME as PAIR_FRAME
-from hw.socket_bus import FRAME_ERROR, FRAME_EXTENDED, FRAME_REMOTE, SocketPairBus
+from hw.socket_bus import FRAME_ERROR, FRAME_EXTENDED, FRAME_REMOTE, MAX_BATCH, SocketPairBus
 
 logger = logging.getLogger(__name__)
 
@@ -115,9 +115,9 @@ def decode_socketcan(raw: bytes, timestamp: float) -> tuple[int, bytes] | can.Me
 
 
 def decode_socketpair(raw: bytes, timestamp: float) -> tuple[int, bytes] | can.Message:
-    """One SocketPairBus datagram -> as `decode_socketcan` (the same split, the same Message
-    that `SocketPairBus.recv` gives); can.CanOperationError when the other end closed or the
-    datagram has the wrong size."""
+    """One SocketPairBus frame (14 bytes) -> as `decode_socketcan` (the same split, the same
+    Message that `SocketPairBus.recv` gives); can.CanOperationError when the other end closed
+    or the datagram has the wrong size."""
     if len(raw) != PAIR_FRAME.size:
         if not raw:
             raise can.CanOperationError("SocketPairBus: the other end closed")
@@ -143,6 +143,20 @@ def encode_socketcan(cob_id: int, data: bytes) -> bytes:
     """A classic data frame with an 11-bit identifier as struct can_frame (as python-can's
     build_can_frame packs it)."""
     return CAN_FRAME.pack(cob_id, len(data), len(data), data)
+
+
+def batch_sender(bus: can.BusABC) -> Callable[[list[tuple[int, bytes]]], None] | None:
+    """send_batch([(cob_id, data), ...]): classic 11-bit data frames in one datagram (None:
+    the bus has no batches, i.e. it is no SocketPairBus); OSError when the socket fails."""
+    if raw_kind(bus) != "socketpair":
+        return None
+    assert isinstance(bus, SocketPairBus)
+    send_frames, pack = bus.send_frames, PAIR_FRAME.pack
+
+    def send_batch(frames: list[tuple[int, bytes]]) -> None:
+        send_frames([pack(cob_id, 0, len(data), data) for cob_id, data in frames])
+
+    return send_batch
 
 
 def raw_sender(bus: can.BusABC) -> SendFn | None:
@@ -241,7 +255,9 @@ class ReceiveThread:
         recv, dontwait, poll_s = sock.recv, socket.MSG_DONTWAIT, self._poll_s
         on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
         bits_of, stats = FRAME_BITS, self.stats
-        bufsize = size + 1  # a longer datagram shows as too long, not cut to size
+        # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
+        batches = self.kind == "socketpair"
+        bufsize = size * MAX_BATCH + 1 if batches else size + 1  # too long shows, not cut
 
         def pump() -> None:
             ready, _, _ = select.select([sock], [], [], poll_s)
@@ -255,24 +271,29 @@ class ReceiveThread:
                         raw = recv(bufsize, dontwait)
                     except BlockingIOError:
                         return
-                    got = decode(raw, now)
-                    if type(got) is tuple:
-                        cob, data = got
-                        frames += 1
-                        bits += bits_of[len(data)]
-                        try:
-                            on_frame(cob, data, now)
-                        except Exception as exc:  # stored, re-raised by the next cycle()
-                            on_bug(exc)
+                    if len(raw) == size or not batches or not raw or len(raw) % size:
+                        parts: tuple[bytes, ...] | list[bytes] = (raw,)
                     else:
-                        assert isinstance(got, can.Message)
-                        if not got.is_error_frame:
+                        parts = [raw[k : k + size] for k in range(0, len(raw), size)]
+                    for one in parts:
+                        got = decode(one, now)
+                        if type(got) is tuple:
+                            cob, data = got
                             frames += 1
-                            bits += bits_of[min(got.dlc, 8)]
-                        try:
-                            on_message(got)
-                        except Exception as exc:
-                            on_bug(exc)
+                            bits += bits_of[len(data)]
+                            try:
+                                on_frame(cob, data, now)
+                            except Exception as exc:  # stored, re-raised by the next cycle()
+                                on_bug(exc)
+                        else:
+                            assert isinstance(got, can.Message)
+                            if not got.is_error_frame:
+                                frames += 1
+                                bits += bits_of[min(got.dlc, 8)]
+                            try:
+                                on_message(got)
+                            except Exception as exc:
+                                on_bug(exc)
             finally:
                 stats.rx_frames += frames
                 stats.rx_bits += bits

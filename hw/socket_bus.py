@@ -10,9 +10,11 @@ ordered, one datagram per frame), one end in each process. What one end sends th
 receives, in order, like two nodes on a CAN bus; an end does not receive its own frames
 (as SocketCAN without receive_own_messages).
 
-Wire format of one frame (one datagram, 14 bytes): arbitration id (u32 LE), flags (u8: bit 0
-extended id, bit 1 remote frame, bit 2 error frame), dlc (u8), data (8 bytes, zero padded).
-The receive timestamp is time.time() on arrival, as the virtual bus stamps frames.
+Wire format of one frame (14 bytes): arbitration id (u32 LE), flags (u8: bit 0 extended id,
+bit 1 remote frame, bit 2 error frame), dlc (u8), data (8 bytes, zero padded). A datagram
+holds one frame, or up to MAX_BATCH frames back to back (`send_frames`: the driver's cycle,
+set points + SYNC + heartbeat, in one system call; received one by one, in order, as if sent
+one by one). The receive timestamp is time.time() on arrival, as the virtual bus stamps frames.
 
 When the other end closes (its process ended), `recv` raises `can.CanOperationError`, so a
 Notifier's listener sees a dead bus (the driver then faults the chain: dead drives stop the
@@ -21,6 +23,7 @@ motors) and a simulator process sees its host gone.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import select
 import socket
@@ -36,6 +39,9 @@ import can
 FRAME = struct.Struct("<IBB8s")
 FRAME_EXTENDED, FRAME_REMOTE, FRAME_ERROR = 0x01, 0x02, 0x04
 _FRAME = FRAME
+#: At most this many frames in one datagram (`send_frames` splits longer batches).
+MAX_BATCH = 64
+_RECV_SIZE = FRAME.size * MAX_BATCH + 1  # a longer datagram shows as malformed, not cut
 _EXTENDED, _REMOTE, _ERROR = FRAME_EXTENDED, FRAME_REMOTE, FRAME_ERROR
 
 
@@ -72,6 +78,7 @@ class SocketPairBus(can.BusABC):
         self._sock = sock
         self._send_lock = threading.Lock()
         self._closed = False
+        self._backlog: collections.deque[bytes] = collections.deque()  # rest of a batch
         self.channel_info = f"socketpair fd {sock.fileno()}"
         super().__init__(channel=channel, **kwargs)
 
@@ -99,13 +106,21 @@ class SocketPairBus(can.BusABC):
         except OSError as err:
             raise can.CanOperationError(f"SocketPairBus: send failed: {err}") from err
 
+    def send_frames(self, frames: list[bytes]) -> None:
+        """Already packed frames (`FRAME`, 14 bytes each) in as few datagrams as MAX_BATCH
+        allows; OSError when the socket fails."""
+        for k in range(0, len(frames), MAX_BATCH):
+            self._sock.send(b"".join(frames[k : k + MAX_BATCH]))
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._closed:
             raise can.CanOperationError("SocketPairBus: closed")
+        if self._backlog:
+            return self._message(self._backlog.popleft()), False
         try:
             # A frame already queued is taken without a select() (the drives' answers to one
             # SYNC arrive as a burst); select() only to wait for the next one.
-            frame = self._sock.recv(64, socket.MSG_DONTWAIT)
+            frame = self._sock.recv(_RECV_SIZE, socket.MSG_DONTWAIT)
         except BlockingIOError:
             try:
                 ready, _, _ = select.select([self._sock], [], [], timeout)
@@ -114,19 +129,27 @@ class SocketPairBus(can.BusABC):
             if not ready:
                 return None, False
             try:
-                frame = self._sock.recv(64)
+                frame = self._sock.recv(_RECV_SIZE)
             except OSError as err:
                 raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
         except OSError as err:
             raise can.CanOperationError(f"SocketPairBus: receive failed: {err}") from err
         if not frame:
             raise can.CanOperationError("SocketPairBus: the other end closed")
-        if len(frame) != _FRAME.size:
+        size = _FRAME.size
+        if len(frame) % size or len(frame) >= _RECV_SIZE:
             raise can.CanOperationError(
-                f"SocketPairBus: malformed frame of {len(frame)} bytes (want {_FRAME.size})"
+                f"SocketPairBus: malformed frame of {len(frame)} bytes (want {size}, or up to "
+                f"{MAX_BATCH} times {size})"
             )
+        if len(frame) > size:
+            self._backlog.extend(frame[k : k + size] for k in range(size, len(frame), size))
+            frame = frame[:size]
+        return self._message(frame), False
+
+    def _message(self, frame: bytes) -> can.Message:
         cob, flags, dlc, data = _FRAME.unpack(frame)
-        msg = can.Message(
+        return can.Message(
             timestamp=time.time(),
             arbitration_id=cob,
             is_extended_id=bool(flags & _EXTENDED),
@@ -136,7 +159,6 @@ class SocketPairBus(can.BusABC):
             data=b"" if flags & _REMOTE else data[: min(dlc, 8)],
             channel=self.channel_info,
         )
-        return msg, False
 
     def shutdown(self) -> None:
         if self._closed:
