@@ -14,9 +14,9 @@ exclusive: a stage nested in another (the PPF step inside the controller) is sub
 its parent. "cycle glue" is what the cycle spends outside every wrapped stage. The timer
 itself costs about 2 x 0.3 us per wrapped call; the "timer overhead" line estimates it.
 
-The CAN receive thread (python-can Notifier: TPDO / heartbeat decode) is a separate thread
-of the service process and is not in the table; the whole process's CPU per cycle is printed
-below it.
+The CAN receive thread (ppf-can-rx, hw/frame_io.py: TPDO / heartbeat decode) is a separate
+thread of the service process and is not in the table; the whole process's CPU per cycle is
+printed below it.
 
     .venv/bin/python benchmarks/bench_cycle.py [--rate 200] [--seconds 10] [--cprofile 25]
         [--virtual] [--subscribe]

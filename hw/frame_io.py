@@ -10,9 +10,10 @@ two buses whose socket is at hand the driver reads and writes the frames itself:
 * python-can's SocketCAN bus (`bus.socket`, classic CAN only): `struct can_frame`, 16 bytes,
   with the flags in the identifier (CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG).
 
-`ReceiveThread` waits in select() on the socket, then takes every frame already queued
-without blocking (MSG_DONTWAIT): the drives' answers to one SYNC arrive as a burst and cost
-one wake-up. A plain data frame (11-bit identifier, no flag) goes to `on_frame(cob_id, data,
+`ReceiveThread` reads the socket with one blocking recv() per datagram (SO_RCVTIMEO bounds
+the wait, so that the thread sees `stop()`): no select() and no exception per wake-up, and a
+frame already queued costs one system call. A SocketPairBus datagram may carry a batch of
+frames (`SocketPairBus.send_frames`). A plain data frame (11-bit identifier, no flag) goes to `on_frame(cob_id, data,
 timestamp)` as bytes; every other frame (error, remote, 29-bit: rare) is built into a
 `can.Message` for `on_message`, the checked path. Every other bus type (python-can's virtual
 bus in the tests, vendor interfaces) is read with `bus.recv()` and goes to `on_message`.
@@ -26,8 +27,8 @@ to `on_bug` and the thread goes on; any other exception goes to `on_bug` and end
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import select
 import socket
 import struct
 import threading
@@ -183,6 +184,16 @@ def raw_sender(bus: can.BusABC) -> SendFn | None:
     return None
 
 
+def _set_receive_timeout(sock: socket.socket, seconds: float) -> None:
+    """SO_RCVTIMEO (struct timeval; 0: wait for ever): a blocking recv() returns EAGAIN then."""
+    whole = int(seconds)
+    sock.setsockopt(
+        socket.SOL_SOCKET,
+        socket.SO_RCVTIMEO,
+        struct.pack("@ll", whole, int(round((seconds - whole) * 1e6))),
+    )
+
+
 class ReceiveThread:
     """The driver's receive thread on `bus` (see the module docstring). It counts every
     frame but the error frames in `stats` (rx_frames, rx_bits: 47 + 8 * dlc each)."""
@@ -226,13 +237,26 @@ class ReceiveThread:
 
     def _run(self) -> None:
         pump: Callable[[], None]
+        sock: socket.socket | None = None
         if self.kind == "socketpair":
             assert isinstance(self.bus, SocketPairBus)
-            pump = self._raw_pump(self.bus.socket, decode_socketpair, PAIR_FRAME.size)
+            sock = self.bus.socket
+            pump = self._raw_pump(sock, decode_socketpair, PAIR_FRAME.size)
         elif self.kind == "socketcan":
-            pump = self._raw_pump(self.bus.socket, decode_socketcan, CAN_FRAME.size)  # type: ignore[attr-defined]
+            sock = self.bus.socket  # type: ignore[attr-defined]
+            pump = self._raw_pump(sock, decode_socketcan, CAN_FRAME.size)
         else:
             pump = self._recv_pump
+        if sock is not None:
+            _set_receive_timeout(sock, self._poll_s)
+        try:
+            self._loop(pump)
+        finally:
+            if sock is not None:  # python-can's own recv waits in select(): as before
+                with contextlib.suppress(OSError):
+                    _set_receive_timeout(sock, 0.0)
+
+    def _loop(self, pump: Callable[[], None]) -> None:
         while self._running:
             try:
                 pump()
@@ -251,8 +275,9 @@ class ReceiveThread:
         decode: Callable[[bytes, float], tuple[int, bytes] | can.Message],
         size: int,
     ) -> Callable[[], None]:
-        """One wake-up: wait for the socket, then every queued frame without blocking."""
-        recv, dontwait, poll_s = sock.recv, socket.MSG_DONTWAIT, self._poll_s
+        """Read datagrams until stopped: a blocking recv() per datagram (SO_RCVTIMEO, set by
+        `_run`, bounds the wait to poll_s), no select() and no exception per wake-up."""
+        recv = sock.recv
         on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
         bits_of, stats = FRAME_BITS, self.stats
         # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
@@ -260,43 +285,35 @@ class ReceiveThread:
         bufsize = size * MAX_BATCH + 1 if batches else size + 1  # too long shows, not cut
 
         def pump() -> None:
-            ready, _, _ = select.select([sock], [], [], poll_s)
-            if not ready:
-                return
-            now = time.time()
-            frames = bits = 0
-            try:
-                while True:
-                    try:
-                        raw = recv(bufsize, dontwait)
-                    except BlockingIOError:
-                        return
-                    if len(raw) == size or not batches or not raw or len(raw) % size:
-                        parts: tuple[bytes, ...] | list[bytes] = (raw,)
+            while self._running:
+                try:
+                    raw = recv(bufsize)
+                except BlockingIOError:  # SO_RCVTIMEO: nothing for poll_s
+                    continue
+                now = time.time()
+                if len(raw) == size or not batches or not raw or len(raw) % size:
+                    parts: tuple[bytes, ...] | list[bytes] = (raw,)
+                else:
+                    parts = [raw[k : k + size] for k in range(0, len(raw), size)]
+                for one in parts:
+                    got = decode(one, now)
+                    if type(got) is tuple:
+                        cob, data = got
+                        stats.rx_frames += 1
+                        stats.rx_bits += bits_of[len(data)]
+                        try:
+                            on_frame(cob, data, now)
+                        except Exception as exc:  # stored, re-raised by the next cycle()
+                            on_bug(exc)
                     else:
-                        parts = [raw[k : k + size] for k in range(0, len(raw), size)]
-                    for one in parts:
-                        got = decode(one, now)
-                        if type(got) is tuple:
-                            cob, data = got
-                            frames += 1
-                            bits += bits_of[len(data)]
-                            try:
-                                on_frame(cob, data, now)
-                            except Exception as exc:  # stored, re-raised by the next cycle()
-                                on_bug(exc)
-                        else:
-                            assert isinstance(got, can.Message)
-                            if not got.is_error_frame:
-                                frames += 1
-                                bits += bits_of[min(got.dlc, 8)]
-                            try:
-                                on_message(got)
-                            except Exception as exc:
-                                on_bug(exc)
-            finally:
-                stats.rx_frames += frames
-                stats.rx_bits += bits
+                        assert isinstance(got, can.Message)
+                        if not got.is_error_frame:
+                            stats.rx_frames += 1
+                            stats.rx_bits += bits_of[min(got.dlc, 8)]
+                        try:
+                            on_message(got)
+                        except Exception as exc:
+                            on_bug(exc)
 
         return pump
 
