@@ -281,8 +281,9 @@ class ReceiveThread:
         on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
         bits_of, stats = FRAME_BITS, self.stats
         # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
-        batches = self.kind == "socketpair"
+        pair = batches = self.kind == "socketpair"
         bufsize = size * MAX_BATCH + 1 if batches else size + 1  # too long shows, not cut
+        unpack = PAIR_FRAME.unpack if pair else CAN_FRAME.unpack
 
         def pump() -> None:
             while self._running:
@@ -296,7 +297,23 @@ class ReceiveThread:
                 else:
                     parts = [raw[k : k + size] for k in range(0, len(raw), size)]
                 for one in parts:
-                    got = decode(one, now)
+                    if len(one) == size:  # a plain data frame: decoded here, no Message
+                        if pair:
+                            cob, flags, dlc, data = unpack(one)
+                        else:
+                            cob, dlc, _, data = unpack(one)
+                            flags = cob & _CAN_FLAGS
+                        if not flags:
+                            if dlc < 8:
+                                data = data[:dlc]
+                            stats.rx_frames += 1
+                            stats.rx_bits += bits_of[len(data)]
+                            try:
+                                on_frame(cob, data, now)
+                            except Exception as exc:  # stored, re-raised by the next cycle()
+                                on_bug(exc)
+                            continue
+                    got = decode(one, now)  # the other frames, and the failures
                     if type(got) is tuple:
                         cob, data = got
                         stats.rx_frames += 1

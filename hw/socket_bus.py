@@ -30,6 +30,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import can
@@ -48,6 +49,13 @@ _EXTENDED, _REMOTE, _ERROR = FRAME_EXTENDED, FRAME_REMOTE, FRAME_ERROR
 def socket_pair() -> tuple[socket.socket, socket.socket]:
     """A connected AF_UNIX SOCK_SEQPACKET pair: one end for each process."""
     return socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+
+
+def corked(bus: can.BusABC) -> contextlib.AbstractContextManager[None]:
+    """`SocketPairBus.corked()` of `bus`, or a block that changes nothing on any other bus."""
+    if isinstance(bus, SocketPairBus):
+        return bus.corked()
+    return contextlib.nullcontext()
 
 
 class SocketPairBus(can.BusABC):
@@ -79,6 +87,7 @@ class SocketPairBus(can.BusABC):
         self._send_lock = threading.Lock()
         self._closed = False
         self._backlog: collections.deque[bytes] = collections.deque()  # rest of a batch
+        self._cork = threading.local()  # .frames: this thread's frames held by `corked()`
         self.channel_info = f"socketpair fd {sock.fileno()}"
         super().__init__(channel=channel, **kwargs)
 
@@ -100,11 +109,35 @@ class SocketPairBus(can.BusABC):
             | (_ERROR if msg.is_error_frame else 0)
         )
         frame = _FRAME.pack(msg.arbitration_id, flags, msg.dlc, data)
+        held = getattr(self._cork, "frames", None)
+        if held is not None:
+            held.append(frame)
+            return
         try:
             with self._send_lock:
                 self._sock.send(frame)
         except OSError as err:
             raise can.CanOperationError(f"SocketPairBus: send failed: {err}") from err
+
+    @contextlib.contextmanager
+    def corked(self) -> Iterator[None]:
+        """The frames this thread sends inside the block go out at its end, in one datagram
+        (per MAX_BATCH frames), in order: e.g. a simulator's answers to one SYNC, so that the
+        other end reads them with one system call. Other threads' frames are not held."""
+        if getattr(self._cork, "frames", None) is not None:  # nested: the outer block sends
+            yield
+            return
+        held: list[bytes] = []
+        self._cork.frames = held
+        try:
+            yield
+        finally:
+            self._cork.frames = None
+            if held:
+                try:
+                    self.send_frames(held)
+                except OSError as err:
+                    raise can.CanOperationError(f"SocketPairBus: send failed: {err}") from err
 
     def send_frames(self, frames: list[bytes]) -> None:
         """Already packed frames (`FRAME`, 14 bytes each) in as few datagrams as MAX_BATCH

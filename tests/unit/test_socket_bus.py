@@ -7,7 +7,7 @@ import socket
 import can
 import pytest
 
-from hw.socket_bus import SocketPairBus, socket_pair
+from hw.socket_bus import FRAME, SocketPairBus, corked, socket_pair
 
 
 @pytest.fixture
@@ -108,3 +108,43 @@ def test_works_under_a_notifier(ends: tuple[SocketPairBus, SocketPairBus]) -> No
         assert ids == [0x180 + i for i in range(10)]
     finally:
         notifier.stop()
+
+
+def test_a_corked_block_sends_one_datagram_read_frame_by_frame() -> None:
+    a, b = socket_pair()
+    bus = SocketPairBus(sock=a)
+    try:
+        with corked(bus):
+            for i in range(3):
+                bus.send(can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False))
+            b.setblocking(False)
+            with pytest.raises(BlockingIOError):  # held until the block ends
+                b.recv(1024)
+        datagram = b.recv(1024)
+        assert len(datagram) == 3 * FRAME.size
+        b.setblocking(True)
+        other = SocketPairBus(sock=b)
+        with corked(bus):
+            for i in range(3):
+                bus.send(can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False))
+        got = [other.recv(1.0) for _ in range(3)]
+        assert [(m.arbitration_id, bytes(m.data)) for m in got if m] == [
+            (0x181, b"\0"),
+            (0x182, b"\1"),
+            (0x183, b"\2"),
+        ]
+        other.shutdown()
+    finally:
+        bus.shutdown()
+
+
+def test_corked_changes_nothing_on_another_bus() -> None:
+    bus = can.Bus(interface="virtual", channel="corked-other")
+    reader = can.Bus(interface="virtual", channel="corked-other")
+    try:
+        with corked(bus):
+            bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+            assert reader.recv(1.0) is not None  # sent at once
+    finally:
+        bus.shutdown()
+        reader.shutdown()
