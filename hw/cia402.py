@@ -40,6 +40,17 @@ _MOTOR_STATE = {
     c.Cia402State.UNKNOWN: MotorState.UNKNOWN,
 }
 _POLL_S = 0.001
+#: statusword -> (CiA 402 state, MotorState), filled as statuswords come (at most 65536): the
+#: receive thread decodes each statusword once, and feedback() copies a list (no enum hashing).
+_DECODED_SW: dict[int, tuple[c.Cia402State, MotorState]] = {}
+
+
+def _decode_statusword(sw: int) -> tuple[c.Cia402State, MotorState]:
+    decoded = _DECODED_SW.get(sw)
+    if decoded is None:
+        state = c.state_from_statusword(sw)
+        decoded = _DECODED_SW[sw] = (state, _MOTOR_STATE.get(state, MotorState.DISABLED))
+    return decoded
 #: Heartbeat states (toggle bit masked): boot-up, stopped, operational, pre-operational.
 _NMT_STATE_BYTES = frozenset({0x00, 0x04, 0x05, 0x7F})
 _EMCY_LOG_LEN = 512
@@ -120,6 +131,7 @@ class Cia402Protocol(DriveProtocol):
         self._status_count_mv = memoryview(self._status_count)
         self._statusword = [0] * n
         self._state = [c.Cia402State.UNKNOWN] * n
+        self._motor_state_of = [MotorState.UNKNOWN] * n  # _MOTOR_STATE of _state, kept along
         self._nmt = [c.NmtState.UNKNOWN] * n
         self._faults: list[Fault] = []
         self._emcy: collections.deque[EmcyRecord] = collections.deque(maxlen=_EMCY_LOG_LEN)
@@ -263,7 +275,7 @@ class Cia402Protocol(DriveProtocol):
         (sw,) = c.TPDO2.unpack_from(data)
         with self._lock:
             self._statusword[i] = sw
-            self._state[i] = c.state_from_statusword(sw)
+            self._state[i], self._motor_state_of[i] = _decode_statusword(sw)
             self._status_count_mv[i] += 1
 
     def _on_heartbeat(self, i: int, state: int) -> None:
@@ -325,7 +337,7 @@ class Cia402Protocol(DriveProtocol):
 
     def _motor_states(self) -> tuple[MotorState, ...]:
         """Each motor's state as the protocol decodes it (called with the lock held)."""
-        return tuple(_MOTOR_STATE.get(s, MotorState.DISABLED) for s in self._state)
+        return tuple(self._motor_state_of)
 
     def feedback(self) -> Feedback:
         with self._lock:
@@ -378,6 +390,7 @@ class Cia402Protocol(DriveProtocol):
             self._enable(i, deadline)
         with self._lock:
             self._state = [c.Cia402State.UNKNOWN] * len(self.motors)
+            self._motor_state_of = [MotorState.UNKNOWN] * len(self.motors)
         self._watching = True
 
     def recover(self, deadline: float) -> None:
@@ -405,6 +418,7 @@ class Cia402Protocol(DriveProtocol):
             self._enable(i, deadline)
         with self._lock:
             self._state = [c.Cia402State.UNKNOWN] * len(self.motors)
+            self._motor_state_of = [MotorState.UNKNOWN] * len(self.motors)
         self._watching = True
 
     def shutdown(self, deadline: float) -> None:
