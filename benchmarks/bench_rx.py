@@ -29,15 +29,16 @@ import can
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hw import cia402_codec as c  # noqa: E402
-from hw.cia402 import Cia402Protocol  # noqa: E402
-from hw.config import DEFAULT_CONFIG_PATH, load_hw_config  # noqa: E402
-from hw.frame_io import ReceiveThread  # noqa: E402
-from hw.socket_bus import SocketPairBus, corked, socket_pair  # noqa: E402
+from hw import cia402_codec as c
+from hw.cia402 import Cia402Protocol
+from hw.config import DEFAULT_CONFIG_PATH, load_hw_config
+from hw.frame_io import ReceiveThread
+from hw.socket_bus import SocketPairBus, corked, socket_pair
 
 
-def drives(bus: SocketPairBus, nodes: list[int], rate: float, seconds: float, gap_s: float,
-           cork: bool) -> None:
+def drives(
+    bus: SocketPairBus, nodes: list[int], rate: float, seconds: float, gap_s: float, cork: bool
+) -> None:
     """The child: bursts of TPDOs every cycle, heartbeats every 100 ms."""
     period, t0 = 1.0 / rate, time.monotonic()
     next_hb, k = t0, 0
@@ -55,8 +56,9 @@ def drives(bus: SocketPairBus, nodes: list[int], rate: float, seconds: float, ga
                         pass
         if time.monotonic() >= next_hb:
             for node in nodes:
-                bus.send(can.Message(arbitration_id=0x700 + node, data=b"\x05",
-                                     is_extended_id=False))
+                bus.send(
+                    can.Message(arbitration_id=0x700 + node, data=b"\x05", is_extended_id=False)
+                )
             next_hb += 0.1
         time.sleep(max(0.0, t0 + (k + 1) * period - time.monotonic()))
 

@@ -17,7 +17,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import can
 import canopen
@@ -51,6 +51,8 @@ def _decode_statusword(sw: int) -> tuple[c.Cia402State, MotorState]:
         state = c.state_from_statusword(sw)
         decoded = _DECODED_SW[sw] = (state, _MOTOR_STATE.get(state, MotorState.DISABLED))
     return decoded
+
+
 #: Heartbeat states (toggle bit masked): boot-up, stopped, operational, pre-operational.
 _NMT_STATE_BYTES = frozenset({0x00, 0x04, 0x05, 0x7F})
 _EMCY_LOG_LEN = 512
@@ -123,12 +125,13 @@ class Cia402Protocol(DriveProtocol):
         self._pos_time, self._hb_time = self._times
         # The receive thread writes single elements through memoryviews of those rows
         # (a fraction of numpy's per-element cost); readers copy the arrays under the lock.
-        self._pos_mv = memoryview(self._pos)
-        self._vel_mv = memoryview(self._vel)
-        self._raw_pos_mv = memoryview(self._raw_pos)
-        self._pos_time_mv = memoryview(self._pos_time)
-        self._pos_count_mv = memoryview(self._pos_count)
-        self._status_count_mv = memoryview(self._status_count)
+        # (ndarray.data: the array's own buffer as a memoryview; ints, floats for the times)
+        self._pos_mv = self._pos.data
+        self._vel_mv = self._vel.data
+        self._raw_pos_mv = self._raw_pos.data
+        self._pos_time_mv: Any = self._pos_time.data  # float items (typeshed: ints only)
+        self._pos_count_mv = self._pos_count.data
+        self._status_count_mv = self._status_count.data
         self._statusword = [0] * n
         self._state = [c.Cia402State.UNKNOWN] * n
         self._motor_state_of = [MotorState.UNKNOWN] * n  # _MOTOR_STATE of _state, kept along
@@ -180,7 +183,7 @@ class Cia402Protocol(DriveProtocol):
         if why is not None:
             self._count_malformed(cob, data, why)
             return
-        self.network.notify(cob, data, msg.timestamp)
+        self.network.notify(cob, bytearray(data), msg.timestamp)
 
     def receive_frame(self, cob_id: int, data: bytes, timestamp: float) -> None:
         """A plain data frame: the cyclic TPDOs straight to their hook, everything else
@@ -193,7 +196,7 @@ class Cia402Protocol(DriveProtocol):
         if why is not None:
             self._count_malformed(cob_id, data, why)
             return
-        self.network.notify(cob_id, data, timestamp)
+        self.network.notify(cob_id, bytearray(data), timestamp)
 
     def _malformed(self, cob: int, extended: bool, data: bytes) -> str | None:
         """Why a frame may not reach canopen's handlers (None: it may).

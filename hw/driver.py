@@ -27,8 +27,8 @@ from numpy.typing import ArrayLike
 
 from hw import cia402_codec
 from hw.bus import describe_error_frame, health_from_error_frame, open_bus
-from hw.frame_io import ReceiveThread, batch_sender, raw_sender
 from hw.config import HwConfig, MotorKind
+from hw.frame_io import ReceiveThread, batch_sender, raw_sender
 from hw.protocol import ClockFn, DriveProtocol, Feedback, make_protocol
 from hw.types import (
     BusHealth,
@@ -466,9 +466,7 @@ class UndercarriageDriver:
                 ):
                     fb = self._protocol.feedback()
                     answered = self._answered(fb)
-                self._missed = np.where(
-                    answered, 0, np.where(late, self._missed + 1, self._missed)
-                )
+                self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
                 self._any_missed = bool(self._missed.any())
         hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
         operational = self._state is DriveChainState.OPERATIONAL

@@ -79,9 +79,7 @@ class ElmoProtocol(Cia402Protocol):
         self._mf: list[int | None] = [None] * n
         self._mf_wanted: set[int] = set()
         self._motor_state = [MotorState.UNKNOWN] * n
-        self._replies: list[dict[tuple[str, int], tuple[int, bytes]]] = [
-            {} for _ in range(n)
-        ]
+        self._replies: list[dict[tuple[str, int], tuple[int, bytes]]] = [{} for _ in range(n)]
         self._reply_seq = 0
         self._last_error: list[e.InterpreterFrame | None] = [None] * n
         self._booted = [False] * n

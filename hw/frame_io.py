@@ -13,8 +13,8 @@ two buses whose socket is at hand the driver reads and writes the frames itself:
 `ReceiveThread` reads the socket with one blocking recv() per datagram (SO_RCVTIMEO bounds
 the wait, so that the thread sees `stop()`): no select() and no exception per wake-up, and a
 frame already queued costs one system call. A SocketPairBus datagram may carry a batch of
-frames (`SocketPairBus.send_frames`). A plain data frame (11-bit identifier, no flag) goes to `on_frame(cob_id, data,
-timestamp)` as bytes; every other frame (error, remote, 29-bit: rare) is built into a
+frames (`SocketPairBus.send_frames`). A plain data frame (11-bit identifier, no flag) goes
+to `on_frame(cob_id, data, timestamp)` as bytes; every other frame (error, remote, 29-bit: rare) is built into a
 `can.Message` for `on_message`, the checked path. Every other bus type (python-can's virtual
 bus in the tests, vendor interfaces) is read with `bus.recv()` and goes to `on_message`.
 
@@ -56,6 +56,7 @@ class RxCounters(Protocol):
     rx_frames: int
     rx_bits: int
 
+
 #: struct can_frame (linux/can.h): can_id (u32, host order), len (u8), 2 bytes pad, len8_dlc
 #: (u8; python-can writes the DLC there, the kernel reads it only in CC_LEN8_DLC mode), data[8].
 CAN_FRAME = struct.Struct("=IB2xB8s")
@@ -75,11 +76,11 @@ def _socketcan_bus_class() -> type | None:
         from can.interfaces.socketcan import SocketcanBus
     except ImportError:  # pragma: no cover - python-can always ships it (Linux only in use)
         return None
-    return SocketcanBus  # type: ignore[no-any-return]
+    return SocketcanBus
 
 
 def raw_kind(bus: can.BusABC) -> str | None:
-    """"socketpair" or "socketcan" when the driver may read and write `bus`'s socket itself,
+    """ "socketpair" or "socketcan" when the driver may read and write `bus`'s socket itself,
     else None (the python-can path). Only these exact classes (a subclass or a wrapper may
     change what send/recv do), SocketCAN only for classic CAN without software filters."""
     if type(bus) is SocketPairBus:
@@ -190,7 +191,7 @@ def _set_receive_timeout(sock: socket.socket, seconds: float) -> None:
     sock.setsockopt(
         socket.SOL_SOCKET,
         socket.SO_RCVTIMEO,
-        struct.pack("@ll", whole, int(round((seconds - whole) * 1e6))),
+        struct.pack("@ll", whole, round((seconds - whole) * 1e6)),
     )
 
 
@@ -348,4 +349,3 @@ class ReceiveThread:
             if not self._running:
                 return
             msg = self.bus.recv(0)
-

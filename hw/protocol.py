@@ -75,9 +75,7 @@ class DriveProtocol(abc.ABC):
         error frame): the same as `receive` of that frame. A protocol may override it with a
         cheaper path for its cyclic frames (`hw.cia402.Cia402Protocol` does)."""
         self.receive(
-            can.Message(
-                timestamp=timestamp, arbitration_id=cob_id, data=data, is_extended_id=False
-            )
+            can.Message(timestamp=timestamp, arbitration_id=cob_id, data=data, is_extended_id=False)
         )
 
     @abc.abstractmethod

@@ -116,7 +116,9 @@ def test_a_corked_block_sends_one_datagram_read_frame_by_frame() -> None:
     try:
         with corked(bus):
             for i in range(3):
-                bus.send(can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False))
+                bus.send(
+                    can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False)
+                )
             b.setblocking(False)
             with pytest.raises(BlockingIOError):  # held until the block ends
                 b.recv(1024)
@@ -126,7 +128,9 @@ def test_a_corked_block_sends_one_datagram_read_frame_by_frame() -> None:
         other = SocketPairBus(sock=b)
         with corked(bus):
             for i in range(3):
-                bus.send(can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False))
+                bus.send(
+                    can.Message(arbitration_id=0x181 + i, data=bytes([i]), is_extended_id=False)
+                )
         got = [other.recv(1.0) for _ in range(3)]
         assert [(m.arbitration_id, bytes(m.data)) for m in got if m] == [
             (0x181, b"\0"),
