@@ -14,9 +14,10 @@ two buses whose socket is at hand the driver reads and writes the frames itself:
 the wait, so that the thread sees `stop()`): no select() and no exception per wake-up, and a
 frame already queued costs one system call. A SocketPairBus datagram may carry a batch of
 frames (`SocketPairBus.send_frames`). A plain data frame (11-bit identifier, no flag) goes
-to `on_frame(cob_id, data, timestamp)` as bytes; every other frame (error, remote, 29-bit: rare) is built into a
-`can.Message` for `on_message`, the checked path. Every other bus type (python-can's virtual
-bus in the tests, vendor interfaces) is read with `bus.recv()` and goes to `on_message`.
+to `on_frame(cob_id, data, timestamp)` as bytes; every other frame (error, remote, 29-bit:
+rare) is built into a `can.Message` for `on_message`, the checked path. Every other bus type
+(python-can's virtual bus in the tests, vendor interfaces) is read with `bus.recv()` and goes
+to `on_message`.
 
 Failures keep their old meaning: a bus that fails (`can.CanError`, `OSError`, the other end
 of a socket pair closed, a datagram of the wrong size) goes to `on_failure` (the driver
