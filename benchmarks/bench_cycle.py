@@ -130,6 +130,8 @@ def instrument(service: Any, timer: StageTimer) -> None:
     p = d._protocol
     patch_attr(timer, p, "write_setpoints", "CAN: RPDO encode + send")
     patch_attr(timer, p, "sync", "CAN: SYNC + heartbeat send")
+    if hasattr(d, "_flush"):  # SocketPairBus: the cycle's frames leave in one datagram here
+        patch_attr(timer, d, "_flush", "CAN: cycle's frames to the socket")
     c = service.controller
     patch_attr(timer, c, "step", "controller: glue + checks")
     patch_attr(timer, c.controller, "step", "controller: PPF step")
