@@ -302,3 +302,34 @@ def test_a_malformed_frame_through_the_raw_reader_is_counted_and_dropped(
         thread.stop()
     assert proto.malformed_frames == 2  # the bad state, the 29-bit identifier
     assert proto.feedback().heartbeat_count.tolist() == [0, 1, 0, 0, 0, 0, 0, 0]
+
+
+def test_the_socketcan_reader_on_a_socket_carrying_can_frames() -> None:
+    """The SocketCAN read path on a real socket: a python-can SocketcanBus object (not opened:
+    no SocketCAN here) whose socket is one end of a datagram pair carrying struct can_frame
+    bytes as python-can builds them."""
+    from can.interfaces.socketcan import SocketcanBus
+
+    ours, theirs = socket_pair()
+    bus = object.__new__(SocketcanBus)
+    bus.socket = ours
+    bus._can_protocol = can.CanProtocol.CAN_20
+    bus._filters = None
+    assert raw_kind(bus) == "socketcan"
+    got = Collector()
+    thread = got.thread(bus).start()
+    try:
+        for msg in FRAMES:
+            theirs.send(build_can_frame(msg))
+        got.wait(len(FRAMES))
+        send = raw_sender(bus)
+        assert send is not None
+        send(0x201, b"\x0f\0\x10\x27\0\0")
+        assert theirs.recv(64) == build_can_frame(
+            can.Message(arbitration_id=0x201, data=b"\x0f\0\x10\x27\0\0", is_extended_id=False)
+        )
+    finally:
+        thread.stop()
+        ours.close()
+        theirs.close()
+    assert got.got == [_fields(m) for m in FRAMES]
