@@ -14,9 +14,9 @@ exclusive: a stage nested in another (the PPF step inside the controller) is sub
 its parent. "cycle glue" is what the cycle spends outside every wrapped stage. The timer
 itself costs about 2 x 0.3 us per wrapped call; the "timer overhead" line estimates it.
 
-The CAN receive thread (python-can Notifier: TPDO / heartbeat decode) is a separate thread
-of the service process and is not in the table; the whole process's CPU per cycle is printed
-below it.
+The CAN receive thread (ppf-can-rx, hw/frame_io.py: TPDO / heartbeat decode) is a separate
+thread of the service process and is not in the table; the whole process's CPU per cycle is
+printed below it.
 
     .venv/bin/python benchmarks/bench_cycle.py [--rate 200] [--seconds 10] [--cprofile 25]
         [--virtual] [--subscribe]
@@ -130,6 +130,8 @@ def instrument(service: Any, timer: StageTimer) -> None:
     p = d._protocol
     patch_attr(timer, p, "write_setpoints", "CAN: RPDO encode + send")
     patch_attr(timer, p, "sync", "CAN: SYNC + heartbeat send")
+    if hasattr(d, "_flush"):  # SocketPairBus: the cycle's frames leave in one datagram here
+        patch_attr(timer, d, "_flush", "CAN: cycle's frames to the socket")
     c = service.controller
     patch_attr(timer, c, "step", "controller: glue + checks")
     patch_attr(timer, c.controller, "step", "controller: PPF step")

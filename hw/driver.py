@@ -18,6 +18,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
@@ -27,6 +28,7 @@ from numpy.typing import ArrayLike
 from hw import cia402_codec
 from hw.bus import describe_error_frame, health_from_error_frame, open_bus
 from hw.config import HwConfig, MotorKind
+from hw.frame_io import ReceiveThread, batch_sender, raw_sender
 from hw.protocol import ClockFn, DriveProtocol, Feedback, make_protocol
 from hw.types import (
     BusHealth,
@@ -77,22 +79,6 @@ class TrafficStats:
     clipped_setpoints: int = 0
 
 
-class _Listener(can.Listener):
-    def __init__(self, driver: UndercarriageDriver):
-        self._driver = driver
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._driver._on_message(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        if isinstance(exc, can.CanError | OSError):  # the bus failed, not our code
-            self._driver._on_receive_failure(exc)
-            time.sleep(0.05)  # python-can retries at once: do not spin on a dead bus
-            return
-        self._driver._store_background_error(exc)
-        raise NotImplementedError  # not handled: the receive thread ends, cycle() re-raises
-
-
 class UndercarriageDriver:
     """The drive chain of the undercarriage on one CAN bus (protocol from the configuration).
 
@@ -116,7 +102,11 @@ class UndercarriageDriver:
         self._clock = clock
         self._lock = threading.RLock()  # the service side: cycle, start, reset, stop
         self._rx_lock = threading.Lock()  # what the receive thread hands over (never waits long)
-        self._notifier: can.Notifier | None = None
+        self._receiver: ReceiveThread | None = None
+        self._raw_send: Callable[[int, bytes], None] | None = None
+        # SocketPairBus: the cycle's frames (set points, SYNC, heartbeat) in one datagram
+        self._send_batch: Callable[[list[tuple[int, bytes]]], None] | None = None
+        self._batch: list[tuple[int, bytes]] | None = None
         self._state = DriveChainState.STOPPED
         self._protocol: DriveProtocol = make_protocol(config, self._send, clock)
         self._motors = config.drives.motors
@@ -133,6 +123,12 @@ class UndercarriageDriver:
         self._frames: dict[int, can.Message] = {}
         self._loop_thread: int | None = None
         self._vmax = np.array([mc.max_velocity for mc in self._motors])
+        # the set point scaling in plain floats (8 values: cheaper than numpy's calls)
+        self._scale_cpr = list(
+            zip(self._scale.tolist(), self._cpr.tolist(), self._vmax.tolist(), strict=True)
+        )
+        self._setpoint_limits = [int(v) for v in self._vmax.tolist()]
+        self._any_missed = False
         self._hb_timeout = np.array([mc.heartbeat_timeout_ms / 1000.0 for mc in self._motors])
         self._active: dict[tuple[int | None, FaultCause], Fault] = {}
         self._fault_log: deque[Fault] = deque(maxlen=_FAULT_LOG_LEN)
@@ -155,6 +151,23 @@ class UndercarriageDriver:
         bus = self._bus
         if bus is None:
             raise BusError(f"{self.config.bus.spec}: not open")
+        batch = self._batch
+        if batch is not None and threading.get_ident() == self._loop_thread:
+            batch.append((cob_id, data))  # sent by _send_cycle, after the SYNC
+            self.stats.tx_frames += 1
+            self.stats.tx_bits += _FRAME_BITS[len(data)]
+            return
+        raw = self._raw_send
+        if raw is not None:  # SocketPairBus / SocketCAN: the frame's bytes onto the socket
+            try:
+                raw(cob_id, data)
+            except OSError as err:
+                raise BusError(
+                    f"{self.config.bus.spec}: send of 0x{cob_id:03X} failed: {err}"
+                ) from err
+            self.stats.tx_frames += 1
+            self.stats.tx_bits += _FRAME_BITS[len(data)]
+            return
         if threading.get_ident() == self._loop_thread:
             # The cycle's frames (set points, SYNC, heartbeat) reuse one Message per COB-ID:
             # python-can buses serialise (or copy, the virtual bus) a frame inside send().
@@ -176,12 +189,11 @@ class UndercarriageDriver:
 
     # ------------------------------------------------------------------ the receive seam
     def _on_message(self, msg: can.Message) -> None:
+        """A frame as a can.Message (the receive thread counted it in `stats`)."""
         try:
             if msg.is_error_frame:
                 self._on_error_frame(msg)
                 return
-            self.stats.rx_frames += 1
-            self.stats.rx_bits += _FRAME_BITS[min(msg.dlc, 8)]
             self._protocol.receive(msg)
         except Exception as exc:  # stored, re-raised by the next cycle()
             self._store_background_error(exc)
@@ -226,8 +238,17 @@ class UndercarriageDriver:
             try:
                 if self._bus is None:
                     self._bus = open_bus(self.config.bus)
-                if self._notifier is None:
-                    self._notifier = can.Notifier(self._bus, [_Listener(self)], timeout=0.1)
+                if self._receiver is None:
+                    self._receiver = ReceiveThread(
+                        self._bus,
+                        on_frame=self._protocol.receive_frame,
+                        on_message=self._on_message,
+                        on_failure=self._on_receive_failure,
+                        on_bug=self._store_background_error,
+                        stats=self.stats,
+                    ).start()
+                self._raw_send = raw_sender(self._bus)
+                self._send_batch = batch_sender(self._bus)
                 self._protocol.start(self._clock() + timeout_s)
             except BaseException:
                 self._state = DriveChainState.STOPPED
@@ -248,6 +269,7 @@ class UndercarriageDriver:
         self._watch_since = self._clock()
         self._synced = False
         self._missed[:] = 0
+        self._any_missed = False
         self._status_count_at_arm = fb.status_count.copy()
         self._hb_count_at_arm = fb.heartbeat_count.copy()
         self._protocol.drain_faults()
@@ -265,14 +287,7 @@ class UndercarriageDriver:
         `state` and `faults()`. Raises ValueError for bad set points, DriveError before
         `start()`, and re-raises an exception from the receive thread.
         """
-        wheel = _setpoints(steer_rate, drive_rate, self._m)
-        # motor = wheel * (sign * gear), counts = rint(motor * cpr): as MotorScaling rounds it
-        counts = np.rint(wheel * self._scale * self._cpr)
-        clipped = np.abs(counts) > self._vmax
-        if clipped.any():
-            self.stats.clipped_setpoints += int(clipped.sum())
-            counts = np.clip(counts, -self._vmax, self._vmax)
-        velocity = counts.astype(np.int64)
+        velocity = self._counts(steer_rate, drive_rate)
         with self._lock:
             self._raise_background_error()
             if self._state in (DriveChainState.STOPPED, DriveChainState.STARTING):
@@ -281,16 +296,81 @@ class UndercarriageDriver:
             self._supervise(now)
             self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
 
+    def _counts(self, steer_rate: ArrayLike, drive_rate: ArrayLike) -> np.ndarray:
+        """(2M,) int64 set points (counts/s) of the motors, clipped to max_velocity; a
+        ValueError (nothing sent) for a wrong shape or a value that is not finite.
+
+        motor = wheel * (sign * gear), counts = rint(motor * cpr) as MotorScaling rounds it,
+        in plain floats: the same IEEE operations as numpy's, and Python's round() is also
+        round-half-even; it raises for NaN and inf, so the finite check costs nothing.
+        """
+        m = self._m
+        if (
+            type(steer_rate) is np.ndarray
+            and type(drive_rate) is np.ndarray
+            and steer_rate.shape == (m,)
+            and drive_rate.shape == (m,)
+            and steer_rate.dtype == np.float64
+            and drive_rate.dtype == np.float64
+        ):
+            wheel = steer_rate.tolist() + drive_rate.tolist()
+        else:
+            wheel = _setpoints(steer_rate, drive_rate, m).tolist()
+        counts = []
+        clipped = 0
+        try:
+            for w, (scale, cpr, vmax), limit in zip(
+                wheel, self._scale_cpr, self._setpoint_limits, strict=True
+            ):
+                k = round(w * scale * cpr)
+                if k > vmax or k < -vmax:
+                    clipped += 1
+                    k = limit if k > 0 else -limit
+                counts.append(k)
+        except (ValueError, OverflowError):  # NaN or inf (the check names it), or a huge value
+            return self._counts_numpy(_setpoints(steer_rate, drive_rate, m))
+        if clipped:
+            self.stats.clipped_setpoints += clipped
+        return np.array(counts, dtype=np.int64)
+
+    def _counts_numpy(self, wheel: np.ndarray) -> np.ndarray:
+        """`_counts` for finite set points whose counts overflow a float (then clipped)."""
+        counts = np.rint(wheel * self._scale * self._cpr)
+        clipped = np.abs(counts) > self._vmax
+        if clipped.any():
+            self.stats.clipped_setpoints += int(clipped.sum())
+            counts = np.clip(counts, -self._vmax, self._vmax)
+        return counts.astype(np.int64)
+
     def _send_cycle(self, velocity: np.ndarray, enable: bool, now: float) -> None:
         self._pos_count_at_sync, self._status_count_at_sync = self._protocol.answer_counts()
         self._sync_time = now
+        send_batch = self._send_batch
+        if send_batch is not None and threading.get_ident() == self._loop_thread:
+            self._batch = []
         try:
             self._protocol.write_setpoints(velocity, enable)
             self._protocol.sync()
+            if self._batch:
+                frames, self._batch = self._batch, None
+                self._flush(frames)
         except BusError as err:
             self._add_faults([Fault(None, None, FaultCause.BUS_ERROR, str(err), now)])
+        finally:
+            self._batch = None
         self._synced = True
         self.stats.cycles += 1
+
+    def _flush(self, frames: list[tuple[int, bytes]]) -> None:
+        send_batch = self._send_batch
+        if send_batch is None or self._bus is None:
+            raise BusError(f"{self.config.bus.spec}: not open")
+        try:
+            send_batch(frames)
+        except OSError as err:
+            raise BusError(
+                f"{self.config.bus.spec}: send of {len(frames)} frames failed: {err}"
+            ) from err
 
     def stop_all(self) -> None:
         """Command every motor to stop together (quick stop), now; stays HALTED until
@@ -344,9 +424,10 @@ class UndercarriageDriver:
             self._close_bus()
 
     def _close_bus(self) -> None:
-        if self._notifier is not None:
-            self._notifier.stop()
-            self._notifier = None
+        self._raw_send = self._send_batch = None
+        if self._receiver is not None:
+            self._receiver.stop()
+            self._receiver = None
         if self._own_bus and self._bus is not None:
             self._bus.shutdown()
             self._bus = None
@@ -360,27 +441,33 @@ class UndercarriageDriver:
     def _supervise(self, now: float) -> None:
         fb = self._protocol.feedback()
         found = self._protocol.drain_faults()
-        with self._rx_lock:
-            found += self._pending
-            self._pending = []
+        if self._pending:  # (read without the lock: a list's truth is atomic)
+            with self._rx_lock:
+                found += self._pending
+                self._pending = []
         pdo_max = self.config.drives.pdo_max_missed
         if self._synced:
             # an answer is missing once pdo_answer_timeout_ms passed since its SYNC; a cycle
             # that comes sooner (a loop catching up) judges nothing
             late = now - self._sync_time >= self._answer_timeout
             answered = self._answered(fb)
-            # Answers missing: before calling it a fault, yield briefly once; on a loaded
-            # machine this process' receive thread (or an in-process simulator) may simply
-            # not have run since the SYNC. Costs nothing when every drive answered.
-            if (
-                late
-                and not answered.all()
-                and self._state is not DriveChainState.FAULT
-                and self.wait_for_feedback(_STALL_GRACE_S)
-            ):
-                fb = self._protocol.feedback()
-                answered = self._answered(fb)
-            self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
+            if answered.all():  # the healthy cycle: nothing missed
+                if self._any_missed:
+                    self._missed[:] = 0
+                    self._any_missed = False
+            else:
+                # Answers missing: before calling it a fault, yield briefly once; on a loaded
+                # machine this process' receive thread (or an in-process simulator) may
+                # simply not have run since the SYNC.
+                if (
+                    late
+                    and self._state is not DriveChainState.FAULT
+                    and self.wait_for_feedback(_STALL_GRACE_S)
+                ):
+                    fb = self._protocol.feedback()
+                    answered = self._answered(fb)
+                self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
+                self._any_missed = bool(self._missed.any())
         hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
         operational = self._state is DriveChainState.OPERATIONAL
         if not self._all_well(fb, hb_age, pdo_max, operational):
@@ -400,13 +487,14 @@ class UndercarriageDriver:
         no missed answers or heartbeats over the limits, every drive that sent a heartbeat in
         NMT operational, every drive that reported a state in ENABLED (or, outside operation,
         none in FAULT)."""
-        if (self._missed >= pdo_max).any() or (hb_age > self._hb_timeout).any():
+        if self._any_missed and (self._missed >= pdo_max).any():  # pdo_max >= 1
             return False
-        if not all(fb.comm_ok):
+        if (hb_age > self._hb_timeout).any() or False in fb.comm_ok:
             return False
+        states = fb.motor_state
         if operational:
-            return all(st is MotorState.ENABLED for st in fb.motor_state)
-        return all(st is not MotorState.FAULT for st in fb.motor_state)
+            return states.count(MotorState.ENABLED) == len(states)
+        return MotorState.FAULT not in states
 
     def _find_motor_faults(
         self,

@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import struct
 import time
 from collections.abc import Callable
 
@@ -52,10 +53,19 @@ PX_ECHO_TIMEOUT_S = 3.0
 #: TPDO1 mapping: position actual (i32), velocity sensor actual (i32).
 TPDO1_MAPPING = ((c.POSITION_ACTUAL, 0, 32), (e.VELOCITY_SENSOR_ACTUAL, 0, 32))
 _BG = e.pack_execute("BG")
+_SR_QUERY = e.pack_query("SR")
+_MF_QUERY = e.pack_query("MF")
+#: JV[0] = value, packed without pack_set's checks (the driver's counts are int32-clipped
+#: by max_velocity); the same bytes as e.pack_set("JV", value).
+_JV = struct.Struct("<2sHi")
 
 
 class ElmoProtocol(Cia402Protocol):
     """Elmo Harmonica velocity control of all motors; see `hw.protocol.DriveProtocol`."""
+
+    #: TPDO1 (position and velocity) is also the drive's status answer to the SYNC: whether
+    #: or not the drive echoes set commands, the answer to every SYNC is supervised.
+    TPDO1_ANSWERS_STATUS = True
 
     def __init__(self, config: HwConfig, send: SendFn, clock: ClockFn = time.monotonic):
         if config.drives.elmo is None:
@@ -69,9 +79,7 @@ class ElmoProtocol(Cia402Protocol):
         self._mf: list[int | None] = [None] * n
         self._mf_wanted: set[int] = set()
         self._motor_state = [MotorState.UNKNOWN] * n
-        self._replies: list[dict[tuple[str, int], tuple[int, e.InterpreterFrame]]] = [
-            {} for _ in range(n)
-        ]
+        self._replies: list[dict[tuple[str, int], tuple[int, bytes]]] = [{} for _ in range(n)]
         self._reply_seq = 0
         self._last_error: list[e.InterpreterFrame | None] = [None] * n
         self._booted = [False] * n
@@ -98,20 +106,25 @@ class ElmoProtocol(Cia402Protocol):
 
     # ------------------------------------------------------------------ receive
     def _on_tpdo2(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
+        data = bytes(data)
         try:
-            frame = e.decode(bytes(data))
+            command, index, value, error = e.split(data)
         except ValueError as err:
-            self._count_malformed(can_id, bytes(data), str(err))
+            self._count_malformed(can_id, data, str(err))
             return
+        # a reply is kept as its bytes (decoded when read, `_reply`): most are echoes of the
+        # cycle's JV and BG that nobody reads
+        frame: e.InterpreterFrame | None = None
         with self._lock:
             self._reply_seq += 1
-            self._replies[i][(frame.command, frame.index)] = (self._reply_seq, frame)
-            self._status_count[i] += 1
-            if frame.error:
+            self._replies[i][(command, index)] = (self._reply_seq, data)
+            self._status_count_mv[i] += 1
+            if error:
+                frame = e.InterpreterFrame(command, index, value, error)
                 self.interpreter_errors += 1
                 self._last_error[i] = frame
-            elif frame.command == "SR" and frame.value is not None:
-                sr = e.decode_sr(frame.value)
+            elif command == "SR" and value is not None:
+                sr = e.decode_sr(value)
                 self._sr[i] = sr
                 if sr.failure_latched and self._mf[i] is None:
                     self._mf_wanted.add(i)  # FAULT once MF tells which failure
@@ -119,22 +132,21 @@ class ElmoProtocol(Cia402Protocol):
                     self._motor_state[i] = e.motor_state(sr)
                 if not sr.failure_latched:
                     self._mf[i] = None
-            elif frame.command == "MF" and frame.value is not None:
-                self._mf[i] = frame.value
+            elif command == "MF" and value is not None:
+                self._mf[i] = value
                 self._mf_wanted.discard(i)
                 sr_now = self._sr[i]
                 if sr_now is not None:
                     self._motor_state[i] = e.motor_state(sr_now)
-        if frame.error:
+        if frame is not None:
             logger.warning("%s: %s", self._who(i), frame)
 
-    def _on_tpdo1(self, i: int, can_id: int, data: bytes, timestamp: float) -> None:
-        """Position and velocity; also the drive's status answer to the SYNC (whether or not
-        the drive echoes set commands, the answer to every SYNC is supervised)."""
-        super()._on_tpdo1(i, can_id, data, timestamp)
-        if len(data) >= c.TPDO1.size:
-            with self._lock:
-                self._status_count[i] += 1
+    def _reply(self, i: int, command: str, index: int) -> tuple[int, e.InterpreterFrame] | None:
+        """Motor i's latest reply to (command, index): (reply number, frame); lock held."""
+        got = self._replies[i].get((command, index))
+        if got is None:
+            return None
+        return got[0], e.decode(got[1])
 
     def _on_heartbeat(self, i: int, state: int) -> None:
         super()._on_heartbeat(i, state)
@@ -146,8 +158,13 @@ class ElmoProtocol(Cia402Protocol):
     def write_setpoints(self, velocity: IntArray, enable: bool) -> None:
         send = self.send
         values = velocity.tolist() if enable else [0] * len(self._cmd_ids)
+        pack_jv = _JV.pack
         for cob, v in zip(self._cmd_ids, values, strict=True):
-            send(cob, e.pack_set("JV", int(v)))
+            try:
+                jv = pack_jv(b"JV", 0, v)
+            except struct.error:  # not an int32: pack_set says so
+                jv = e.pack_set("JV", int(v))
+            send(cob, jv)
             send(cob, _BG)
         self._poll_status()
 
@@ -155,14 +172,16 @@ class ElmoProtocol(Cia402Protocol):
         """SR of the next motor(s) round-robin; MF instead for a motor with a latched failure."""
         n = len(self.motors)
         for _ in range(self.elmo.status_polls_per_cycle):
-            with self._lock:
-                wanted = min(self._mf_wanted) if self._mf_wanted else None
-                if wanted is not None:
-                    self._mf_wanted.discard(wanted)
+            wanted = None
+            if self._mf_wanted:  # (read without the lock: a set's truth is atomic)
+                with self._lock:
+                    wanted = min(self._mf_wanted) if self._mf_wanted else None
+                    if wanted is not None:
+                        self._mf_wanted.discard(wanted)
             if wanted is not None:
-                self.send(self._cmd_ids[wanted], e.pack_query("MF"))
+                self.send(self._cmd_ids[wanted], _MF_QUERY)
             else:
-                self.send(self._cmd_ids[self._poll_next], e.pack_query("SR"))
+                self.send(self._cmd_ids[self._poll_next], _SR_QUERY)
                 self._poll_next = (self._poll_next + 1) % n
 
     def _motor_states(self) -> tuple[MotorState, ...]:
@@ -194,7 +213,7 @@ class ElmoProtocol(Cia402Protocol):
         until = self.clock() + wait
         while True:
             with self._lock:
-                got = self._replies[i].get((command, index))
+                got = self._reply(i, command, index)
             if got is not None and got[0] > seq0:
                 reply = got[1]
                 if reply.error:
@@ -366,7 +385,7 @@ class ElmoProtocol(Cia402Protocol):
         """DriveError when motor i answered one of `sent` (after reply number seq0) with an
         error reply (detail: with SR and MF in words)."""
         with self._lock:
-            got = [self._replies[i].get((cmd, idx)) for cmd, idx, _ in sent]
+            got = [self._reply(i, cmd, idx) for cmd, idx, _ in sent]
         for (cmd, idx, value), reply in zip(sent, got, strict=True):
             if reply is not None and reply[0] > seq0 and reply[1].error:
                 what = f"{cmd}[{idx}]={value}" if idx else f"{cmd}={value}"
@@ -446,7 +465,7 @@ class ElmoProtocol(Cia402Protocol):
                     self._raise_refused(w, posted[w], armed_at)
                 with self._lock:
                     for w in sorted(searching):
-                        got = self._replies[w].get(("HM", int(e.HomingIndex.ARM)))
+                        got = self._reply(w, "HM", int(e.HomingIndex.ARM))
                         if got and got[0] > armed_at and not got[1].error and got[1].value == 0:
                             searching.discard(w)
                             logger.info("%s: homing event", self._who(w))
