@@ -11,6 +11,7 @@ its residual per wheel (m/s): how hard the wheels fight each other.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,7 @@ from ppf_driver.core import (
     twist_from_wheel_states,
 )
 from ppf_driver.core.validation import FloatArray, as_finite_array
+from ppf_driver.errors import PpfError
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,6 +75,13 @@ class UndercarriagePhysics:
     dt : physics step (s). tau : velocity loop time constant (s).
     delay : measurement delay (s): `delayed(t)` returns the shafts as they were at t - delay.
     base_dt : period of the base's twist/pose/slip update (s), a multiple of dt.
+    track_base : update the base's twist, pose and slip (the ground truth); False where
+        nobody can read them (a simulator in a process of its own): `ground_truth` refuses.
+
+    The motor steps run on Python floats, one motor at a time (2M tiny numpy arrays cost
+    more in call overhead than the arithmetic): the same operations in the same order as
+    the element-wise numpy form, so the same IEEE results. `pos`, `vel` and `demand` are
+    (2M,) arrays, current after each `advance`.
     """
 
     def __init__(
@@ -88,6 +97,7 @@ class UndercarriagePhysics:
         tau: float = 0.005,
         delay: float = 0.010,
         base_dt: float = 0.010,
+        track_base: bool = True,
     ):
         m = undercarriage.num_wheels
         self.uc, self.scaling, self.m, self.n = undercarriage, scaling, m, 2 * m
@@ -97,6 +107,7 @@ class UndercarriagePhysics:
         steer_motor, _ = scaling.motor_from_wheel(steer0, np.zeros(m))
         self.dt, self.tau, self.delay = float(dt), float(tau), float(delay)
         self.base_dt = float(base_dt)
+        self.track_base = bool(track_base)
         self._base_elapsed = 0.0
         self.t = float(t0)
         self.pos = np.concatenate([steer_motor, np.zeros(m)])
@@ -107,11 +118,14 @@ class UndercarriagePhysics:
         self.slip = np.zeros(m)
         self.steer = steer0.copy()
         self.rolling = np.zeros(m)
+        self._vmax = [float(v) for v in self.max_velocity]
+        self._amax_dt = [float(a) * self.dt for a in self.max_accel]
+        self._neg_amax_dt = [-float(a) * self.dt for a in self.max_accel]
         hist = int(np.ceil(self.delay / self.dt)) + 3
-        self._h_t = np.full(hist, self.t)
-        self._h_pos = np.tile(self.pos, (hist, 1))
-        self._h_vel = np.zeros((hist, 2 * m))
-        self._h_i = 0
+        # (t, pos, vel) after each of the last `hist` steps, oldest first
+        self._history: deque[tuple[float, tuple[float, ...], tuple[float, ...]]] = deque(
+            [(self.t, tuple(self.pos.tolist()), tuple(self.vel.tolist()))] * hist, maxlen=hist
+        )
 
     def advance(
         self, t: float, target: FloatArray, ramp: FloatArray, max_steps: int = 5000
@@ -128,25 +142,52 @@ class UndercarriagePhysics:
         if steps > max_steps:
             self.t = t - max_steps * self.dt
             steps = max_steps
-        for _ in range(steps):
-            self._step(target, ramp)
-        self._base_elapsed += steps * self.dt
-        if self._base_elapsed >= self.base_dt - 1e-12:
-            self._update_base(self._base_elapsed)
-            self._base_elapsed = 0.0
+        self.advance_steps(steps, target.tolist(), ramp.tolist())
 
-    def _step(self, target: FloatArray, ramp: FloatArray) -> None:
-        dt = self.dt
-        goal = np.clip(target, -self.max_velocity, self.max_velocity)
-        self.demand += np.clip(goal - self.demand, -ramp * dt, ramp * dt)
-        dv = (self.demand - self.vel) * min(1.0, dt / self.tau)
-        self.vel += np.clip(dv, -self.max_accel * dt, self.max_accel * dt)
-        self.pos += self.vel * dt
-        self.t += dt
-        self._h_i = (self._h_i + 1) % self._h_t.shape[0]
-        self._h_t[self._h_i] = self.t
-        self._h_pos[self._h_i] = self.pos
-        self._h_vel[self._h_i] = self.vel
+    def advance_steps(self, steps: int, target: list[float], ramp: list[float]) -> None:
+        """`steps` motor steps with (2M,) targets and ramps as lists (the simulator's path)."""
+        dt, gain = self.dt, min(1.0, self.dt / self.tau)
+        keep = self._history.maxlen or 1
+        first_kept = steps - keep  # only the last `keep` steps enter the history
+        pos, vel, demand = self.pos.tolist(), self.vel.tolist(), self.demand.tolist()
+        kept_pos: list[list[float]] = []
+        kept_vel: list[list[float]] = []
+        for i in range(self.n):
+            vmax, amax, neg_amax = self._vmax[i], self._amax_dt[i], self._neg_amax_dt[i]
+            goal = min(max(target[i], -vmax), vmax)
+            up, down = ramp[i] * dt, -ramp[i] * dt
+            d, v, p = demand[i], vel[i], pos[i]
+            tail_p: list[float] = []
+            tail_v: list[float] = []
+            for k in range(steps):
+                step = goal - d
+                d += min(max(step, down), up)
+                dv = (d - v) * gain
+                v += min(max(dv, neg_amax), amax)
+                p += v * dt
+                if k >= first_kept:
+                    tail_p.append(p)
+                    tail_v.append(v)
+            demand[i], vel[i], pos[i] = d, v, p
+            kept_pos.append(tail_p)
+            kept_vel.append(tail_v)
+        t = self.t
+        times = []
+        for _ in range(steps):
+            t += dt
+            times.append(t)
+        self.t = t
+        self._history.extend(
+            zip(times[-keep:], zip(*kept_pos, strict=True), zip(*kept_vel, strict=True))
+        )
+        self.pos[:] = pos
+        self.vel[:] = vel
+        self.demand[:] = demand
+        self._base_elapsed += steps * dt
+        if self._base_elapsed >= self.base_dt - 1e-12:
+            if self.track_base:
+                self._update_base(self._base_elapsed)
+            self._base_elapsed = 0.0
 
     def _update_base(self, elapsed: float) -> None:
         m = self.m
@@ -165,15 +206,22 @@ class UndercarriagePhysics:
 
     def delayed(self, t: float) -> tuple[FloatArray, FloatArray]:
         """(pos, vel) of the motors as they were at t - delay (the newest step not after it)."""
-        when = t - self.delay
-        ok = self._h_t <= when + 1e-12
-        if not ok.any():
-            k = int(np.argmin(self._h_t))
-        else:
-            k = int(np.argmax(np.where(ok, self._h_t, -np.inf)))
-        return self._h_pos[k].copy(), self._h_vel[k].copy()
+        pos, vel = self.delayed_values(t)
+        return np.array(pos), np.array(vel)
+
+    def delayed_values(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """`delayed` as tuples of floats (the simulator's path); the oldest kept step when
+        none is old enough."""
+        when = t - self.delay + 1e-12
+        for h_t, pos, vel in reversed(self._history):
+            if h_t <= when:
+                return pos, vel
+        _, pos, vel = self._history[0]
+        return pos, vel
 
     def ground_truth(self) -> GroundTruth:
+        if not self.track_base:
+            raise PpfError("ground_truth: this physics does not track the base (track_base=False)")
         return GroundTruth(
             t=self.t,
             pose=self.pose.copy(),
