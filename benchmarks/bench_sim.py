@@ -133,9 +133,7 @@ def worker(rate: float, seconds: float) -> dict[str, Any]:
     assert cpu0 is not None
     lat = clock.latencies_ms()
     answered = lat[np.isfinite(lat)]
-    threads = {
-        name: 1e3 * (cpu - cpu0[1].get(name, 0.0)) / cycles for name, cpu in cpu1[1].items()
-    }
+    threads = {name: 1e3 * (cpu - cpu0[1].get(name, 0.0)) / cycles for name, cpu in cpu1[1].items()}
     return {
         "rate_hz": rate,
         "cycles": cycles,
@@ -220,7 +218,11 @@ def main() -> int:
             med = {
                 name: float(
                     np.median(
-                        [r["sim_cpu_ms_per_cycle"] for n, r in runs if n == name and r["rate_hz"] == rate]
+                        [
+                            r["sim_cpu_ms_per_cycle"]
+                            for n, r in runs
+                            if n == name and r["rate_hz"] == rate
+                        ]
                     )
                 )
                 for name in trees

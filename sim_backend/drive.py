@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import canopen
@@ -38,6 +39,7 @@ _LIVE = (
     c.ERROR_REGISTER,
     c.MODES_OF_OPERATION_DISPLAY,
 )
+_SIGNED_TYPES = frozenset((odm.INTEGER8, odm.INTEGER16, odm.INTEGER32))
 _SUPPORTED_MODES = (3, 9)
 #: Below this |velocity| (counts/s) a quick stop counts as complete.
 STANDSTILL_COUNTS = 50.0
@@ -45,10 +47,18 @@ STANDSTILL_COUNTS = 50.0
 
 @dataclass(frozen=True)
 class PdoMap:
+    """One PDO as mapped: COB-ID, transmission type, the mapped objects and their codec;
+    for a TPDO also `getters`, one per object (what the drive reports for it now)."""
+
     cob_id: int
     transmission: int
     objects: tuple[tuple[int, int], ...]
     codec: struct.Struct
+    getters: tuple[Callable[[], int], ...] = ()
+
+
+#: A synchronous TPDO as `on_sync` sends it: COB-ID, every n-th SYNC, pack, value getters.
+_SyncTpdo = tuple[int, int, Callable[..., bytes], tuple[Callable[[], int], ...]]
 
 
 @dataclass(frozen=True)
@@ -65,8 +75,21 @@ class ConformantLocalNode(canopen.LocalNode):
     """canopen's SDO server, with CiA 301's answer to a sub-index of a plain variable.
 
     canopen's LocalNode ignores the sub-index of a VAR object (0x6041:5 reads the statusword);
-    a drive answers abort 0x06090011 "sub-index does not exist".
+    a drive answers abort 0x06090011 "sub-index does not exist". `on_stored` (if set) is
+    called after every value stored by `set_data` (an SDO download, say): the drive's cache
+    of its OD values is then out of date.
     """
+
+    on_stored: Callable[[], None] | None = None
+
+    def set_data(
+        self, index: int, subindex: int, data: bytes, check_writable: bool = False
+    ) -> None:
+        try:
+            super().set_data(index, subindex, data, check_writable)
+        finally:
+            if self.on_stored is not None:
+                self.on_stored()
 
     def _find_object(self, index: int, subindex: int) -> object:
         obj = super()._find_object(index, subindex)
@@ -91,6 +114,10 @@ class EmulatedDrive:
         self.node = ConformantLocalNode(node_id, cia402_object_dictionary(node_id))
         network.add_node(self.node)
         network.unsubscribe(0, self.node.nmt.on_command)  # the simulator routes NMT
+        # The stored OD values the drive itself reads (its configuration: modes, limits,
+        # heartbeat times, PDO parameters), decoded once: emptied whenever a value is stored.
+        self._od_cache: dict[tuple[int, int, bool], int] = {}
+        self.node.on_stored = self._od_cache.clear
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         self.state = S.SWITCH_ON_DISABLED
@@ -105,6 +132,9 @@ class EmulatedDrive:
         self._maps_dirty = True
         self._rpdos: list[PdoMap] = []
         self._tpdos: list[PdoMap] = []
+        self._sync_tpdos: list[
+            tuple[int, int, Callable[..., bytes], tuple[Callable[[], int], ...]]
+        ] = []
         self._host_hb_last: float | None = None
         self.heartbeat_losses: list[HeartbeatLoss] = []
         self.sync_count = 0
@@ -140,10 +170,19 @@ class EmulatedDrive:
         elif index == c.CONSUMER_HEARTBEAT:
             self._host_hb_last = None  # (re)configured: armed by the next heartbeat
 
+    #: Objects whose value the drive computes when read (`_on_read`): never cached.
+    LIVE_OBJECTS: frozenset[int] = frozenset((*_LIVE, c.VELOCITY_DEMAND))
+
     def u(self, index: int, sub: int = 0, *, signed: bool = False) -> int:
         """An OD value as stored (or its default)."""
-        raw = self.node.get_data(index, sub)
-        return int.from_bytes(raw, "little", signed=signed)
+        key = (index, sub, signed)
+        value = self._od_cache.get(key)
+        if value is None:
+            raw = self.node.get_data(index, sub)
+            value = int.from_bytes(raw, "little", signed=signed)
+            if index not in self.LIVE_OBJECTS:
+                self._od_cache[key] = value
+        return value
 
     def statusword(self) -> int:
         """0x6041: the state's bits, and bits 10 and 12 of the velocity modes.
@@ -260,6 +299,7 @@ class EmulatedDrive:
         self.node.nmt.stop_heartbeat()
         keep = {} if reset_application else self.node.data_store
         self.node.data_store = {k: v for k, v in keep.items() if not 0x1000 <= k <= 0x1FFF}
+        self._od_cache.clear()
         if reset_application:
             self.state = S.SWITCH_ON_DISABLED
             self.target_velocity = 0
@@ -283,6 +323,19 @@ class EmulatedDrive:
         node = (entry >> 16) & 0x7F
         if entry & 0xFFFF and node != 0 and node == producer:
             self._host_hb_last = now
+
+    @property
+    def host_heartbeat_armed(self) -> bool:
+        """Whether the consumer watches the host (armed by its first heartbeat)."""
+        return self._host_hb_last is not None
+
+    def host_heartbeat_deadline(self) -> float | None:
+        """When the armed consumer finds the host silent (s; None: it watches nothing):
+        `check_host_heartbeat` reports the loss at the first call after it."""
+        if self._host_hb_last is None:
+            return None
+        timeout = (self.u(c.CONSUMER_HEARTBEAT, 1) & 0xFFFF) / 1000.0
+        return self._host_hb_last + timeout if timeout > 0 else None
 
     def check_host_heartbeat(self, now: float) -> HeartbeatLoss | None:
         """CiA 301 consumer: armed by the first heartbeat, fires once per silence (EMCY
@@ -324,6 +377,12 @@ class EmulatedDrive:
         self._rpdos = [self._parse(c.RPDO_COMM + k, c.RPDO_MAP + k) for k in range(4)]
         self._event_tpdos = [_EventTpdo() for _ in range(4)]
         self._tpdos = [self._parse(c.TPDO_COMM + k, c.TPDO_MAP + k) for k in range(4)]
+        # the synchronous TPDOs (valid, type 1..240): COB-ID, every n-th SYNC, pack, getters
+        self._sync_tpdos = [
+            (p.cob_id & 0x7FF, p.transmission, p.codec.pack, p.getters)
+            for p in self._tpdos
+            if not p.cob_id & c.COB_ID_INVALID and 1 <= p.transmission <= 240
+        ]
         self._maps_dirty = False
 
     def _parse(self, comm: int, mapping: int) -> PdoMap:
@@ -340,12 +399,53 @@ class EmulatedDrive:
                 break
             objects.append((index, subindex))
             fmt += code
-        return PdoMap(cob, self.u(comm, 2), tuple(objects), struct.Struct(fmt))
+        getters = tuple(self._getter(i, s) for i, s in objects)
+        return PdoMap(cob, self.u(comm, 2), tuple(objects), struct.Struct(fmt), getters)
+
+    def _live_getters(self) -> dict[int, Callable[[], int]]:
+        """The live objects' values (what `_on_read` answers), one callable each."""
+        return {
+            c.STATUSWORD: self.statusword,
+            c.VELOCITY_DEMAND: lambda: self.velocity_demand,
+            c.POSITION_ACTUAL: lambda: self.position,
+            c.VELOCITY_ACTUAL: lambda: self.velocity,
+            c.ERROR_CODE: lambda: self.error_code,
+            c.ERROR_REGISTER: lambda: 0x01 if self.state is S.FAULT else 0,
+            c.MODES_OF_OPERATION_DISPLAY: lambda: self.u(c.MODES_OF_OPERATION, signed=True),
+        }
+
+    def _getter(self, index: int, sub: int) -> Callable[[], int]:
+        """What `_value(index, sub)` reads, bound once at mapping time."""
+        if index in self.LIVE_OBJECTS:
+            live = self._live_getters().get(index)
+            return live if live is not None else lambda: self._value(index, sub)
+        var = self.node.object_dictionary.get_variable(index, sub)
+        if var is None:
+            return lambda: 0
+        signed = var.data_type in _SIGNED_TYPES
+        return lambda: self.u(index, sub, signed=signed)
 
     def rpdo_cob_ids(self) -> dict[int, int]:
         if self._maps_dirty:
             self._parse_maps()
         return {p.cob_id: k for k, p in enumerate(self._rpdos) if not p.cob_id & c.COB_ID_INVALID}
+
+    def rpdo_latched(self, k: int) -> bool:
+        """Whether RPDO k's data wait for the next SYNC (synchronous, type 0..240)."""
+        if self._maps_dirty:
+            self._parse_maps()
+        return self._rpdos[k].transmission <= 240
+
+    def wants_ticks(self) -> bool:
+        """Whether the drive needs the simulator's periodic tick: its event-driven TPDOs
+        (type 254/255) watch their data, or a quick stop runs down to standstill."""
+        if self.state is S.QUICK_STOP_ACTIVE:
+            return True
+        if not self.nmt_operational:
+            return False
+        if self._maps_dirty:
+            self._parse_maps()
+        return any(not p.cob_id & c.COB_ID_INVALID and p.transmission >= 254 for p in self._tpdos)
 
     def on_rpdo(self, k: int, data: bytes) -> None:
         if self._maps_dirty:
@@ -371,21 +471,19 @@ class EmulatedDrive:
                 var = self.node.object_dictionary.get_variable(index, sub)
                 if var is not None:
                     self.node.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+                    self._od_cache.clear()
 
     def on_sync(self) -> list[tuple[int, bytes]]:
         """SYNC: the TPDO frames (inputs sampled now), then the latched RPDO data applied."""
         if self._maps_dirty:
             self._parse_maps()
         self.sync_count += 1
+        count = self.sync_count
         frames = []
         if self.nmt_operational:
-            for pdo in self._tpdos:
-                if pdo.cob_id & c.COB_ID_INVALID or not 1 <= pdo.transmission <= 240:
-                    continue
-                if self.sync_count % pdo.transmission:
-                    continue
-                values = [self._value(i, s) for i, s in pdo.objects]
-                frames.append((pdo.cob_id & 0x7FF, pdo.codec.pack(*values)))
+            for cob_id, every, pack, getters in self._sync_tpdos:
+                if not count % every:
+                    frames.append((cob_id, pack(*[get() for get in getters])))
         if self._latched:
             latched, self._latched = self._latched, None
             self._apply(latched)
@@ -408,7 +506,7 @@ class EmulatedDrive:
             last = self._event_tpdos[k]
             inhibit = self.u(c.TPDO_COMM + k, 3) * 1e-4
             timer = self.u(c.TPDO_COMM + k, 5) * 1e-3
-            data = pdo.codec.pack(*(self._value(i, s) for i, s in pdo.objects))
+            data = pdo.codec.pack(*[get() for get in pdo.getters])
             changed = data != last.data and now - last.sent_at >= inhibit
             expired = timer > 0 and now - last.sent_at >= timer
             if changed or expired:

@@ -21,6 +21,7 @@ Not thread-safe by itself: `sim_backend.sim.SimUndercarriage` calls it under one
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import canopen
 from canopen import objectdictionary as odm
@@ -181,10 +182,15 @@ class ElmoDrive(EmulatedDrive):
         self.homing_events.append(self._abs)
         logger.info("node %d: armed on the closed switch: event at %d", self.node_id, self._abs)
 
+    LIVE_OBJECTS = EmulatedDrive.LIVE_OBJECTS | {e.VELOCITY_SENSOR_ACTUAL}
+
     def _on_read(self, index: int, subindex: int, od: object) -> int | None:
         if index == e.VELOCITY_SENSOR_ACTUAL:
             return self.velocity
         return super()._on_read(index, subindex, od)
+
+    def _live_getters(self) -> dict[int, Callable[[], int]]:
+        return {**super()._live_getters(), e.VELOCITY_SENSOR_ACTUAL: lambda: self.velocity}
 
     def _value(self, index: int, sub: int) -> int:
         if index == e.VELOCITY_SENSOR_ACTUAL:
@@ -194,6 +200,10 @@ class ElmoDrive(EmulatedDrive):
     # ------------------------------------------------------------------ interpreter
     def rpdo_cob_ids(self) -> dict[int, int]:
         return {e.RPDO2_BASE + self.node_id: 1}
+
+    def rpdo_latched(self, k: int) -> bool:
+        """The interpreter executes each command at once (and answers it)."""
+        return False
 
     def on_rpdo(self, k: int, data: bytes) -> None:
         if not self.nmt_operational:

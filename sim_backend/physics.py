@@ -110,9 +110,11 @@ class UndercarriagePhysics:
         self.track_base = bool(track_base)
         self._base_elapsed = 0.0
         self.t = float(t0)
-        self.pos = np.concatenate([steer_motor, np.zeros(m)])
-        self.vel = np.zeros(2 * m)
-        self.demand = np.zeros(2 * m)
+        # the motor states as Python floats (the steps' own form); `pos`, `vel`, `demand`
+        # are their (2M,) arrays
+        self.positions: list[float] = [*np.asarray(steer_motor, dtype=float).tolist()] + [0.0] * m
+        self.velocities: list[float] = [0.0] * (2 * m)
+        self.demands: list[float] = [0.0] * (2 * m)
         self.pose = np.zeros(3)
         self.twist = np.zeros(3)
         self.slip = np.zeros(m)
@@ -124,8 +126,23 @@ class UndercarriagePhysics:
         hist = int(np.ceil(self.delay / self.dt)) + 3
         # (t, pos, vel) after each of the last `hist` steps, oldest first
         self._history: deque[tuple[float, tuple[float, ...], tuple[float, ...]]] = deque(
-            [(self.t, tuple(self.pos.tolist()), tuple(self.vel.tolist()))] * hist, maxlen=hist
+            [(self.t, tuple(self.positions), tuple(self.velocities))] * hist, maxlen=hist
         )
+
+    @property
+    def pos(self) -> FloatArray:
+        """(2M,) motor shaft angles now (rad), a copy."""
+        return np.array(self.positions)
+
+    @property
+    def vel(self) -> FloatArray:
+        """(2M,) motor rates now (rad/s), a copy."""
+        return np.array(self.velocities)
+
+    @property
+    def demand(self) -> FloatArray:
+        """(2M,) the ramps' output (rad/s), what the velocity loops follow, a copy."""
+        return np.array(self.demands)
 
     def advance(
         self, t: float, target: FloatArray, ramp: FloatArray, max_steps: int = 5000
@@ -136,20 +153,27 @@ class UndercarriagePhysics:
         (trapezoidal over the elapsed time). After a stall longer than max_steps*dt the clock
         jumps (the motors keep their state).
         """
+        self.advance_to(t, target.tolist(), ramp.tolist(), max_steps)
+
+    def advance_to(
+        self, t: float, target: list[float], ramp: list[float], max_steps: int = 5000
+    ) -> int:
+        """`advance` with the targets and ramps as lists (the simulator's path); the steps."""
         steps = int((t - self.t) / self.dt)
         if steps <= 0:
-            return
+            return 0
         if steps > max_steps:
             self.t = t - max_steps * self.dt
             steps = max_steps
-        self.advance_steps(steps, target.tolist(), ramp.tolist())
+        self.advance_steps(steps, target, ramp)
+        return steps
 
     def advance_steps(self, steps: int, target: list[float], ramp: list[float]) -> None:
         """`steps` motor steps with (2M,) targets and ramps as lists (the simulator's path)."""
         dt, gain = self.dt, min(1.0, self.dt / self.tau)
         keep = self._history.maxlen or 1
         first_kept = steps - keep  # only the last `keep` steps enter the history
-        pos, vel, demand = self.pos.tolist(), self.vel.tolist(), self.demand.tolist()
+        pos, vel, demand = self.positions, self.velocities, self.demands
         kept_pos: list[list[float]] = []
         kept_vel: list[list[float]] = []
         for i in range(self.n):
@@ -159,11 +183,33 @@ class UndercarriagePhysics:
             d, v, p = demand[i], vel[i], pos[i]
             tail_p: list[float] = []
             tail_v: list[float] = []
-            for k in range(steps):
+            dv = (d - v) * gain
+            if d == goal and v + min(max(dv, neg_amax), amax) == v:
+                # a fixed point (at rest, or converged to a constant rate): the same inputs
+                # leave demand and velocity as they are at every step; only the shaft turns
+                vdt = v * dt
+                for k in range(steps):
+                    p += vdt
+                    if k >= first_kept:
+                        tail_p.append(p)
+                        tail_v.append(v)
+                pos[i] = p
+                kept_pos.append(tail_p)
+                kept_vel.append(tail_v)
+                continue
+            for k in range(steps):  # clip(x, lo, hi) as comparisons: no call per step
                 step = goal - d
-                d += min(max(step, down), up)
+                if step > up:
+                    step = up
+                elif step < down:
+                    step = down
+                d += step
                 dv = (d - v) * gain
-                v += min(max(dv, neg_amax), amax)
+                if dv > amax:
+                    dv = amax
+                elif dv < neg_amax:
+                    dv = neg_amax
+                v += dv
                 p += v * dt
                 if k >= first_kept:
                     tail_p.append(p)
@@ -178,11 +224,13 @@ class UndercarriagePhysics:
             times.append(t)
         self.t = t
         self._history.extend(
-            zip(times[-keep:], zip(*kept_pos, strict=True), zip(*kept_vel, strict=True))
+            zip(
+                times[-keep:],
+                zip(*kept_pos, strict=True),
+                zip(*kept_vel, strict=True),
+                strict=True,
+            )
         )
-        self.pos[:] = pos
-        self.vel[:] = vel
-        self.demand[:] = demand
         self._base_elapsed += steps * dt
         if self._base_elapsed >= self.base_dt - 1e-12:
             if self.track_base:
@@ -191,8 +239,9 @@ class UndercarriagePhysics:
 
     def _update_base(self, elapsed: float) -> None:
         m = self.m
-        steer, _ = self.scaling.wheel_from_motor(self.pos[:m], self.pos[m:])
-        steer_rate, drive_rate = self.scaling.wheel_from_motor(self.vel[:m], self.vel[m:])
+        pos, vel = self.pos, self.vel
+        steer, _ = self.scaling.wheel_from_motor(pos[:m], pos[m:])
+        steer_rate, drive_rate = self.scaling.wheel_from_motor(vel[:m], vel[m:])
         rolling = rolling_from_drive_rates(self.uc, drive_rate, steer_rate)
         twist = twist_from_wheel_states(self.uc, steer, rolling)
         mean = 0.5 * (self.twist + twist)
@@ -229,5 +278,5 @@ class UndercarriagePhysics:
             slip=self.slip.copy(),
             steer=self.steer.copy(),
             rolling=self.rolling.copy(),
-            motor_velocity=self.vel.copy(),
+            motor_velocity=self.vel,
         )

@@ -121,12 +121,15 @@ def child_main(fd: int) -> int:
     import can
 
     from hw.config import hw_config_from_dict
+    from sim_backend.link import SimSocketBus
     from sim_backend.sim import SimUndercarriage
 
     logging.basicConfig(level=logging.WARNING, format="sim: %(levelname)s %(name)s: %(message)s")
     doc = json.loads(sys.stdin.readline())
     hw = hw_config_from_dict(doc, "sim process")
-    sim = SimUndercarriage(hw, SocketPairBus(fd=fd), own_bus=True).start()
+    # the simulator's own end of the socket pair (its frames read and written directly), no
+    # ground truth (nobody in this process can ask for it)
+    sim = SimUndercarriage(hw, SimSocketBus(fd=fd), own_bus=True, ground_truth=False).start()
     print("ready", flush=True)
     sys.stdin.read()  # returns at EOF: the parent closed it, or died
     with contextlib.suppress(can.CanOperationError):  # the service's end closed first

@@ -2,9 +2,22 @@
 
 Two named threads: ``ppf-sim-rx`` receives every frame and answers it (NMT, SDO, RPDOs, SYNC:
 TPDOs with the measurements as they were `measurement_delay` ago), ``ppf-sim-clock`` runs the
-physics clock, the drives' heartbeat producers and consumers, delayed frames and scheduled
-faults. All frames leave through one seam, `_emit`, where injected faults act. An exception in
-either thread is stored and re-raised by `check()` and `stop()`.
+drives' heartbeat producers and consumers, delayed frames, scheduled faults and, while a drive
+needs it, the periodic tick. All frames leave through one seam, `_emit`, where injected faults
+act. An exception in either thread is stored and re-raised by `check()` and `stop()`.
+
+The physics runs on demand: it is advanced to the time of each event that reads or changes
+the motion (SYNC, an SDO request, an immediate RPDO, NMT, a fault, a clock tick, a ground
+truth query), with the targets the drives demanded since the previous one; the steps are the
+same dt steps as a free-running clock would take. On SYNC the TPDOs go out first: the physics
+is advanced only as far as the sample they report (`measurement_delay` ago, CiA 301: the
+values sampled at the SYNC), then to the SYNC, then the latched RPDO data are applied.
+
+The clock thread sleeps until the next thing due: a heartbeat to produce, a host heartbeat
+deadline of a drive's consumer, a delayed frame, a power-up or scheduled fault, at most
+`idle_s`; every `tick_s` while a drive needs ticks (event-driven TPDOs, a quick stop running
+down to standstill). So a quiet bus costs a few wake-ups a second, and a SYNC is never queued
+behind a tick.
 """
 
 from __future__ import annotations
@@ -29,18 +42,33 @@ from hw.config import HwConfig
 from ppf_driver.errors import PpfError
 from sim_backend.drive import EmulatedDrive, HeartbeatLoss
 from sim_backend.faults import FaultKind, FaultSpec
+from sim_backend.link import FLAG_ERROR, FLAG_REMOTE, link_for
 from sim_backend.physics import GroundTruth, UndercarriagePhysics
 
 logger = logging.getLogger(__name__)
 
 
 class _Periodic:
-    """Stands in for canopen's PeriodicMessageTask: sent by the sim clock thread."""
+    """Stands in for canopen's PeriodicMessageTask: sent by the sim clock thread.
+
+    The first frame goes out at once, the next ones on the grid of multiples of the period
+    (of the simulator's clock): the producers of one period, configured at different
+    moments, then share the clock thread's wake-ups (one per period, not one per drive).
+    No interval is longer than the period.
+    """
 
     def __init__(self, sim: SimUndercarriage, can_id: int, data: bytes, period: float):
         self.sim, self.can_id, self.data, self.period = sim, can_id, bytes(data), period
         self.due = sim.clock()
         self.active = True
+        self.sent = 0
+
+    def next_due(self, now: float) -> float:
+        """After a send at `now`: when the next one is due."""
+        self.sent += 1
+        if self.sent == 1 and self.period > 0:
+            return (math.floor(now / self.period) + 1) * self.period
+        return max(self.due + self.period, now - self.period)
 
     def stop(self) -> None:
         self.active = False
@@ -64,6 +92,7 @@ class _SimNetwork(canopen.Network):
     ) -> _Periodic:
         task = _Periodic(self._sim, can_id, bytes(data), period)
         self._sim._periodic.append(task)
+        self._sim._wake.set()  # the clock thread schedules its first send
         return task
 
 
@@ -137,6 +166,12 @@ class SimUndercarriage:
         (protocol = "elmo"); default `homing_switch_steer` (the reference's convention).
     boot_delay : {node ID: s} drives that power up late (silent until then: no boot-up
         message, no SDO answer); math.inf: never.
+    tick_s : the clock thread's period while a drive needs ticks (event-driven TPDOs, a quick
+        stop running down); idle_s : its longest sleep otherwise (the physics runs on demand
+        and every frame that reads or changes it brings it up to date, see the module
+        docstring: the idle wake-up only re-reads the drives' demands).
+    ground_truth : track the base's pose, twist and slip for `ground_truth()` (False where
+        nobody can ask, a simulator in its own process: saves the base's kinematics).
     """
 
     def __init__(
@@ -148,16 +183,22 @@ class SimUndercarriage:
         measurement_delay: float = 0.010,
         physics_dt: float = 0.002,
         tick_s: float = 0.005,
+        idle_s: float = 0.25,
         own_bus: bool = False,
         clock: Callable[[], float] | None = None,
         home_switch_steer: ArrayLike | None = None,
         boot_delay: Mapping[int, float] | None = None,
+        ground_truth: bool = True,
     ):
         self.config = config
         self.bus = bus
+        self._link = link_for(bus)
+        self._send_frame = self._link.send_frame
         self.own_bus = own_bus
         self.clock: Callable[[], float] = clock or time.monotonic
         self.tick_s = tick_s
+        self.idle_s = max(float(idle_s), float(tick_s))
+        self._wake = threading.Event()  # the clock thread: something new may be due sooner
         self._lock = threading.RLock()
         self._network = _SimNetwork(self)
         self._periodic: list[_Periodic] = []
@@ -167,6 +208,7 @@ class SimUndercarriage:
         self._schedule: list[tuple[float, int, FaultSpec, bool]] = []
         motors = config.drives.motors
         self._cpr = np.array([mc.counts_per_rad for mc in motors])
+        self._cpr_list: list[float] = self._cpr.tolist()
         self.drives = self._make_drives(config, home_switch_steer)
         self._by_node = {d.node_id: d for d in self.drives}
         self._inject = {d.node_id: _Injection() for d in self.drives}
@@ -185,9 +227,12 @@ class SimUndercarriage:
             t0=self.clock(),
             dt=physics_dt,
             delay=measurement_delay,
+            track_base=ground_truth,
         )
-        self._target = np.zeros(len(motors))
-        self._ramp = np.ones(len(motors))
+        self._next_full = 0.0  # the clock thread's next full tick (physics, event TPDOs)
+        self._target = [0.0] * len(motors)
+        self._ramp = [1.0] * len(motors)
+        self._sampled: tuple[float, ...] | None = None  # the history entry last sampled
         self._rpdo_of: dict[int, tuple[EmulatedDrive, int]] = {}
         self._rpdo_dirty = True
         self._threads: list[threading.Thread] = []
@@ -234,6 +279,8 @@ class SimUndercarriage:
     def stop(self) -> None:
         """Stop the threads (drives fall silent), close the bus if own_bus; re-raise errors."""
         self._running.clear()
+        self._wake.set()
+        self._link.interrupt()
         for th in self._threads:
             th.join(timeout=2.0)
         self._threads = []
@@ -265,51 +312,62 @@ class SimUndercarriage:
     def _emit(self, can_id: int, data: bytes) -> None:
         if self._bus_off:
             return
-        node = can_id & 0x7F
-        inj = self._inject.get(node)
+        inj = self._inject.get(can_id & 0x7F)
         if can_id >= 0x80 and inj is not None and inj.silent:
             return
-        self._send(can_id, data)
+        try:
+            self._send_frame(can_id, data)
+            self.frames_out += 1
+        except can.CanError as err:
+            logger.warning("simulator: send 0x%03X failed: %s", can_id, err)
 
     def _send(self, can_id: int, data: bytes, error: bool = False) -> None:
-        msg = can.Message(
-            arbitration_id=can_id, data=data, is_extended_id=False, is_error_frame=error
-        )
         try:
-            self.bus.send(msg)
+            self._link.send_frame(can_id, data, error)
             self.frames_out += 1
         except can.CanError as err:
             logger.warning("simulator: send 0x%03X failed: %s", can_id, err)
 
     # ------------------------------------------------------------------ receiving
     def _rx_loop(self) -> None:
+        recv, skip = self._link.recv_frames, FLAG_ERROR | FLAG_REMOTE
         while self._running.is_set():
-            msg = self.bus.recv(timeout=0.05)
-            if msg is None or msg.is_error_frame or msg.is_remote_frame:
+            frames = recv(self._link.idle_timeout_s)
+            if not frames:
                 continue
             with self._lock:
-                self._dispatch(msg, self.clock())
+                now = self.clock()
+                for cob, flags, data in frames:
+                    if not flags & skip:
+                        self._dispatch(cob, data, now)
 
-    def _dispatch(self, msg: can.Message, now: float) -> None:
+    def _dispatch(self, cob: int, data: bytes, now: float) -> None:
         if self._bus_off:
             return
-        cob, data = msg.arbitration_id, bytes(msg.data)
         if cob == c.SYNC_COB_ID:
             self._on_sync(now)
         elif cob == c.NMT_COB_ID:
+            self._refresh(now)
             for d in self.drives:
                 if not self._inject[d.node_id].silent:
                     d.on_nmt(data)
             self._rpdo_dirty = True
+            self._changed()
         elif c.HEARTBEAT_BASE <= cob < c.HEARTBEAT_BASE + 0x80:
+            producer = cob - c.HEARTBEAT_BASE
             for d in self.drives:
                 if not self._inject[d.node_id].silent:
-                    d.on_heartbeat(cob - c.HEARTBEAT_BASE, now)
+                    armed = d.host_heartbeat_armed
+                    d.on_heartbeat(producer, now)
+                    if not armed and d.host_heartbeat_armed:
+                        self._wake.set()  # its consumer's deadline is new
         elif c.SDO_RX_BASE < cob < c.SDO_RX_BASE + 0x80:
             drive = self._by_node.get(cob - c.SDO_RX_BASE)
             if drive is not None and drive.sdo_allowed and not self._inject[drive.node_id].silent:
-                self._network.notify(cob, bytearray(data), msg.timestamp)
+                self._refresh(now)  # an upload of 0x6064/0x606C/0x606B reads them as of now
+                self._network.notify(cob, bytearray(data), now)
                 self._rpdo_dirty = True
+                self._changed()
         else:
             if self._rpdo_dirty:
                 self._rpdo_of = {
@@ -318,11 +376,25 @@ class SimUndercarriage:
                 self._rpdo_dirty = False
             hit = self._rpdo_of.get(cob)
             if hit is not None and not self._inject[hit[0].node_id].silent:
-                hit[0].on_rpdo(hit[1], data)
+                drive, k = hit
+                if drive.rpdo_latched(k):  # applied at the next SYNC: nothing moves now
+                    drive.on_rpdo(k, data)
+                else:
+                    self._refresh(now)
+                    drive.on_rpdo(k, data)
+                    self._update_targets()
+
+    def _changed(self) -> None:
+        """After an NMT command or SDO request: the drives' demands, and the clock's next
+        due time, may have changed."""
+        self._update_targets()
+        self._wake.set()
 
     def _on_sync(self, now: float) -> None:
         self.syncs += 1
-        self._advance(now)
+        # Answer first: advance only as far as the sample the TPDOs report (the shafts
+        # `measurement_delay` before the SYNC), send them, then advance to the SYNC.
+        self._advance(now - self.physics.delay)
         self._sample(now)
         for d in self.drives:
             inj = self._inject[d.node_id]
@@ -339,41 +411,75 @@ class SimUndercarriage:
                 for cob, data in frames:
                     self._seq += 1
                     heapq.heappush(self._delayed, _Delayed(now + inj.delay_s, self._seq, cob, data))
+                self._wake.set()
                 continue
             for cob, data in frames:
                 self._emit(cob, data)
+        self._refresh(now)
         self._update_targets()
 
     # ------------------------------------------------------------------ physics clock
     def _clock_loop(self) -> None:
-        due = self.clock()
         min_gap = 0.2 * self.tick_s  # always leave the receive thread room, even when late
+        due = self.clock()
+        ticking = False
         while self._running.is_set():
-            due += self.tick_s
             delay = due - self.clock()
-            if delay < min_gap:  # overrun (a slow machine): resynchronise, still yield
+            if delay < min_gap and ticking:  # overrun (a slow machine): still yield
                 delay = min_gap
-                due = self.clock() + min_gap
-            time.sleep(delay)
+            if delay > 0:
+                self._wake.wait(delay)
+            self._wake.clear()
+            if not self._running.is_set():
+                break
             with self._lock:
-                self._tick(self.clock())
+                now = self.clock()
+                ticking = self._wants_ticks()
+                self._tick(now, full=ticking or now >= self._next_full)
+                due = self._next_due(now, ticking)
 
-    def _tick(self, now: float) -> None:
-        self._advance(now)
-        self._sample(now)  # a drive's actual values run without SYNC (0x6064/0x606C by SDO)
-        actual = self.physics.vel * self._cpr
-        demand = self.physics.demand * self._cpr
-        for i, d in enumerate(self.drives):
-            d.after_physics(float(actual[i]))
-            d.velocity_demand = round(float(demand[i]))
+    def _wants_ticks(self) -> bool:
+        return any(d.wants_ticks() and not self._inject[d.node_id].silent for d in self.drives)
+
+    def _next_due(self, now: float, ticking: bool) -> float:
+        """When the clock thread must run next: the earliest thing due, at most idle_s on."""
+        due = now + (self.tick_s if ticking else self.idle_s)
+        for task in self._periodic:
+            if task.active and task.due < due:
+                due = task.due
+        if self._delayed and self._delayed[0].due < due:
+            due = self._delayed[0].due
+        for d in self.drives:
+            deadline = d.host_heartbeat_deadline()
+            if deadline is not None and deadline < due:
+                due = deadline
+        for delay in self._boot_delay.values():
+            due = min(due, self._started_at + delay)
+        if self._schedule:
+            due = min(due, self._started_at + self._schedule[0][0])
+        return due
+
+    def _tick(self, now: float, full: bool = True) -> None:
+        """What is due at `now`. full: also the physics, the drives' event-driven TPDOs and
+        their demands (every tick_s while a drive needs it, else at a wake-up at least
+        idle_s after the last full one)."""
+        consumer_due = any(
+            (dl := d.host_heartbeat_deadline()) is not None and now > dl for d in self.drives
+        )
+        if full or consumer_due:
+            self._refresh(now)
+        for d in self.drives:
             d.check_host_heartbeat(now)  # a silent drive's own watchdog still runs
-            if not self._inject[d.node_id].silent:
+            if full and not self._inject[d.node_id].silent:
                 for cob, data in d.event_tpdos(now):
                     self._emit(cob, data)
-        self._update_targets()
+        if full or consumer_due:
+            self._update_targets()
+        if full:
+            self._next_full = now + self.idle_s
         for task in self._periodic:
             if task.active and now >= task.due:
-                task.due = max(task.due + task.period, now - task.period)
+                task.due = task.next_due(now)
                 self._emit(task.can_id, task.data)
         self._periodic = [t for t in self._periodic if t.active]
         while self._delayed and self._delayed[0].due <= now:
@@ -393,49 +499,77 @@ class SimUndercarriage:
             else:
                 self.inject(spec)
 
-    def _advance(self, now: float) -> None:
-        self.physics.advance(now, self._target, self._ramp)
+    def _advance(self, now: float) -> bool:
+        """The physics to `now` with the current demands; whether it moved."""
+        physics = self.physics
+        steps = int((now - physics.t) / physics.dt)
+        if steps <= 0:
+            return False
+        physics.advance_to(now, self._target, self._ramp)
+        return True
+
+    def _refresh(self, now: float) -> None:
+        """The physics to `now`; the drives' encoders, velocity demand (0x606B) and their
+        reaction to the motor's velocity (quick stop complete at standstill)."""
+        if not self._advance(now):
+            return
+        self._sample(now)
+        cpr = self._cpr_list
+        actual, demand = self.physics.velocities, self.physics.demands
+        for i, d in enumerate(self.drives):
+            d.after_physics(actual[i] * cpr[i])
+            d.velocity_demand = round(demand[i] * cpr[i])
 
     def _update_targets(self) -> None:
+        cpr = self._cpr_list
         for i, d in enumerate(self.drives):
             target, ramp = d.motion()
-            self._target[i] = target / self._cpr[i]
-            self._ramp[i] = ramp / self._cpr[i]
+            self._target[i] = target / cpr[i]
+            self._ramp[i] = ramp / cpr[i]
 
     def _sample(self, now: float) -> None:
         """Encoders: the shafts `measurement_delay` ago, quantised to counts (int32)."""
-        pos, vel = self.physics.delayed(now)
-        counts = np.floor(pos * self._cpr).astype(np.int64)
-        wrapped = ((counts + 2**31) % 2**32) - 2**31
-        for i, d in enumerate(self.drives):
-            d.position = int(wrapped[i])
-            d.velocity = round(float(vel[i] * self._cpr[i]))
+        pos, vel = self.physics.delayed_values(now)
+        if pos is self._sampled:
+            return  # the same physics step as last time: the same readings
+        self._sampled = pos
+        for d, p, v, cpr in zip(self.drives, pos, vel, self._cpr_list, strict=True):
+            d.position = ((math.floor(p * cpr) + 2**31) % 2**32) - 2**31
+            d.velocity = round(v * cpr)
 
     # ------------------------------------------------------------------ fault injection
     def inject(self, spec: FaultSpec) -> None:
         """Inject a fault now (see `sim_backend.faults`); it stays until `clear`."""
         with self._lock:
-            logger.warning("simulator: injecting %s", spec)
-            if spec.kind is FaultKind.BUS_OFF:
-                self._bus_off = True
-                self._send(CAN_ERR_BUSOFF, bytes(8), error=True)
-                return
-            if spec.node not in self._inject:
-                raise ValueError(f"fault {spec}: no drive with node ID {spec.node}")
-            inj, drive = self._inject[spec.node], self._by_node[spec.node]
-            if spec.kind is FaultKind.SILENT:
-                inj.silent = True
-            elif spec.kind is FaultKind.FAULT:
-                drive.enter_fault(int(spec.value))
-            elif spec.kind is FaultKind.DROP:
-                inj.drop += int(spec.value)
-            elif spec.kind is FaultKind.DELAY:
-                inj.delay_s, inj.delay_n = float(spec.value), inj.delay_n + 1
+            self._refresh(self.clock())  # the motion up to now, with the demands before it
+            try:
+                self._inject_now(spec)
+            finally:
+                self._changed()
+
+    def _inject_now(self, spec: FaultSpec) -> None:
+        logger.warning("simulator: injecting %s", spec)
+        if spec.kind is FaultKind.BUS_OFF:
+            self._bus_off = True
+            self._send(CAN_ERR_BUSOFF, bytes(8), error=True)
+            return
+        if spec.node not in self._inject:
+            raise ValueError(f"fault {spec}: no drive with node ID {spec.node}")
+        inj, drive = self._inject[spec.node], self._by_node[spec.node]
+        if spec.kind is FaultKind.SILENT:
+            inj.silent = True
+        elif spec.kind is FaultKind.FAULT:
+            drive.enter_fault(int(spec.value))
+        elif spec.kind is FaultKind.DROP:
+            inj.drop += int(spec.value)
+        elif spec.kind is FaultKind.DELAY:
+            inj.delay_s, inj.delay_n = float(spec.value), inj.delay_n + 1
 
     def clear(self, node: int | None = None, *, kind: FaultKind | None = None) -> None:
         """Clear injected faults (all, or of one node, or of one kind). A drive fault's
         cause goes away; the drive stays in FAULT until the host resets it."""
         with self._lock:
+            self._wake.set()  # a silent drive that speaks again may need ticks
             if (kind in (None, FaultKind.BUS_OFF)) and self._bus_off:
                 self._bus_off = False
                 self._send(CAN_ERR_RESTARTED, bytes(8), error=True)
@@ -459,6 +593,7 @@ class SimUndercarriage:
             if spec.duration is not None:
                 self._seq += 1
                 heapq.heappush(self._schedule, (spec.at + spec.duration, self._seq, spec, True))
+            self._wake.set()
 
     # convenience wrappers
     def inject_silent(self, node: int) -> None:
@@ -480,7 +615,7 @@ class SimUndercarriage:
     def ground_truth(self) -> GroundTruth:
         """The true pose, twist and slip of the base now (physics advanced to now)."""
         with self._lock:
-            self._advance(self.clock())
+            self._refresh(self.clock())
             return self.physics.ground_truth()
 
     def drive_states(self) -> dict[int, c.Cia402State]:
