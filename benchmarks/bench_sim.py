@@ -47,16 +47,18 @@ def _schedstat_s(path: str) -> float:
 
 
 def _sim_cpu(pid: int) -> tuple[float, dict[str, float]]:
-    """(process CPU s, {thread: CPU s}) of process `pid`; threads named "main" and, in the
-    order they were started (python 3.11 names no OS thread), "thread 1", "thread 2", ..."""
+    """(process CPU s, {thread name: CPU s}) of process `pid` (the simulator names its
+    threads ppf-sim-rx and ppf-sim-clock; on the baseline they may all read "python")."""
     threads: dict[str, float] = {}
-    tids = sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
-    for k, tid in enumerate(tids):
+    for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
         try:
+            name = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
             cpu = _schedstat_s(f"/proc/{pid}/task/{tid}/schedstat")
         except OSError:
             continue
-        threads["main" if tid == pid else f"thread {k}"] = cpu
+        if tid == pid:
+            name = "main"
+        threads[name] = threads.get(name, 0.0) + cpu
     return sum(threads.values()), threads
 
 

@@ -22,9 +22,11 @@ behind a tick.
 
 from __future__ import annotations
 
+import ctypes
 import heapq
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -46,6 +48,18 @@ from sim_backend.link import FLAG_ERROR, FLAG_REMOTE, link_for
 from sim_backend.physics import GroundTruth, UndercarriagePhysics
 
 logger = logging.getLogger(__name__)
+
+
+def _name_os_thread(name: str) -> None:
+    """Give the calling thread's OS thread `name` (Linux; top, ps and /proc show it), so
+    the simulator's threads can be told apart from outside; elsewhere nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None)
+        libc.prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        return
 
 
 class _Periodic:
@@ -301,6 +315,7 @@ class SimUndercarriage:
             raise PpfError(f"simulator thread failed: {err!r}") from err
 
     def _guard(self, target: object) -> None:
+        _name_os_thread(threading.current_thread().name)
         try:
             target()  # type: ignore[operator]
         except BaseException as exc:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ppf_driver.core import MotorScaling, Undercarriage, drive_rates_from_rolling
+from ppf_driver.errors import PpfError
 from sim_backend.faults import FaultKind, parse_fault_spec
 from sim_backend.physics import UndercarriagePhysics, slip_from_wheel_states
 
@@ -126,3 +127,54 @@ def test_fault_specs():
     ]:
         with pytest.raises(ValueError, match=why):
             parse_fault_spec(bad)
+
+
+def _numpy_reference_step(
+    p: UndercarriagePhysics, state: dict[str, np.ndarray], target: np.ndarray, ramp: np.ndarray
+) -> None:
+    """One motor step in the element-wise numpy form (what the float loops must reproduce)."""
+    dt = p.dt
+    goal = np.clip(target, -p.max_velocity, p.max_velocity)
+    state["demand"] += np.clip(goal - state["demand"], -ramp * dt, ramp * dt)
+    dv = (state["demand"] - state["vel"]) * min(1.0, dt / p.tau)
+    state["vel"] += np.clip(dv, -p.max_accel * dt, p.max_accel * dt)
+    state["pos"] += state["vel"] * dt
+
+
+def test_motor_steps_are_the_numpy_form_bit_for_bit_also_at_rest_and_at_constant_rate():
+    p = physics(accel=3000.0, steer0=(0.1, -0.2, 0.3, 0.0), delay=0.004)
+    ref = {"pos": p.pos, "vel": p.vel, "demand": p.demand}
+    rng = np.random.default_rng(7)
+    t, k_ref = 0.0, 0
+    for k in range(400):
+        t += rng.uniform(0.0003, 0.03)
+        if k % 9 == 0:  # a new command now and then: in between, rates converge or rest
+            target = rng.uniform(-300.0, 300.0, 8) * (k % 18 == 0)
+            ramp = rng.uniform(50.0, 20000.0, 8)
+        p.advance(t, target, ramp)
+        steps = round((p.t - 0.0) / p.dt) - k_ref
+        for _ in range(steps):
+            _numpy_reference_step(p, ref, target, ramp)
+        k_ref += steps
+        assert np.array_equal(p.pos, ref["pos"]) and np.array_equal(p.vel, ref["vel"])
+        assert np.array_equal(p.demand, ref["demand"])
+    assert np.any(p.vel != 0.0)
+
+
+def test_delayed_reports_the_newest_step_not_after_the_delay_and_the_oldest_before():
+    p = physics(delay=0.003)  # dt 1 ms: 3 steps back
+    target = motor_targets(np.zeros(4), np.full(4, 5.0))
+    p.advance(0.010, target, np.full(8, 1000.0))
+    pos_then = p.pos
+    p.advance(0.013, target, np.full(8, 1000.0))
+    pos_d, _ = p.delayed(0.013)
+    assert np.array_equal(pos_d, pos_then)
+    assert np.array_equal(p.delayed(-5.0)[0], p.delayed(0.0)[0])  # the oldest kept step
+
+
+def test_without_base_tracking_the_ground_truth_is_refused():
+    p = physics(track_base=False)
+    run(p, 0.1, motor_targets(np.zeros(4), np.full(4, 1.0)))
+    assert p.vel[4:] == pytest.approx([30.0, -30.0, 30.0, -30.0], rel=0.01)
+    with pytest.raises(PpfError, match="track_base"):
+        p.ground_truth()
