@@ -55,7 +55,14 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    sim = SimUndercarriage(cfg, bus, own_bus=True, tick_s=args.tick, physics_dt=args.physics_dt)
+    sim = SimUndercarriage(
+        cfg,
+        bus,
+        own_bus=True,
+        tick_s=args.tick,
+        physics_dt=args.physics_dt,
+        ground_truth=args.status_every > 0,  # the base's pose only where it is printed
+    )
     for spec in specs:
         sim.schedule(spec)
     sim.start()

@@ -40,7 +40,12 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = load_hw_config(args.config or DEFAULT_CONFIG_PATH).with_bus(args.bus)
     sim = SimUndercarriage(
-        cfg, open_bus(cfg.bus), own_bus=True, tick_s=args.tick_s, physics_dt=args.physics_dt_s
+        cfg,
+        open_bus(cfg.bus),
+        own_bus=True,
+        tick_s=args.tick_s,
+        physics_dt=args.physics_dt_s,
+        ground_truth=False,  # nobody asks it for the base's pose
     )
     stop = threading.Event()
 
