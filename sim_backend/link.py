@@ -44,6 +44,11 @@ class FrameLink(Protocol):
         """Send one frame; can.CanError when it cannot be sent."""
         ...
 
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """Send frames in order (the answers to one SYNC); can.CanError when one cannot be
+        sent (those before it went out)."""
+        ...
+
     def interrupt(self) -> None:
         """Make a `recv_frames` waiting now return (empty) soon."""
         ...
@@ -79,6 +84,10 @@ class BusLink:
                 arbitration_id=can_id, data=data, is_extended_id=False, is_error_frame=error
             )
         )
+
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        for can_id, data in frames:
+            self.send_frame(can_id, data)
 
 
 class SocketLink:
@@ -156,6 +165,15 @@ class SocketLink:
     def send_frame(self, can_id: int, data: bytes, error: bool = False) -> None:
         try:
             self._sock.send(self._pack(can_id, FLAG_ERROR if error else 0, len(data), data))
+        except OSError as err:
+            raise can.CanOperationError(f"SimSocketBus: send failed: {err}") from err
+
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        # one send per datagram: sendmmsg(2) through ctypes measured no better than noise
+        send, pack = self._sock.send, self._pack
+        try:
+            for can_id, data in frames:
+                send(pack(can_id, 0, len(data), data))
         except OSError as err:
             raise can.CanOperationError(f"SimSocketBus: send failed: {err}") from err
 

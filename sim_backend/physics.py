@@ -188,11 +188,15 @@ class UndercarriagePhysics:
                 # a fixed point (at rest, or converged to a constant rate): the same inputs
                 # leave demand and velocity as they are at every step; only the shaft turns
                 vdt = v * dt
-                for k in range(steps):
-                    p += vdt
-                    if k >= first_kept:
-                        tail_p.append(p)
-                        tail_v.append(v)
+                if vdt == 0.0 and p != 0.0:  # at rest: p + 0.0 is p
+                    kept = min(steps, keep)
+                    tail_p, tail_v = [p] * kept, [v] * kept
+                else:
+                    for k in range(steps):
+                        p += vdt
+                        if k >= first_kept:
+                            tail_p.append(p)
+                            tail_v.append(v)
                 pos[i] = p
                 kept_pos.append(tail_p)
                 kept_vel.append(tail_v)

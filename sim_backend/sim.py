@@ -336,6 +336,22 @@ class SimUndercarriage:
         except can.CanError as err:
             logger.warning("simulator: send 0x%03X failed: %s", can_id, err)
 
+    def _emit_all(self, frames: list[tuple[int, bytes]]) -> None:
+        """`_emit` of each frame, in one batch (one system call on the socket link)."""
+        if self._bus_off:
+            return
+        inject = self._inject
+        out = [
+            (cob, data)
+            for cob, data in frames
+            if cob < 0x80 or (inj := inject.get(cob & 0x7F)) is None or not inj.silent
+        ]
+        try:
+            self._link.send_frames(out)
+            self.frames_out += len(out)
+        except can.CanError as err:
+            logger.warning("simulator: send of %d frames failed: %s", len(out), err)
+
     def _send(self, can_id: int, data: bytes, error: bool = False) -> None:
         try:
             self._link.send_frame(can_id, data, error)
@@ -411,6 +427,7 @@ class SimUndercarriage:
         # `measurement_delay` before the SYNC), send them, then advance to the SYNC.
         self._advance(now - self.physics.delay)
         self._sample(now)
+        answers: list[tuple[int, bytes]] = []
         for d in self.drives:
             inj = self._inject[d.node_id]
             if inj.silent:
@@ -428,8 +445,8 @@ class SimUndercarriage:
                     heapq.heappush(self._delayed, _Delayed(now + inj.delay_s, self._seq, cob, data))
                 self._wake.set()
                 continue
-            for cob, data in frames:
-                self._emit(cob, data)
+            answers += frames
+        self._emit_all(answers)
         self._refresh(now)
         self._update_targets()
 

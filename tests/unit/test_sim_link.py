@@ -84,3 +84,13 @@ def test_any_other_bus_goes_through_python_can() -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_batch_sent_arrives_frame_by_frame_in_order(pair) -> None:
+    host, sim = pair
+    link = link_for(sim)
+    frames = [(0x180 + k, bytes([k, 255 - k][: k % 3])) for k in range(40)]  # > one sendmmsg
+    link.send_frames(frames)
+    got = [host.recv(1.0) for _ in frames]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got if m is not None] == frames
+    assert host.recv(0.0) is None
