@@ -40,6 +40,7 @@ from numpy.typing import ArrayLike
 from hw import cia402_codec as c
 from hw import protocols
 from hw.bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
+from hw.cia402_codec import Cia402State
 from hw.config import HwConfig
 from ppf_driver.errors import PpfError
 from sim_backend.drive import EmulatedDrive, HeartbeatLoss
@@ -244,6 +245,7 @@ class SimUndercarriage:
             track_base=ground_truth,
         )
         self._next_full = 0.0  # the clock thread's next full tick (physics, event TPDOs)
+        self._ticking = False  # whether the clock thread ticks every tick_s
         self._target = [0.0] * len(motors)
         self._ramp = [1.0] * len(motors)
         self._sampled: tuple[float, ...] | None = None  # the history entry last sampled
@@ -454,10 +456,9 @@ class SimUndercarriage:
     def _clock_loop(self) -> None:
         min_gap = 0.2 * self.tick_s  # always leave the receive thread room, even when late
         due = self.clock()
-        ticking = False
         while self._running.is_set():
             delay = due - self.clock()
-            if delay < min_gap and ticking:  # overrun (a slow machine): still yield
+            if delay < min_gap and self._ticking:  # overrun (a slow machine): still yield
                 delay = min_gap
             if delay > 0:
                 self._wake.wait(delay)
@@ -466,9 +467,9 @@ class SimUndercarriage:
                 break
             with self._lock:
                 now = self.clock()
-                ticking = self._wants_ticks()
-                self._tick(now, full=ticking or now >= self._next_full)
-                due = self._next_due(now, ticking)
+                self._ticking = self._wants_ticks()
+                self._tick(now, full=self._ticking or now >= self._next_full)
+                due = self._next_due(now, self._ticking)
 
     def _wants_ticks(self) -> bool:
         return any(d.wants_ticks() and not self._inject[d.node_id].silent for d in self.drives)
@@ -553,11 +554,17 @@ class SimUndercarriage:
             d.velocity_demand = round(demand[i] * cpr[i])
 
     def _update_targets(self) -> None:
+        """The drives' demands for the physics; a quick stop begun (a controlword by RPDO,
+        say) makes the clock thread tick, to see it reach standstill."""
         cpr = self._cpr_list
+        stopping = False
         for i, d in enumerate(self.drives):
             target, ramp = d.motion()
             self._target[i] = target / cpr[i]
             self._ramp[i] = ramp / cpr[i]
+            stopping = stopping or d.state is Cia402State.QUICK_STOP_ACTIVE
+        if stopping and not self._ticking:
+            self._wake.set()
 
     def _sample(self, now: float) -> None:
         """Encoders: the shafts `measurement_delay` ago, quantised to counts (int32)."""
