@@ -29,7 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "fault, drop, delay, bus-off; e.g. silent:3@5+2 (repeatable)",
     )
     parser.add_argument("--duration", type=float, default=None, help="stop after S seconds")
-    parser.add_argument("--tick", type=float, default=0.005, help="simulator clock period (s)")
+    parser.add_argument(
+        "--tick",
+        type=float,
+        default=0.005,
+        help="simulator clock period while a drive needs ticks (event TPDOs, quick stop) (s)",
+    )
     parser.add_argument("--physics-dt", type=float, default=0.002, help="physics step (s)")
     parser.add_argument("--status-every", type=float, default=0.0, help="print status every S s")
 
