@@ -7,26 +7,33 @@ other python-can bus it goes through `recv`/`send` as before. Either way a batch
 of (COB-ID, flags, data), flags: FLAG_REMOTE | FLAG_ERROR (remote and error frames carry
 no drive traffic).
 
-`SimSocketBus` speaks the wire format of `hw.socket_bus.SocketPairBus` (one 14-byte datagram
-per frame: id u32 LE, flags u8 bit 0 extended / 1 remote / 2 error, dlc u8, 8 data bytes),
+`SimSocketBus` speaks the wire format of `hw.socket_bus.SocketPairBus` (14-byte frames: id
+u32 LE, flags u8 bit 0 extended / 1 remote / 2 error, dlc u8, 8 data bytes; a datagram holds
+one frame or a batch of up to `hw.socket_bus.MAX_BATCH` back to back: the driver sends its
+cycle's set points, SYNC and heartbeat as one, and the simulator its answers to a SYNC),
 tested against it in tests/unit/test_sim_link.py; as a python-can bus it is interchangeable
 with it.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import select
 import socket
-import struct
 import time
 from typing import Any, Protocol
 
 import can
 
-_FRAME = struct.Struct("<IBB8s")
-_EXTENDED = 0x01
-FLAG_REMOTE, FLAG_ERROR = 0x02, 0x04
+from hw.socket_bus import FRAME as _FRAME
+from hw.socket_bus import FRAME_ERROR as FLAG_ERROR
+from hw.socket_bus import FRAME_EXTENDED as _EXTENDED
+from hw.socket_bus import FRAME_REMOTE as FLAG_REMOTE
+from hw.socket_bus import MAX_BATCH as _MAX_DATAGRAM_FRAMES
+
+#: The largest datagram read: a longer one shows as malformed, not cut.
+_RECV_SIZE = _FRAME.size * _MAX_DATAGRAM_FRAMES + 1
 _MAX_BATCH = 256  # frames taken after one wait (the rest in the next batch)
 
 Frame = tuple[int, int, bytes]
@@ -99,7 +106,7 @@ class SocketLink:
         self._bus = bus
         self._sock = bus.socket
         self._pack = _FRAME.pack
-        self._unpack = _FRAME.unpack
+        self._unpack_from = _FRAME.unpack_from
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
 
@@ -115,7 +122,7 @@ class SocketLink:
         """One datagram: a queued one at once, else after waiting up to `timeout` s (None)."""
         sock = self._sock
         try:
-            return sock.recv(64, socket.MSG_DONTWAIT)
+            return sock.recv(_RECV_SIZE, socket.MSG_DONTWAIT)
         except BlockingIOError:
             pass
         except OSError as err:
@@ -130,7 +137,7 @@ class SocketLink:
         if sock not in ready:
             return None
         try:
-            return sock.recv(64)
+            return sock.recv(_RECV_SIZE)
         except OSError as err:
             raise can.CanOperationError(f"SimSocketBus: receive failed: {err}") from err
 
@@ -140,27 +147,34 @@ class SocketLink:
             return []
         frames: list[Frame] = []
         while True:
-            cob, flags, data = self.decode(raw)
-            frames.append((cob, flags & (FLAG_REMOTE | FLAG_ERROR), data))
+            for cob, flags, data in self.decode_all(raw):
+                frames.append((cob, flags & (FLAG_REMOTE | FLAG_ERROR), data))
             if len(frames) >= _MAX_BATCH:
                 return frames
             try:
-                raw = self._sock.recv(64, socket.MSG_DONTWAIT)
+                raw = self._sock.recv(_RECV_SIZE, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return frames
             except OSError as err:
                 raise can.CanOperationError(f"SimSocketBus: receive failed: {err}") from err
 
-    def decode(self, raw: bytes) -> Frame:
-        """(COB-ID, wire flags, data) of one datagram; can.CanOperationError if malformed."""
+    def decode_all(self, raw: bytes) -> list[Frame]:
+        """(COB-ID, wire flags, data) of each frame of one datagram, in order;
+        can.CanOperationError if it is empty (the other end closed) or malformed."""
+        size = _FRAME.size
         if not raw:
             raise can.CanOperationError("SimSocketBus: the other end closed")
-        if len(raw) != _FRAME.size:
+        if len(raw) % size or len(raw) >= _RECV_SIZE:
             raise can.CanOperationError(
-                f"SimSocketBus: malformed frame of {len(raw)} bytes (want {_FRAME.size})"
+                f"SimSocketBus: malformed datagram of {len(raw)} bytes (want 1 to "
+                f"{_MAX_DATAGRAM_FRAMES} times {size})"
             )
-        cob, flags, dlc, data = self._unpack(raw)
-        return cob, flags, b"" if flags & FLAG_REMOTE else data[: min(dlc, 8)]
+        unpack = self._unpack_from
+        out: list[Frame] = []
+        for k in range(0, len(raw), size):
+            cob, flags, dlc, data = unpack(raw, k)
+            out.append((cob, flags, b"" if flags & FLAG_REMOTE else data[: min(dlc, 8)]))
+        return out
 
     def send_frame(self, can_id: int, data: bytes, error: bool = False) -> None:
         try:
@@ -169,11 +183,13 @@ class SocketLink:
             raise can.CanOperationError(f"SimSocketBus: send failed: {err}") from err
 
     def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
-        # one send per datagram: sendmmsg(2) through ctypes measured no better than noise
-        send, pack = self._sock.send, self._pack
+        # in one datagram (per MAX_BATCH frames): one system call and one wake-up of the
+        # driver's receive thread for all the answers to a SYNC
+        pack = self._pack
+        packed = [pack(can_id, 0, len(data), data) for can_id, data in frames]
         try:
-            for can_id, data in frames:
-                send(pack(can_id, 0, len(data), data))
+            for k in range(0, len(packed), _MAX_DATAGRAM_FRAMES):
+                self._sock.send(b"".join(packed[k : k + _MAX_DATAGRAM_FRAMES]))
         except OSError as err:
             raise can.CanOperationError(f"SimSocketBus: send failed: {err}") from err
 
@@ -206,6 +222,7 @@ class SimSocketBus(can.BusABC):
             )
         self.socket = sock
         self._closed = False
+        self._backlog: collections.deque[Frame] = collections.deque()  # rest of a datagram
         self._link = SocketLink(self)
         self.link = self._link
         self.channel_info = f"socketpair fd {sock.fileno()}"
@@ -230,10 +247,12 @@ class SimSocketBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._closed:
             raise can.CanOperationError("SimSocketBus: closed")
-        raw = self._link.read(timeout)
-        if raw is None:
-            return None, False
-        cob, flags, data = self._link.decode(raw)
+        if not self._backlog:
+            raw = self._link.read(timeout)
+            if raw is None:
+                return None, False
+            self._backlog.extend(self._link.decode_all(raw))
+        cob, flags, data = self._backlog.popleft()
         msg = can.Message(
             timestamp=time.time(),
             arbitration_id=cob,
