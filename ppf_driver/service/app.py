@@ -87,6 +87,10 @@ _STATUS_PERIOD_S = 0.2
 #: timeout); past it (a stalled loop) it is answered with the last one.
 _STATUS_WAIT_S = 0.5
 _STATUS_WAIT_MAX_S = 1.5
+#: A query within this many seconds of the last snapshot gets that one (a flood of queries
+#: costs the loop at most one build per interval), unless the drive chain, the e-stop or
+#: the fault reset's report changed since it was built.
+_STATUS_REUSE_S = 0.1
 
 
 def ros_sample(
@@ -214,6 +218,8 @@ class DriverService:
         self._status_cond = threading.Condition()
         self._status_wanted = False
         self._status_builds = 0
+        self._status_built_at = -math.inf
+        self._status_built_key: tuple[DriveChainState, bool, ResetReport] | None = None
         self._status_wait_s = min(
             _STATUS_WAIT_MAX_S, max(_STATUS_WAIT_S, 1.5 * config.service.period_s)
         )
@@ -625,7 +631,13 @@ class DriverService:
         with self._status_cond:
             self._status_wanted = False
             self._status_builds += 1
+            self._status_built_at = now
+            self._status_built_key = self._status_key()
             self._status_cond.notify_all()
+
+    def _status_key(self) -> tuple[DriveChainState, bool, ResetReport]:
+        """What a reused snapshot must agree with (see _STATUS_REUSE_S)."""
+        return (self.driver.state, self.filter.estop, self._reset_report)
 
     def _wake_status_queries(self) -> None:
         """The loop ends: a waiting query takes the last snapshot now."""
@@ -641,6 +653,11 @@ class DriverService:
         if self._done.is_set() or not loop.running or threading.current_thread() is loop.thread:
             return self._status_snapshot | {"mode": self.mode.value}
         with self._status_cond:
+            if (
+                self._clock() - self._status_built_at < _STATUS_REUSE_S
+                and self._status_built_key == self._status_key()
+            ):
+                return self._status_snapshot | {"mode": self.mode.value}
             builds = self._status_builds
             self._status_wanted = True
             self._status_cond.wait_for(lambda: self._status_builds != builds, self._status_wait_s)

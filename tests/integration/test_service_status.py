@@ -86,6 +86,20 @@ def test_status_is_built_by_the_loop_only_for_a_query(rig: Rig) -> None:
     assert second["mode"] == "running" and second["health"]["ok"] is True
 
 
+def test_a_flood_of_queries_reuses_a_fresh_snapshot_but_never_across_an_estop(rig: Rig) -> None:
+    """Queries right after one another share a snapshot (at most one build per 0.1 s), but
+    one after a change of the e-stop (or the drive chain, or the reset report) gets a new one."""
+    service = rig.service
+    builds = service._status_builds
+    for _ in range(20):
+        assert service._status()["health"]["estop"] is False
+    assert service._status_builds - builds < 20
+    rig.client.estop(True)
+    rig.wait_for(lambda: service.filter.estop, "the e-stop engaged")
+    assert service._status()["health"]["estop"] is True  # not the snapshot of just before
+    assert service._status()["health"]["ok"] is True  # the chain itself stays operational
+
+
 def test_status_reports_rate_and_telemetry_divisor(make_rig: Callable[..., Rig]) -> None:
     rig = make_rig(service={"rate_hz": 100.0, "telemetry_divisor": 4})
     cfg = rig.status()["configuration"]["service"]
