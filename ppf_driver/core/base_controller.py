@@ -410,7 +410,7 @@ class BaseController:
         ctl: Any = self.controller
         if type(ctl) is not k.CompiledPpfController:
             return self._step_other_compiled(mode, target, steer_measured, dt)
-        lay = self._cycle.layout(ctl.params.horizon)
+        lay = self._cycle.ppf_layout
         out = np.empty(lay.size)
         code = k.cycle_k(
             mode,

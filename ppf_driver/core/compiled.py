@@ -2009,6 +2009,8 @@ class CompiledCycle:
         self.axes = np.ascontiguousarray(uc.steer_axes, dtype=np.float64)
         self.num_wheels = uc.num_wheels
         self._layouts: dict[int, CycleLayout] = {}
+        #: The layout of a cycle with the compiled PPF (its plan: the horizon).
+        self.ppf_layout = self.layout(params.horizon)
 
     def layout(self, n: int) -> CycleLayout:
         """The output layout for a plan of n rows."""
