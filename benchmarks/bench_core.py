@@ -7,9 +7,10 @@ servo's command one cycle late (an ideal servo with a one-cycle transport delay)
 is time.thread_time_ns of this thread, per call.
 
 1. Breakdown: every part the cycle calls is wrapped in the module namespace of
-   base_controller (and the PPF controller, rho law and compiled wrappers on the instance),
-   and its exclusive time per cycle is printed; "cycle glue" is what step_icm spends
-   outside them. Each wrapped call adds about 0.3-0.6 us (the timer line estimates it).
+   base_controller (and the PPF controller and rho law on the instance; on the compiled
+   backend the cycle is one kernel call, `compiled.cycle_k`, wrapped in its module), and
+   its exclusive time per cycle is printed; "cycle glue" is what step_icm (compiled: step)
+   spends outside them. Each wrapped call adds about 0.3-0.6 us (the timer line estimates it).
 2. PPF step: the (p, v, p_cmd) inputs of the numpy run replayed on a fresh numpy
    PpfController, a fresh CompiledPpfController, and the compiled floor: the kernel of the
    recurrences (`compiled.ppf_iterate`) called directly on prepared arrays. Ratios to the
