@@ -294,6 +294,22 @@ RENAMED_DRIVES_KEYS: dict[str, str | tuple[str, float]] = {
 }
 
 
+def _check_unique_node_ids(t: ConfigTable, steer: list[int], drive: list[int]) -> None:
+    """Every motor's node ID differs from the others'; the error names the key that holds
+    the duplicate (both keys when a steering and a drive motor share one)."""
+    if len(set(steer)) != len(steer):
+        raise t.fail("steer_node_ids", steer, "node IDs of all motors must be unique")
+    if len(set(drive)) != len(drive):
+        raise t.fail("drive_node_ids", drive, "node IDs of all motors must be unique")
+    shared = sorted(set(steer) & set(drive))
+    if shared:
+        raise t.fail(
+            "drive_node_ids",
+            drive,
+            f"node IDs {shared} are also in steer_node_ids: node IDs of all motors must be unique",
+        )
+
+
 def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
     protocol_name = t.get("protocol", "cia402")
     entry = protocols.entry(protocol_name, where=t.where("protocol"))
@@ -343,9 +359,11 @@ def _drives_from_table(t: ConfigTable, m: int) -> DrivesConfig:
             )
             for i in range(m)
         ]
-    all_ids = [mc.node_id for g in groups.values() for mc in g]
-    if len(set(all_ids)) != len(all_ids):
-        raise t.fail("steer_node_ids", all_ids, "node IDs of all motors must be unique")
+    _check_unique_node_ids(
+        t,
+        [mc.node_id for mc in groups[MotorKind.STEER]],
+        [mc.node_id for mc in groups[MotorKind.DRIVE]],
+    )
     drives = DrivesConfig(
         protocol=protocol,
         mode=mode,

@@ -67,7 +67,18 @@ def test_with_bus_overrides_interface_and_channel():
             {"drives": {"steer_node_ids": [1, 3, 5, 200]}},
             r"drives\.steer_node_ids = \[1, 3, 5, 200\].*1\.\.127",
         ),
-        ({"drives": {"drive_node_ids": [2, 4, 6, 1]}}, r"unique"),
+        (
+            {"drives": {"drive_node_ids": [2, 4, 6, 1]}},
+            r"drive_node_ids = .*also in steer_node_ids",
+        ),
+        (
+            {"drives": {"drive_node_ids": [1, 1, 1, 1]}},
+            r"drives\.drive_node_ids = \[1, 1, 1, 1\].*unique",
+        ),
+        (
+            {"drives": {"steer_node_ids": [1, 3, 3, 7]}},
+            r"drives\.steer_node_ids = \[1, 3, 3, 7\].*unique",
+        ),
         (
             {"drives": {"drive_counts_per_rev": [4096, 4096, 0, 4096]}},
             r"drives\.drive_counts_per_rev.*integers > 0",
