@@ -20,10 +20,11 @@ kernel without CAN inside the VM: ``python -m tests.vm.run -- env PPF_REQUIRE_VC
 Under the VM's software emulation (TCG) Python and numpy run ~20-250x slower: one PPF
 controller step takes 17-40 ms on the numpy backend instead of ~0.5 ms (about 3.5 ms on the
 compiled one, which the guest compiles once per VM run into its tmpfs, see tests/vm/harness.py;
-the service's cycle is still 50-130 ms there, mostly Python outside the controller),
+the service's whole cycle took 15 ms (CiA 402) and 24 ms (Elmo) at the median there at 10 Hz,
+after the cuts of issue 18: 69 and 128 ms before),
 one physics tick of the simulator ~10 ms instead of ~45 us, and the host's load comes on top.
 There the loop runs at the fastest of 10, 5, 4, 2.5, 2, 1.25, 1 Hz whose period is at least
-ten numpy controller steps as timed in the test process at start (PPF_VCAN_RATE_HZ overrides), the
+2.5 numpy controller steps as timed in the test process at start (PPF_VCAN_RATE_HZ overrides), the
 simulator on a 100 ms clock (20 ms physics steps), the service's supervision times are relaxed
 and its steering servo, rho law and ICM law time-scaled to the slow period (see
 `_service_overrides`); on a real machine the packaged defaults and 50 Hz apply.
@@ -49,9 +50,13 @@ from tests.vcan.rig import EMULATED, BusObserver, Frame, Proc
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(1200)]
 
-#: Loop rates tried under emulation, fastest first (Hz). 10 Hz is chosen only where the
-#: machine is twice as fast as the CI's emulation (numpy step <= 10 ms).
+#: Loop rates tried under emulation, fastest first (Hz). 10 Hz where the numpy step is at most
+#: 40 ms (the CI's emulation: 17-40 ms), slower on a machine slower or busier than that.
 EMULATED_RATES = (10.0, 5.0, 4.0, 2.5, 2.0, 1.25, 1.0)
+#: The period must be at least this many numpy controller steps: the service's whole cycle
+#: costs about one step under emulation (15-24 ms p50 against a 17-40 ms step), its p99 about
+#: two (38-52 ms at 10 Hz); the rest of the period is the simulator's and the host's.
+STEPS_PER_PERIOD = 2.5
 
 
 #: The controller backend the service runs (resolved like the service resolves `auto`).
@@ -60,10 +65,9 @@ CALIBRATION_BACKEND = "not calibrated"
 
 def _controller_step_s(steps: int = 12) -> float:
     """Median time of one PPF controller step on the numpy backend in this process (s): the
-    gauge of the machine's speed now. numpy's, whatever backend the service runs: the
-    service's cycle is mostly Python (drive supervision, CAN, telemetry), which the numpy
-    step tracks; under emulation a 3.4 ms compiled step still came with 69 ms (CiA 402) and
-    128 ms (Elmo) cycles at 10 Hz, too slow for that rate."""
+    gauge of the machine's speed now. numpy's, whatever backend the service runs: numpy
+    call overhead and Python, as most of the service's cycle (drive supervision, CAN,
+    telemetry), while the compiled step is too short to time well under emulation."""
     import numpy as np
 
     from ppf_driver.core.backend import resolve_backend
@@ -89,15 +93,15 @@ def _controller_step_s(steps: int = 12) -> float:
 
 def _choose_rate() -> tuple[float, float | None]:
     """(loop rate Hz, measured controller step s or None). 50 Hz on a real machine; under
-    emulation the fastest of EMULATED_RATES whose period is >= 10 controller steps (the
-    service's whole cycle costs ~4-5 steps there). PPF_VCAN_RATE_HZ overrides."""
-    if os.environ.get("PPF_VCAN_RATE_HZ"):
-        return float(os.environ["PPF_VCAN_RATE_HZ"]), None
+    emulation the fastest of EMULATED_RATES whose period is >= STEPS_PER_PERIOD controller
+    steps. PPF_VCAN_RATE_HZ overrides (the step is still timed, for the record)."""
     if not EMULATED:
-        return 50.0, None
+        return (float(os.environ.get("PPF_VCAN_RATE_HZ") or 50.0)), None
     step = _controller_step_s()
+    if os.environ.get("PPF_VCAN_RATE_HZ"):
+        return float(os.environ["PPF_VCAN_RATE_HZ"]), step
     for rate in EMULATED_RATES:
-        if 1.0 / rate >= 10.0 * step:
+        if 1.0 / rate >= STEPS_PER_PERIOD * step:
             return rate, step
     return EMULATED_RATES[-1], step
 
@@ -105,7 +109,8 @@ def _choose_rate() -> tuple[float, float | None]:
 RATE_HZ, CALIBRATION_STEP_S = _choose_rate()
 PERIOD_S = 1.0 / RATE_HZ
 #: Median SYNC period must be within this fraction of the configured one (under emulation the
-#: service's own cycle takes ~90-120 ms at the median, and the host's load comes on top).
+#: service's own cycle takes 15-25 ms at the median, up to ~50 ms p99, and the host's load
+#: comes on top).
 PERIOD_TOLERANCE = 0.25 if EMULATED else 0.10
 #: Start-up allowances (imports alone take ~15 s under emulation).
 SIM_START_S = 120.0
