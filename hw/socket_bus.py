@@ -51,6 +51,35 @@ def socket_pair() -> tuple[socket.socket, socket.socket]:
     return socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
 
 
+def socket_end(sock: socket.socket | None, fd: int | None, owner: str) -> socket.socket:
+    """The end a bus over a `socket_pair()` is given: `sock`, or a socket on the inherited
+    file descriptor `fd` (exactly one of them); ValueError naming `owner` otherwise, or if it
+    is not an AF_UNIX SOCK_SEQPACKET socket."""
+    if (sock is None) == (fd is None):
+        raise ValueError(f"{owner}: give exactly one of sock or fd")
+    if sock is None:
+        assert fd is not None
+        sock = socket.socket(fileno=fd)
+    if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_SEQPACKET:
+        raise ValueError(
+            f"{owner}: needs an AF_UNIX SOCK_SEQPACKET socket, got {sock.family!r}, {sock.type!r}"
+        )
+    return sock
+
+
+def pack_message(msg: can.Message, owner: str) -> bytes:
+    """One python-can frame in the wire format (`FRAME`); can.CanOperationError naming
+    `owner` for a CAN FD or over-long frame."""
+    if msg.is_fd or msg.dlc > 8:
+        raise can.CanOperationError(f"{owner}: classic CAN only, got {msg!r}")
+    flags = (
+        (_EXTENDED if msg.is_extended_id else 0)
+        | (_REMOTE if msg.is_remote_frame else 0)
+        | (_ERROR if msg.is_error_frame else 0)
+    )
+    return _FRAME.pack(msg.arbitration_id, flags, msg.dlc, bytes(msg.data))  # padded to 8
+
+
 def corked(bus: can.BusABC) -> contextlib.AbstractContextManager[None]:
     """`SocketPairBus.corked()` of `bus`, or a block that changes nothing on any other bus."""
     if isinstance(bus, SocketPairBus):
@@ -73,16 +102,7 @@ class SocketPairBus(can.BusABC):
         fd: int | None = None,
         **kwargs: Any,
     ) -> None:
-        if (sock is None) == (fd is None):
-            raise ValueError("SocketPairBus: give exactly one of sock or fd")
-        if sock is None:
-            assert fd is not None
-            sock = socket.socket(fileno=fd)
-        if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_SEQPACKET:
-            raise ValueError(
-                f"SocketPairBus: needs an AF_UNIX SOCK_SEQPACKET socket, got {sock.family!r}, "
-                f"{sock.type!r}"
-            )
+        sock = socket_end(sock, fd, "SocketPairBus")
         self._sock = sock
         self._send_lock = threading.Lock()
         self._closed = False
@@ -100,15 +120,7 @@ class SocketPairBus(can.BusABC):
         return self._sock
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.is_fd or msg.dlc > 8:
-            raise can.CanOperationError(f"SocketPairBus: classic CAN only, got {msg!r}")
-        data = msg.data  # bytes-like; struct pads it to 8
-        flags = (
-            (_EXTENDED if msg.is_extended_id else 0)
-            | (_REMOTE if msg.is_remote_frame else 0)
-            | (_ERROR if msg.is_error_frame else 0)
-        )
-        frame = _FRAME.pack(msg.arbitration_id, flags, msg.dlc, data)
+        frame = pack_message(msg, "SocketPairBus")
         held = getattr(self._cork, "frames", None)
         if held is not None:
             held.append(frame)

@@ -31,6 +31,7 @@ from hw.socket_bus import FRAME_ERROR as FLAG_ERROR
 from hw.socket_bus import FRAME_EXTENDED as _EXTENDED
 from hw.socket_bus import FRAME_REMOTE as FLAG_REMOTE
 from hw.socket_bus import MAX_BATCH as _MAX_DATAGRAM_FRAMES
+from hw.socket_bus import pack_message, socket_end
 
 #: The largest datagram read: a longer one shows as malformed, not cut.
 _RECV_SIZE = _FRAME.size * _MAX_DATAGRAM_FRAMES + 1
@@ -210,16 +211,7 @@ class SimSocketBus(can.BusABC):
         fd: int | None = None,
         **kwargs: Any,
     ) -> None:
-        if (sock is None) == (fd is None):
-            raise ValueError("SimSocketBus: give exactly one of sock or fd")
-        if sock is None:
-            assert fd is not None
-            sock = socket.socket(fileno=fd)
-        if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_SEQPACKET:
-            raise ValueError(
-                f"SimSocketBus: needs an AF_UNIX SOCK_SEQPACKET socket, got {sock.family!r}, "
-                f"{sock.type!r}"
-            )
+        sock = socket_end(sock, fd, "SimSocketBus")
         self.socket = sock
         self._closed = False
         self._backlog: collections.deque[Frame] = collections.deque()  # rest of a datagram
@@ -232,15 +224,9 @@ class SimSocketBus(can.BusABC):
         return self.socket.fileno()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.is_fd or msg.dlc > 8:
-            raise can.CanOperationError(f"SimSocketBus: classic CAN only, got {msg!r}")
-        flags = (
-            (_EXTENDED if msg.is_extended_id else 0)
-            | (FLAG_REMOTE if msg.is_remote_frame else 0)
-            | (FLAG_ERROR if msg.is_error_frame else 0)
-        )
+        frame = pack_message(msg, "SimSocketBus")
         try:
-            self.socket.send(_FRAME.pack(msg.arbitration_id, flags, msg.dlc, bytes(msg.data)))
+            self.socket.send(frame)
         except OSError as err:
             raise can.CanOperationError(f"SimSocketBus: send failed: {err}") from err
 
