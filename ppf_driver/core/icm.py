@@ -73,7 +73,8 @@ def icm_from_twist(twist: ArrayLike, d_max: float) -> FloatArray:
         d = as_positive_float(d_max, "d_max")
         x, y, z = one[0], one[1], one[2] * d
         lin = math.hypot(x, y)
-        return np.array([math.hypot(lin, z), _wrap(math.atan2(y, x)), math.atan2(z, lin)])
+        # One rounding for rho (hypot of hypot rounds twice: off by one ulp, 2x for subnormals).
+        return np.array([math.hypot(x, y, z), _wrap(math.atan2(y, x)), math.atan2(z, lin)])
     t = _as_triples(twist, "twist")
     d = as_positive_float(d_max, "d_max")
     vx, vy, wz = t[..., 0], t[..., 1], t[..., 2] * d

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from ppf_driver.core import (
@@ -70,6 +70,7 @@ def test_negative_rho_comes_back_as_its_antipode(
 
 @settings(deadline=None)
 @given(twists, d_maxes)
+@example(np.array([5e-324, 5e-324, 5e-324]), 1.0)  # subnormals: CI found a double rounding
 def test_icm_ranges(twist: np.ndarray, d_max: float) -> None:
     """rho >= 0, phi in (-pi, pi], theta in [-pi/2, pi/2]; rho is the normed twist length."""
     rho, phi, theta = icm_from_twist(twist, d_max)
