@@ -26,6 +26,11 @@ from ppf_driver.errors import PpfError
 
 log = logging.getLogger(__name__)
 
+#: sys.setswitchinterval in the child (Python's default is 5 ms): a thread that waits for the
+#: GIL (the receive thread with a SYNC to answer, while the physics clock runs) gets it within
+#: 0.5 ms. With 5 ms a SYNC answer could come later than a 200 Hz cycle's answer timeout.
+SWITCH_INTERVAL_S = 0.0005
+
 
 class SimProcess:
     """The simulator child process; `bus` is this process's end of the CAN link.
@@ -125,6 +130,7 @@ def child_main(fd: int) -> int:
     from sim_backend.sim import SimUndercarriage
 
     logging.basicConfig(level=logging.WARNING, format="sim: %(levelname)s %(name)s: %(message)s")
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     doc = json.loads(sys.stdin.readline())
     hw = hw_config_from_dict(doc, "sim process")
     # the simulator's own end of the socket pair (its frames read and written directly), no
