@@ -103,6 +103,11 @@ BENCHMARKS: tuple[Bench, ...] = (
         full=("--seconds", "15"),
     ),
     Bench(
+        "bench_cold.py",
+        "the cold-start tax: small work timed back to back and after a sleep",
+        short=("--calls", "100"),
+    ),
+    Bench(
         "bench_rates.py",
         "service CPU per cycle, jitter, missed deadlines at 50/200/500 Hz, simulator apart",
         short=("--seconds", "5"),
