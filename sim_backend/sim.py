@@ -510,10 +510,17 @@ class SimUndercarriage:
             self._update_targets()
         if full:
             self._next_full = now + self.idle_s
+        # the producers due now (the heartbeats of one period share the grid) in one batch:
+        # one datagram on the socket link, one read for the driver
+        due_frames = []
         for task in self._periodic:
             if task.active and now >= task.due:
                 task.due = task.next_due(now)
-                self._emit(task.can_id, task.data)
+                due_frames.append((task.can_id, task.data))
+        if len(due_frames) == 1:
+            self._emit(*due_frames[0])
+        elif due_frames:
+            self._emit_all(due_frames)
         self._periodic = [t for t in self._periodic if t.active]
         while self._delayed and self._delayed[0].due <= now:
             item = heapq.heappop(self._delayed)
