@@ -26,7 +26,7 @@ from canopen.emcy import EmcyError
 
 from hw import cia402_codec as c
 from hw.config import HwConfig, MotorConfig
-from hw.protocol import ClockFn, DriveProtocol, Feedback, IntArray, SendFn
+from hw.protocol import ClockFn, DriveProtocol, Feedback, FeedbackLists, IntArray, SendFn
 from hw.types import EmcyRecord, Fault, FaultCause, MotorState
 from ppf_driver.errors import BusError, DriveError
 
@@ -136,6 +136,7 @@ class Cia402Protocol(DriveProtocol):
         self._state = [c.Cia402State.UNKNOWN] * n
         self._motor_state_of = [MotorState.UNKNOWN] * n  # _MOTOR_STATE of _state, kept along
         self._nmt = [c.NmtState.UNKNOWN] * n
+        self._comm_ok = [False] * n  # _nmt[i] is OPERATIONAL, kept along
         self._faults: list[Fault] = []
         self._emcy: collections.deque[EmcyRecord] = collections.deque(maxlen=_EMCY_LOG_LEN)
         self._watching = False
@@ -288,6 +289,7 @@ class Cia402Protocol(DriveProtocol):
             self._hb_time[i] = now
             self._hb_count[i] += 1
             self._nmt[i] = nmt
+            self._comm_ok[i] = nmt is c.NmtState.OPERATIONAL
             if nmt is c.NmtState.BOOT_UP and self._watching:
                 self._faults.append(
                     Fault(
@@ -359,6 +361,13 @@ class Cia402Protocol(DriveProtocol):
             motor_state=states,
             comm_ok=comm_ok,
         )
+
+    def feedback_lists(self) -> FeedbackLists:
+        with self._lock:
+            ints, times = self._ints.tolist(), self._times.tolist()
+            states = self._motor_states()
+            comm_ok = tuple(self._comm_ok)
+        return FeedbackLists(ints, times, states, comm_ok)
 
     def answer_counts(self) -> tuple[IntArray, IntArray]:
         with self._lock:
@@ -680,7 +689,8 @@ class Cia402Protocol(DriveProtocol):
     def _read(self, i: int, index: int, sub: int) -> bytes:
         self._keep_host_alive()
         try:
-            return bytes(self.nodes[i].sdo.upload(index, sub))
+            with self.receive_hold():
+                return bytes(self.nodes[i].sdo.upload(index, sub))
         except canopen.SdoAbortedError as err:
             raise DriveError(
                 f"{self._who(i)}: SDO read 0x{index:04X}:{sub} aborted: {err}"
@@ -694,7 +704,8 @@ class Cia402Protocol(DriveProtocol):
     def _write(self, i: int, index: int, sub: int, fmt: str, value: int) -> None:
         self._keep_host_alive()
         try:
-            self.nodes[i].sdo.download(index, sub, struct.pack(fmt, value))
+            with self.receive_hold():
+                self.nodes[i].sdo.download(index, sub, struct.pack(fmt, value))
         except canopen.SdoAbortedError as err:
             raise DriveError(
                 f"{self._who(i)}: SDO write 0x{index:04X}:{sub} = {value} aborted: {err}"

@@ -14,7 +14,9 @@ stop command in the same cycle (RPDOs applied together at the one SYNC), until
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import operator
 import threading
 import time
 from collections import deque
@@ -28,8 +30,8 @@ from numpy.typing import ArrayLike
 from hw import cia402_codec
 from hw.bus import describe_error_frame, health_from_error_frame, open_bus
 from hw.config import HwConfig, MotorKind
-from hw.frame_io import ReceiveThread, batch_sender, raw_sender
-from hw.protocol import ClockFn, DriveProtocol, Feedback, make_protocol
+from hw.frame_io import ReceiveThread, RxMode, batch_sender, raw_sender
+from hw.protocol import ClockFn, DriveProtocol, Feedback, FeedbackLists, make_protocol
 from hw.types import (
     BusHealth,
     DriveChainState,
@@ -48,6 +50,10 @@ _FAULT_LOG_LEN = 256
 _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 #: When answers to the last SYNC are missing, wait at most this long (s) before judging.
 _STALL_GRACE_S = 0.002
+#: The states in which the service's loop cycles: the loop reads the bus itself (`poll`).
+_CYCLIC = frozenset({DriveChainState.OPERATIONAL, DriveChainState.HALTED, DriveChainState.FAULT})
+_ENABLED, _FAULT = MotorState.ENABLED, MotorState.FAULT
+_gt = operator.gt
 
 
 def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:
@@ -109,6 +115,7 @@ class UndercarriageDriver:
         self._batch: list[tuple[int, bytes]] | None = None
         self._state = DriveChainState.STOPPED
         self._protocol: DriveProtocol = make_protocol(config, self._send, clock)
+        self._protocol.receive_hold = self._receive_hold
         self._motors = config.drives.motors
         n = len(self._motors)
         self._m = config.num_wheels
@@ -130,6 +137,15 @@ class UndercarriageDriver:
         self._setpoint_limits = [int(v) for v in self._vmax.tolist()]
         self._any_missed = False
         self._hb_timeout = np.array([mc.heartbeat_timeout_ms / 1000.0 for mc in self._motors])
+        self._hb_timeout_list = self._hb_timeout.tolist()
+        # the wheel measurements in plain floats (as `measurements` computes them)
+        self._cpr_list = self._cpr.tolist()
+        self._scale_list = self._scale.tolist()
+        self._heading_zero_list = self._heading_zero.tolist()
+        # this cycle's feedback (`poll`): taken once, read by measurements() and _supervise()
+        self._snap: FeedbackLists | None = None
+        self._snap_cycle = -1  # stats.cycles when it was taken
+        self._snap_epoch = (-1, -1)  # the receiver's (drains, mode_changes) then
         self._active: dict[tuple[int | None, FaultCause], Fault] = {}
         self._fault_log: deque[Fault] = deque(maxlen=_FAULT_LOG_LEN)
         self._pending: list[Fault] = []  # from the receive thread (bus errors)
@@ -137,8 +153,8 @@ class UndercarriageDriver:
         self._bg_error: BaseException | None = None
         self._watch_since = -np.inf
         self._synced = False
-        self._pos_count_at_sync = np.zeros(n, dtype=np.int64)
-        self._status_count_at_sync = np.zeros(n, dtype=np.int64)
+        self._pos_count_at_sync: list[int] = [0] * n
+        self._status_count_at_sync: list[int] = [0] * n
         self._status_count_at_arm = np.zeros(n, dtype=np.int64)
         self._hb_count_at_arm = np.zeros(n, dtype=np.int64)
         self._missed = np.zeros(n, dtype=np.int64)
@@ -220,6 +236,59 @@ class UndercarriageDriver:
             if health is BusHealth.BUS_OFF:
                 self._pending.append(Fault(None, None, FaultCause.BUS_OFF, text, self._clock()))
 
+    def _receive_hold(self) -> contextlib.AbstractContextManager[None]:
+        """The receive thread reads the bus for the block (`ReceiveThread.hold`): SDO
+        transfers, recovery and shutdown need answers without the loop's drain."""
+        if self._receiver is None:
+            return contextlib.nullcontext()
+        return self._receiver.hold()
+
+    def _new_loop_thread(self) -> None:
+        """cycle() from another thread than before: the receive thread reads until that
+        thread's first `poll` parks it."""
+        self._loop_thread = threading.get_ident()
+        self._snap = None
+        if self._receiver is not None:
+            self._receiver.unpark()
+
+    def poll(self, now: float | None = None) -> FeedbackLists:
+        """The start of a control cycle: read the bus and take the cycle's feedback snapshot.
+
+        On the loop thread (the one that calls `cycle`), in cyclic operation, on a raw bus
+        (SocketPairBus, SocketCAN): what the socket holds is handled here, on this thread
+        (`ReceiveThread.drain`), and the receive thread is parked, so it does not wake up for
+        every cycle's answers (docs/can.md). The snapshot (one copy under the protocol's lock)
+        is what `measurements` and the next `cycle`'s supervision read. Other threads get a
+        copy of the latest feedback and change nothing. `measurements` calls this.
+        """
+        if threading.get_ident() != self._loop_thread:
+            return self._protocol.feedback_lists()
+        rx = self._receiver
+        if rx is not None and self._state in _CYCLIC and not rx.drain():
+            rx.request_park()
+        snap = self._snap = self._protocol.feedback_lists()
+        self._snap_cycle = self.stats.cycles
+        if rx is not None:
+            self._snap_epoch = (rx.drains, rx.mode_changes)
+        return snap
+
+    def _counts_at_sync(self) -> tuple[list[int], list[int]]:
+        """(position_count, status_count) as the SYNC about to be sent finds them: the
+        cycle's snapshot when nothing can have been received since (the loop reads the bus
+        itself and has not read it since), else a copy now."""
+        snap, rx = self._snap, self._receiver
+        if (
+            snap is not None
+            and rx is not None
+            and rx.mode is RxMode.LOOP
+            and self._snap_cycle == self.stats.cycles
+            and self._snap_epoch == (rx.drains, rx.mode_changes)
+            and threading.get_ident() == self._loop_thread
+        ):
+            return snap.ints[2], snap.ints[3]
+        pos_count, status_count = self._protocol.answer_counts()
+        return pos_count.tolist(), status_count.tolist()
+
     # ------------------------------------------------------------------ life cycle
     def start(self, timeout_s: float = 10.0) -> None:
         """Open the bus, configure every drive, bring all to operation enabled.
@@ -246,6 +315,7 @@ class UndercarriageDriver:
                         on_failure=self._on_receive_failure,
                         on_bug=self._store_background_error,
                         stats=self.stats,
+                        clock=self._clock,
                     ).start()
                 self._raw_send = raw_sender(self._bus)
                 self._send_batch = batch_sender(self._bus)
@@ -292,7 +362,8 @@ class UndercarriageDriver:
             self._raise_background_error()
             if self._state in (DriveChainState.STOPPED, DriveChainState.STARTING):
                 raise DriveError(f"cycle(): the drive chain is {self._state.value}; call start()")
-            self._loop_thread = threading.get_ident()
+            if self._loop_thread != threading.get_ident():
+                self._new_loop_thread()
             self._supervise(now)
             self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
 
@@ -343,7 +414,7 @@ class UndercarriageDriver:
         return counts.astype(np.int64)
 
     def _send_cycle(self, velocity: np.ndarray, enable: bool, now: float) -> None:
-        self._pos_count_at_sync, self._status_count_at_sync = self._protocol.answer_counts()
+        self._pos_count_at_sync, self._status_count_at_sync = self._counts_at_sync()
         self._sync_time = now
         send_batch = self._send_batch
         if send_batch is not None and threading.get_ident() == self._loop_thread:
@@ -396,7 +467,8 @@ class UndercarriageDriver:
             ):
                 raise DriveError(f"reset_faults(): the drive chain is {self._state.value}")
             try:
-                self._protocol.recover(self._clock() + timeout_s)
+                with self._receive_hold():  # the loop is blocked meanwhile: the thread reads
+                    self._protocol.recover(self._clock() + timeout_s)
             except (DriveError, BusError) as err:
                 self._state = DriveChainState.FAULT
                 cause = FaultCause.BUS_ERROR if isinstance(err, BusError) else FaultCause.INTERNAL
@@ -414,12 +486,13 @@ class UndercarriageDriver:
             if self._state is DriveChainState.STOPPED and self._bus is None:
                 return
             if self._bus is not None and self._state is not DriveChainState.STOPPED:
-                try:
-                    self._protocol.write_setpoints(np.zeros(len(self._motors), np.int64), False)
-                    self._protocol.sync()
-                except BusError as err:
-                    logger.warning("shutdown: %s", err)
-                self._protocol.shutdown(self._clock() + 2.0)
+                with self._receive_hold():  # the loop cycles no more: the thread reads
+                    try:
+                        self._protocol.write_setpoints(np.zeros(len(self._motors), np.int64), False)
+                        self._protocol.sync()
+                    except BusError as err:
+                        logger.warning("shutdown: %s", err)
+                    self._protocol.shutdown(self._clock() + 2.0)
             self._state = DriveChainState.STOPPED
             self._close_bus()
 
@@ -439,7 +512,9 @@ class UndercarriageDriver:
             raise DriveError(f"the CAN receive thread failed: {err!r}") from err
 
     def _supervise(self, now: float) -> None:
-        fb = self._protocol.feedback()
+        snap = self._snap
+        if snap is None or self._snap_cycle != self.stats.cycles:
+            snap = self.poll(now)  # measurements() was not called this cycle
         found = self._protocol.drain_faults()
         if self._pending:  # (read without the lock: a list's truth is atomic)
             with self._rx_lock:
@@ -449,28 +524,29 @@ class UndercarriageDriver:
         if self._synced:
             # an answer is missing once pdo_answer_timeout_ms passed since its SYNC; a cycle
             # that comes sooner (a loop catching up) judges nothing
-            late = now - self._sync_time >= self._answer_timeout
-            answered = self._answered(fb)
-            if answered.all():  # the healthy cycle: nothing missed
+            if self._all_answered(snap):  # the healthy cycle: nothing missed
                 if self._any_missed:
                     self._missed[:] = 0
                     self._any_missed = False
             else:
+                late = now - self._sync_time >= self._answer_timeout
                 # Answers missing: before calling it a fault, yield briefly once; on a loaded
                 # machine this process' receive thread (or an in-process simulator) may
-                # simply not have run since the SYNC.
+                # simply not have run since the SYNC (wait_for_feedback reads the bus when
+                # the loop does).
                 if (
                     late
                     and self._state is not DriveChainState.FAULT
                     and self.wait_for_feedback(_STALL_GRACE_S)
                 ):
-                    fb = self._protocol.feedback()
-                    answered = self._answered(fb)
+                    snap = self.poll(now)
+                answered = self._answered(snap)
                 self._missed = np.where(answered, 0, np.where(late, self._missed + 1, self._missed))
                 self._any_missed = bool(self._missed.any())
-        hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
         operational = self._state is DriveChainState.OPERATIONAL
-        if not self._all_well(fb, hb_age, pdo_max, operational):
+        if not self._all_well(snap, now, pdo_max, operational):
+            fb = snap.feedback()
+            hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
             self._find_motor_faults(fb, hb_age, pdo_max, operational, now, found)
         if self._bus is not None:
             try:
@@ -482,19 +558,23 @@ class UndercarriageDriver:
         if found:
             self._add_faults(found)
 
-    def _all_well(self, fb: Feedback, hb_age: np.ndarray, pdo_max: int, operational: bool) -> bool:
-        """Nothing for `_find_motor_faults` to report (the healthy cycle's test, vectorised):
-        no missed answers or heartbeats over the limits, every drive that sent a heartbeat in
-        NMT operational, every drive that reported a state in ENABLED (or, outside operation,
-        none in FAULT)."""
+    def _all_well(self, snap: FeedbackLists, now: float, pdo_max: int, operational: bool) -> bool:
+        """Nothing for `_find_motor_faults` to report (the healthy cycle's test, in plain
+        floats): no missed answers or heartbeats over the limits (a heartbeat's age counts
+        from `_watch_since` at the latest), every drive in NMT operational, every drive that
+        reported a state in ENABLED (or, outside operation, none in FAULT)."""
         if self._any_missed and (self._missed >= pdo_max).any():  # pdo_max >= 1
             return False
-        if (hb_age > self._hb_timeout).any() or False in fb.comm_ok:
+        since = self._watch_since
+        for beat, limit in zip(snap.times[1], self._hb_timeout_list, strict=True):
+            if now - (beat if beat > since else since) > limit:
+                return False
+        if False in snap.comm_ok:
             return False
-        states = fb.motor_state
+        states = snap.motor_state
         if operational:
-            return states.count(MotorState.ENABLED) == len(states)
-        return MotorState.FAULT not in states
+            return states.count(_ENABLED) == len(states)
+        return _FAULT not in states
 
     def _find_motor_faults(
         self,
@@ -539,9 +619,28 @@ class UndercarriageDriver:
                         Fault(*who, FaultCause.DRIVE_STATE, self._protocol.describe(i), now)
                     )
 
-    def _answered(self, fb: Feedback) -> np.ndarray:
-        return (fb.position_count > self._pos_count_at_sync) & (
-            fb.status_count > self._status_count_at_sync
+    def _all_answered(self, snap: FeedbackLists) -> bool:
+        """Every motor answered the last SYNC (a position and a status since it)."""
+        ints = snap.ints
+        return all(map(_gt, ints[2], self._pos_count_at_sync)) and all(
+            map(_gt, ints[3], self._status_count_at_sync)
+        )
+
+    def _answered(self, snap: FeedbackLists) -> np.ndarray:
+        """(N,) bool: which motors answered the last SYNC."""
+        ints = snap.ints
+        return np.array(
+            [
+                p > p0 and st > st0
+                for p, p0, st, st0 in zip(
+                    ints[2],
+                    self._pos_count_at_sync,
+                    ints[3],
+                    self._status_count_at_sync,
+                    strict=True,
+                )
+            ],
+            dtype=bool,
         )
 
     def _add_faults(self, found: list[Fault]) -> None:
@@ -602,18 +701,25 @@ class UndercarriageDriver:
     def motor_states(self) -> tuple[MotorState, ...]:
         """Per motor: the state only (what `motor_status` reports without its details);
         cheap enough for every control cycle's telemetry."""
-        return tuple(self._protocol.feedback().motor_state)
+        snap = self._snap
+        if snap is not None and threading.get_ident() == self._loop_thread:
+            return snap.motor_state  # this cycle's (the loop's telemetry)
+        return self._protocol.feedback_lists().motor_state
 
     def wait_for_feedback(self, timeout_s: float) -> bool:
         """Block until every motor answered the last SYNC (True) or timeout_s passed (False).
 
-        For tests and tools that step the loop; the service's loop never needs to wait.
+        For tests and tools that step the loop; the service's loop never needs to wait. On
+        the loop thread while it reads the bus itself (`poll`), this reads the bus too.
         """
         until = self._clock() + timeout_s
+        rx = self._receiver
         while True:
+            if rx is not None and threading.get_ident() == self._loop_thread:
+                rx.drain()  # reads only while the receive thread is parked
             pos_count, status_count = self._protocol.answer_counts()
-            if np.all(pos_count > self._pos_count_at_sync) and np.all(
-                status_count > self._status_count_at_sync
+            if all(map(_gt, pos_count.tolist(), self._pos_count_at_sync)) and all(
+                map(_gt, status_count.tolist(), self._status_count_at_sync)
             ):
                 return True
             if self._clock() > until:
@@ -621,27 +727,37 @@ class UndercarriageDriver:
             time.sleep(0.0005)
 
     def measurements(self, now: float | None = None) -> WheelMeasurements:
-        """The latest measured wheel states (wheel level), see `hw.types.WheelMeasurements`."""
+        """The latest measured wheel states (wheel level), see `hw.types.WheelMeasurements`.
+
+        On the loop thread this is the start of the cycle (`poll`: the bus is read, the
+        cycle's snapshot taken). Each call gives new arrays (a reader may keep them).
+        """
         t = self._clock() if now is None else now
-        fb = self._protocol.feedback()
+        ints, times = self.poll(t)[:2]
         m = self._m
         # wheel = motor / (sign * gear), motor = counts / cpr: as MotorScaling.wheel_from_motor
-        # rounds it, for the 2M motors at once
-        angle = fb.position / self._cpr / self._scale
-        rate = fb.velocity / self._cpr / self._scale
-        drive_angle = angle[m:]
-        # the heading: encoder angle + the heading at encoder 0 (Harmonicas: the neutral angle)
-        steer_angle = self._heading_zero + angle[:m]
-        steer_rate, drive_rate = rate[:m], rate[m:]
-        age = t - fb.position_time
-        fresh = self._synced and bool((fb.position_count > self._pos_count_at_sync).all())
+        # rounds it (the same IEEE operations as numpy's), for the 2M motors at once; the
+        # heading is the encoder angle + the heading at encoder 0 (Harmonicas: the neutral
+        # angle); one array of six rows
+        cpr, scale = self._cpr_list, self._scale_list
+        angle = [p / c / k for p, c, k in zip(ints[0], cpr, scale, strict=True)]
+        rate = [v / c / k for v, c, k in zip(ints[1], cpr, scale, strict=True)]
+        rows = [z + a for z, a in zip(self._heading_zero_list, angle[:m], strict=True)]
+        rows += rate[:m]
+        rows += angle[m:]
+        rows += rate[m:]
+        rows += [t - x for x in times[0]]
+        steer_angle, steer_rate, drive_angle, drive_rate, steer_age, drive_age = np.array(
+            rows
+        ).reshape(6, m)
+        fresh = self._synced and all(map(_gt, ints[2], self._pos_count_at_sync))
         return WheelMeasurements(
             steer_angle=steer_angle,
             steer_rate=steer_rate,
             drive_angle=drive_angle,
             drive_rate=drive_rate,
-            steer_age=age[:m],
-            drive_age=age[m:],
+            steer_age=steer_age,
+            drive_age=drive_age,
             fresh=fresh,
             timestamp=t,
         )

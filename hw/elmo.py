@@ -205,6 +205,12 @@ class ElmoProtocol(Cia402Protocol):
         self, i: int, command: str, index: int, frame: bytes, timeout_s: float | None = None
     ) -> e.InterpreterFrame:
         """Send one interpreter frame to motor i and wait for its reply (sdo_timeout_s)."""
+        with self.receive_hold():  # the reply promptly, also while the loop drains the bus
+            return self._exchange(i, command, index, frame, timeout_s)
+
+    def _exchange(
+        self, i: int, command: str, index: int, frame: bytes, timeout_s: float | None
+    ) -> e.InterpreterFrame:
         with self._lock:
             seq0 = self._reply_seq
         text = str(e.decode(frame))

@@ -29,12 +29,13 @@ to `on_bug` and the thread goes on; any other exception goes to `on_bug` and end
 from __future__ import annotations
 
 import contextlib
+import enum
 import logging
 import socket
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 import can
@@ -70,6 +71,10 @@ _CAN_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 FRAME_BITS = tuple(cia402_codec.frame_bits(dlc) for dlc in range(9))
 #: After a bus failure the thread tries again after this long (s): no spinning on a dead bus.
 RETRY_S = 0.05
+#: A parked thread reads the socket again when the loop has not drained it for this long (s).
+TAKEOVER_S = 0.1
+#: At most this many datagrams per `ReceiveThread.drain` (a flood waits for the next one).
+DRAIN_MAX = 64
 
 
 def _socketcan_bus_class() -> type | None:
@@ -196,9 +201,20 @@ def _set_receive_timeout(sock: socket.socket, seconds: float) -> None:
     )
 
 
+class RxMode(enum.Enum):
+    """Who reads a raw bus's socket (`ReceiveThread.mode`)."""
+
+    THREAD = "thread"  # the receive thread, blocking in recv()
+    LOOP = "loop"  # the control loop, `ReceiveThread.drain()` each cycle; the thread is parked
+
+
 class ReceiveThread:
     """The driver's receive thread on `bus` (see the module docstring). It counts every
-    frame but the error frames in `stats` (rx_frames, rx_bits: 47 + 8 * dlc each)."""
+    frame but the error frames in `stats` (rx_frames, rx_bits: 47 + 8 * dlc each).
+
+    On a raw bus the control loop may read the socket itself instead (`drain`, the thread
+    parked; the module docstring says when).
+    """
 
     def __init__(
         self,
@@ -211,6 +227,8 @@ class ReceiveThread:
         stats: RxCounters,
         name: str = "ppf-can-rx",
         poll_s: float = 0.1,
+        clock: Callable[[], float] = time.monotonic,
+        takeover_s: float = TAKEOVER_S,
     ) -> None:
         self.bus = bus
         self.kind = raw_kind(bus)
@@ -221,6 +239,38 @@ class ReceiveThread:
         self._poll_s = poll_s
         self._running = False
         self.stats = stats
+        self._clock = clock
+        self.takeover_s = takeover_s
+        #: Who reads the socket now. Only a drain (the loop) or the thread reads, never both:
+        #: THREAD -> LOOP is the thread's own step, between two recv() (`_park`); LOOP ->
+        #: THREAD happens under `_gate`, which a drain holds while it reads and handles.
+        self.mode = RxMode.THREAD
+        self._gate = threading.RLock()
+        self._wake = threading.Event()  # set: the parked thread reads again (or stops)
+        self._park_wanted = False
+        self._holds = 0
+        self._last_drain = -float("inf")
+        #: Switches of `mode` so far (a reader can tell that nothing was read in between).
+        self.mode_changes = 0
+        #: Times the parked thread took the socket back from a late loop (`takeover_s`).
+        self.takeovers = 0
+        #: drain() calls that read the socket, and drains cut at DRAIN_MAX datagrams.
+        self.drains = 0
+        self.drains_cut = 0
+        self._sock: socket.socket | None = None
+        self._handle: Callable[[bytes, float], None] | None = None
+        self._size = 0
+        self._bufsize = 0
+        if self.kind == "socketpair":
+            assert isinstance(bus, SocketPairBus)
+            self._sock = bus.socket
+            self._size, self._bufsize = PAIR_FRAME.size, PAIR_FRAME.size * MAX_BATCH + 1
+            self._handle = self._datagram_handler(decode_socketpair)
+        elif self.kind == "socketcan":
+            self._sock = bus.socket  # type: ignore[attr-defined]
+            self._size = self._bufsize = CAN_FRAME.size
+            self._bufsize += 1  # too long shows, not cut
+            self._handle = self._datagram_handler(decode_socketcan)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> ReceiveThread:
@@ -230,6 +280,7 @@ class ReceiveThread:
 
     def stop(self, timeout: float = 2.0) -> None:
         self._running = False
+        self._wake.set()  # a parked thread ends at once
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout)
 
@@ -237,20 +288,106 @@ class ReceiveThread:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    # ------------------------------------------------------------------ park and drain
+    @property
+    def drainable(self) -> bool:
+        """Whether the loop may read this bus itself (a raw bus: SocketPairBus, SocketCAN)."""
+        return self._handle is not None
+
+    def request_park(self) -> None:
+        """Ask the thread to leave the socket to `drain` (it parks after the datagram it
+        waits for, or after poll_s); nothing while a `hold` is on or on a python-can bus."""
+        if self._handle is not None and not self._holds:
+            self._park_wanted = True
+
+    def unpark(self) -> None:
+        """The thread reads the socket again from now (until the next `request_park`)."""
+        with self._gate:  # a drain in progress ends first
+            self._park_wanted = False
+            if self.mode is RxMode.LOOP:
+                self.mode = RxMode.THREAD
+                self.mode_changes += 1
+            self._wake.set()
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """The thread reads the socket for the block, whatever the loop asks (nestable): for
+        traffic that needs prompt answers without the loop (SDO, start-up, recovery)."""
+        with self._gate:
+            self._holds += 1
+        self.unpark()
+        try:
+            yield
+        finally:
+            with self._gate:
+                self._holds -= 1
+
+    def drain(self) -> bool:
+        """Read and handle what the socket holds, now, on the caller's thread (the control
+        loop): non-blocking recv() until it is empty, at most DRAIN_MAX datagrams (a flood
+        waits for the next call). False, reading nothing, unless the thread is parked.
+
+        A failing bus goes to on_failure (as in the thread; the rest waits for the next
+        call), a handler's exception to on_bug."""
+        handle, sock = self._handle, self._sock
+        if handle is None or sock is None:
+            return False
+        with self._gate:
+            if self.mode is not RxMode.LOOP:
+                return False
+            self._last_drain = self._clock()
+            self.drains += 1
+            recv, bufsize, dontwait = sock.recv, self._bufsize, socket.MSG_DONTWAIT
+            now = time.time()
+            try:
+                for _ in range(DRAIN_MAX):
+                    try:
+                        raw = recv(bufsize, dontwait)
+                    except BlockingIOError:
+                        break
+                    handle(raw, now)
+                else:
+                    self.drains_cut += 1
+            except (can.CanError, OSError, ValueError) as exc:  # the bus failed, not our code
+                self._on_failure(exc)
+        return True
+
+    def _park(self) -> None:
+        """THREAD -> LOOP (the thread's own step, between two recv()), then wait: for
+        `unpark`, `stop`, or a loop that has not drained for takeover_s (then the thread
+        reads again, `takeovers` + 1, until the loop asks again)."""
+        with self._gate:
+            wanted, self._park_wanted = self._park_wanted, False
+            if not wanted or self._holds or not self._running:
+                return
+            self.mode = RxMode.LOOP
+            self.mode_changes += 1
+            self._last_drain = self._clock()
+            self._wake.clear()
+        while self._running:
+            left = self._last_drain + self.takeover_s - self._clock()
+            if self._wake.wait(max(left, 0.001)):
+                return  # unparked (mode THREAD) or stopped
+            with self._gate:
+                if self.mode is not RxMode.LOOP:
+                    return
+                late = self._clock() - self._last_drain
+                if late > self.takeover_s:
+                    self.mode = RxMode.THREAD
+                    self.mode_changes += 1
+                    self.takeovers += 1
+                    logger.info("no drain for %.3f s: the receive thread reads again", late)
+                    return
+
+    # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
         pump: Callable[[], None]
-        sock: socket.socket | None = None
-        if self.kind == "socketpair":
-            assert isinstance(self.bus, SocketPairBus)
-            sock = self.bus.socket
-            pump = self._raw_pump(sock, decode_socketpair, PAIR_FRAME.size)
-        elif self.kind == "socketcan":
-            sock = self.bus.socket  # type: ignore[attr-defined]
-            pump = self._raw_pump(sock, decode_socketcan, CAN_FRAME.size)
+        sock = self._sock
+        if sock is not None:
+            pump = self._raw_pump(sock)
+            _set_receive_timeout(sock, self._poll_s)
         else:
             pump = self._recv_pump
-        if sock is not None:
-            _set_receive_timeout(sock, self._poll_s)
         try:
             self._loop(pump)
         finally:
@@ -271,70 +408,80 @@ class ReceiveThread:
                 self._on_bug(exc)
                 return  # not handled: the thread ends, cycle() re-raises
 
-    def _raw_pump(
-        self,
-        sock: socket.socket,
-        decode: Callable[[bytes, float], tuple[int, bytes] | can.Message],
-        size: int,
-    ) -> Callable[[], None]:
+    def _raw_pump(self, sock: socket.socket) -> Callable[[], None]:
         """Read datagrams until stopped: a blocking recv() per datagram (SO_RCVTIMEO, set by
-        `_run`, bounds the wait to poll_s), no select() and no exception per wake-up."""
-        recv = sock.recv
-        on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
-        bits_of, stats = FRAME_BITS, self.stats
-        # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
-        pair = batches = self.kind == "socketpair"
-        bufsize = size * MAX_BATCH + 1 if batches else size + 1  # too long shows, not cut
-        unpack = PAIR_FRAME.unpack if pair else CAN_FRAME.unpack
+        `_run`, bounds the wait to poll_s), no select() and no exception per wake-up; park
+        when the loop asks (`request_park`)."""
+        recv, bufsize, handle = sock.recv, self._bufsize, self._handle
+        assert handle is not None
 
         def pump() -> None:
             while self._running:
+                if self._park_wanted:
+                    self._park()
+                    continue
                 try:
                     raw = recv(bufsize)
                 except BlockingIOError:  # SO_RCVTIMEO: nothing for poll_s
                     continue
-                now = time.time()
-                if len(raw) == size or not batches or not raw or len(raw) % size:
-                    parts: tuple[bytes, ...] | list[bytes] = (raw,)
-                else:
-                    parts = [raw[k : k + size] for k in range(0, len(raw), size)]
-                for one in parts:
-                    if len(one) == size:  # a plain data frame: decoded here, no Message
-                        if pair:
-                            cob, flags, dlc, data = unpack(one)
-                        else:
-                            cob, dlc, _, data = unpack(one)
-                            flags = cob & _CAN_FLAGS
-                        if not flags:
-                            if dlc < 8:
-                                data = data[:dlc]
-                            stats.rx_frames += 1
-                            stats.rx_bits += bits_of[len(data)]
-                            try:
-                                on_frame(cob, data, now)
-                            except Exception as exc:  # stored, re-raised by the next cycle()
-                                on_bug(exc)
-                            continue
-                    got = decode(one, now)  # the other frames, and the failures
-                    if type(got) is tuple:
-                        cob, data = got
+                handle(raw, time.time())
+
+        return pump
+
+    def _datagram_handler(
+        self, decode: Callable[[bytes, float], tuple[int, bytes] | can.Message]
+    ) -> Callable[[bytes, float], None]:
+        """handle(raw, timestamp): one datagram's frames to the handlers, counted; raises
+        can.CanOperationError for a closed or malformed datagram (`decode`)."""
+        on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
+        bits_of, stats = FRAME_BITS, self.stats
+        size = self._size
+        # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
+        pair = batches = self.kind == "socketpair"
+        unpack = PAIR_FRAME.unpack if pair else CAN_FRAME.unpack
+
+        def handle(raw: bytes, now: float) -> None:
+            if len(raw) == size or not batches or not raw or len(raw) % size:
+                parts: tuple[bytes, ...] | list[bytes] = (raw,)
+            else:
+                parts = [raw[k : k + size] for k in range(0, len(raw), size)]
+            for one in parts:
+                if len(one) == size:  # a plain data frame: decoded here, no Message
+                    if pair:
+                        cob, flags, dlc, data = unpack(one)
+                    else:
+                        cob, dlc, _, data = unpack(one)
+                        flags = cob & _CAN_FLAGS
+                    if not flags:
+                        if dlc < 8:
+                            data = data[:dlc]
                         stats.rx_frames += 1
                         stats.rx_bits += bits_of[len(data)]
                         try:
                             on_frame(cob, data, now)
                         except Exception as exc:  # stored, re-raised by the next cycle()
                             on_bug(exc)
-                    else:
-                        assert isinstance(got, can.Message)
-                        if not got.is_error_frame:
-                            stats.rx_frames += 1
-                            stats.rx_bits += bits_of[min(got.dlc, 8)]
-                        try:
-                            on_message(got)
-                        except Exception as exc:
-                            on_bug(exc)
+                        continue
+                got = decode(one, now)  # the other frames, and the failures
+                if type(got) is tuple:
+                    cob, data = got
+                    stats.rx_frames += 1
+                    stats.rx_bits += bits_of[len(data)]
+                    try:
+                        on_frame(cob, data, now)
+                    except Exception as exc:  # stored, re-raised by the next cycle()
+                        on_bug(exc)
+                else:
+                    assert isinstance(got, can.Message)
+                    if not got.is_error_frame:
+                        stats.rx_frames += 1
+                        stats.rx_bits += bits_of[min(got.dlc, 8)]
+                    try:
+                        on_message(got)
+                    except Exception as exc:
+                        on_bug(exc)
 
-        return pump
+        return handle
 
     def _recv_pump(self) -> None:
         """python-can's recv: one frame (waiting up to poll_s), then whatever is queued."""

@@ -19,8 +19,10 @@ the SR register mapped onto `MotorState`, steering homing; docs/elmo.md).
 from __future__ import annotations
 
 import abc
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import can
 import numpy as np
@@ -58,6 +60,37 @@ class Feedback:
     comm_ok: tuple[bool, ...]
 
 
+class FeedbackLists(NamedTuple):
+    """`Feedback` as plain Python lists (one consistent copy): what the driver's control
+    cycle reads, without numpy's per-call cost (`DriveProtocol.feedback_lists`).
+
+    ints: [position, velocity, position_count, status_count, heartbeat_count], each (N,)
+    ints; times: [position_time, heartbeat_time], each (N,) floats; motor_state, comm_ok as in
+    `Feedback`.
+    """
+
+    ints: list[list[int]]
+    times: list[list[float]]
+    motor_state: tuple[MotorState, ...]
+    comm_ok: tuple[bool, ...]
+
+    def feedback(self) -> Feedback:
+        """The same copy as a `Feedback` (numpy arrays)."""
+        ints = np.array(self.ints, dtype=np.int64)
+        times = np.array(self.times, dtype=np.float64)
+        return Feedback(
+            position=ints[0],
+            velocity=ints[1],
+            position_time=times[0],
+            position_count=ints[2],
+            status_count=ints[3],
+            heartbeat_time=times[1],
+            heartbeat_count=ints[4],
+            motor_state=self.motor_state,
+            comm_ok=self.comm_ok,
+        )
+
+
 class DriveProtocol(abc.ABC):
     """One drive protocol spoken to all motors of the undercarriage over one CAN bus."""
 
@@ -65,6 +98,12 @@ class DriveProtocol(abc.ABC):
         self.config = config
         self.send = send
         self.clock = clock
+        #: A block that needs the bus's answers promptly (an SDO transfer: the driver's
+        #: receive thread then reads the bus, not only the control loop's drain of each
+        #: cycle, `hw.frame_io.ReceiveThread.hold`); set by the driver, nothing by default.
+        self.receive_hold: Callable[[], contextlib.AbstractContextManager[None]] = (
+            contextlib.nullcontext
+        )
 
     @abc.abstractmethod
     def receive(self, msg: can.Message) -> None:
@@ -96,6 +135,23 @@ class DriveProtocol(abc.ABC):
     @abc.abstractmethod
     def feedback(self) -> Feedback:
         """A consistent copy of the latest feedback (thread-safe)."""
+
+    def feedback_lists(self) -> FeedbackLists:
+        """`feedback()` as plain lists (thread-safe): for the driver's control cycle. A
+        protocol may override it with a cheaper copy (`hw.cia402.Cia402Protocol` does)."""
+        fb = self.feedback()
+        return FeedbackLists(
+            ints=[
+                fb.position.tolist(),
+                fb.velocity.tolist(),
+                fb.position_count.tolist(),
+                fb.status_count.tolist(),
+                fb.heartbeat_count.tolist(),
+            ],
+            times=[fb.position_time.tolist(), fb.heartbeat_time.tolist()],
+            motor_state=fb.motor_state,
+            comm_ok=fb.comm_ok,
+        )
 
     @abc.abstractmethod
     def answer_counts(self) -> tuple[IntArray, IntArray]:
