@@ -168,6 +168,22 @@ class Cia402Protocol(DriveProtocol):
         for i, mc in enumerate(self.motors):
             self._cyclic[c.TPDO_BASE[0] + mc.node_id] = (self._on_tpdo1, i)
             self._cyclic[c.TPDO_BASE[1] + mc.node_id] = (self._on_tpdo2, i)
+        #: `receive_frames`' bulk path: the cyclic COB-IDs -> motor index, for the hooks that
+        #: are this class's own (a subclass's hook gets its frames through `receive_frame`)
+        cls = type(self)
+        self._bulk_tpdo1: dict[int, int] = {}
+        self._bulk_tpdo2: dict[int, int] = {}
+        if cls._on_tpdo1 is Cia402Protocol._on_tpdo1:
+            self._bulk_tpdo1 = {c.TPDO_BASE[0] + mc.node_id: i for i, mc in enumerate(self.motors)}
+        if cls._on_tpdo2 is Cia402Protocol._on_tpdo2:
+            self._bulk_tpdo2 = {c.TPDO_BASE[1] + mc.node_id: i for i, mc in enumerate(self.motors)}
+        #: heartbeats of our drives -> motor index: to the `_on_heartbeat` hook directly (the
+        #: host reads no NMT state of canopen's RemoteNode, only the hook's)
+        self._bulk_heartbeat = {
+            c.HEARTBEAT_BASE + mc.node_id: i for i, mc in enumerate(self.motors)
+        }
+        default_layout = self.layout.unpack_tpdo1 is c.unpack_tpdo1
+        self._bulk_unpack_tpdo1 = c.TPDO1.unpack_from if default_layout else self._unpack_tpdo1
 
     # ------------------------------------------------------------------ seams
     def _network_send(self, can_id: int, data: bytes, remote: bool = False) -> None:
@@ -198,6 +214,63 @@ class Cia402Protocol(DriveProtocol):
             self._count_malformed(cob_id, data, why)
             return
         self.network.notify(cob_id, bytearray(data), timestamp)
+
+    def receive_frames(self, frames: list[tuple[int, bytes]], timestamp: float) -> None:
+        """A batch of plain data frames (`DriveProtocol.receive_frames`): the cyclic TPDOs
+        decoded in one pass under one lock and one clock reading, as `_on_tpdo1` and
+        `_on_tpdo2` decode them; then the other frames in order: a well-formed heartbeat of
+        a drive straight to `_on_heartbeat`, the rest (and a TPDO too short, which the hook
+        reports) through `receive_frame`."""
+        tpdo1, tpdo2 = self._bulk_tpdo1, self._bulk_tpdo2
+        rest: list[tuple[int, bytes]] = []
+        size1, unpack1 = self._tpdo1_size, self._bulk_unpack_tpdo1
+        answers_status = self.TPDO1_ANSWERS_STATUS
+        now = self.clock()
+        with self._lock:
+            pos_mv, raw_mv, vel_mv = self._pos_mv, self._raw_pos_mv, self._vel_mv
+            time_mv, count_mv = self._pos_time_mv, self._pos_count_mv
+            status_mv = self._status_count_mv
+            for cob, data in frames:
+                i = tpdo1.get(cob)
+                if i is not None and len(data) >= size1:
+                    pos, vel = unpack1(data)
+                    count = count_mv[i]
+                    if count == 0:
+                        pos_mv[i] = pos
+                    else:  # unwrap int32 overflow
+                        pos_mv[i] += ((pos - raw_mv[i] + 2**31) % 2**32) - 2**31
+                    raw_mv[i] = pos
+                    vel_mv[i] = vel
+                    time_mv[i] = now
+                    count_mv[i] = count + 1
+                    if answers_status:
+                        status_mv[i] += 1
+                    continue
+                i = tpdo2.get(cob)
+                if i is not None and len(data) >= 2:
+                    sw = data[0] | data[1] << 8  # TPDO2: the statusword, u16 little-endian
+                    self._statusword[i] = sw
+                    decoded = _DECODED_SW.get(sw) or _decode_statusword(sw)
+                    self._state[i], self._motor_state_of[i] = decoded
+                    status_mv[i] += 1
+                    continue
+                rest.append((cob, data))
+        if not rest:
+            return
+        beats = self._bulk_heartbeat
+        first: Exception | None = None
+        for cob, data in rest:
+            try:
+                i = beats.get(cob)
+                if i is not None and data and data[0] & 0x7F in _NMT_STATE_BYTES:
+                    self._on_heartbeat(i, data[0] & 0x7F)  # as canopen's NmtMaster calls it
+                else:
+                    self.receive_frame(cob, data, timestamp)
+            except Exception as exc:  # every frame is handed on; the first error raised after
+                if first is None:
+                    first = exc
+        if first is not None:
+            raise first
 
     def _malformed(self, cob: int, extended: bool, data: bytes) -> str | None:
         """Why a frame may not reach canopen's handlers (None: it may).

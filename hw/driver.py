@@ -311,6 +311,7 @@ class UndercarriageDriver:
                     self._receiver = ReceiveThread(
                         self._bus,
                         on_frame=self._protocol.receive_frame,
+                        on_frames=self._protocol.receive_frames,
                         on_message=self._on_message,
                         on_failure=self._on_receive_failure,
                         on_bug=self._store_background_error,

@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import logging
+import select
 import socket
 import struct
 import threading
@@ -47,6 +48,7 @@ from hw.socket_bus import FRAME_ERROR, FRAME_EXTENDED, FRAME_REMOTE, MAX_BATCH, 
 logger = logging.getLogger(__name__)
 
 FrameFn = Callable[[int, bytes, float], None]
+FramesFn = Callable[[list[tuple[int, bytes]], float], None]
 MessageFn = Callable[[can.Message], None]
 ErrorFn = Callable[[BaseException], None]
 SendFn = Callable[[int, bytes], None]
@@ -225,6 +227,7 @@ class ReceiveThread:
         on_failure: ErrorFn,
         on_bug: ErrorFn,
         stats: RxCounters,
+        on_frames: FramesFn | None = None,
         name: str = "ppf-can-rx",
         poll_s: float = 0.1,
         clock: Callable[[], float] = time.monotonic,
@@ -233,6 +236,7 @@ class ReceiveThread:
         self.bus = bus
         self.kind = raw_kind(bus)
         self._on_frame = on_frame
+        self._on_frames = on_frames
         self._on_message = on_message
         self._on_failure = on_failure
         self._on_bug = on_bug
@@ -258,6 +262,7 @@ class ReceiveThread:
         self.drains = 0
         self.drains_cut = 0
         self._sock: socket.socket | None = None
+        self._poller: select.poll | None = None  # drain(): is a datagram queued? (no EAGAIN)
         self._handle: Callable[[bytes, float], None] | None = None
         self._size = 0
         self._bufsize = 0
@@ -271,6 +276,9 @@ class ReceiveThread:
             self._size = self._bufsize = CAN_FRAME.size
             self._bufsize += 1  # too long shows, not cut
             self._handle = self._datagram_handler(decode_socketcan)
+        if self._sock is not None:
+            self._poller = select.poll()
+            self._poller.register(self._sock, select.POLLIN)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> ReceiveThread:
@@ -329,8 +337,8 @@ class ReceiveThread:
 
         A failing bus goes to on_failure (as in the thread; the rest waits for the next
         call), a handler's exception to on_bug."""
-        handle, sock = self._handle, self._sock
-        if handle is None or sock is None:
+        handle, sock, poll = self._handle, self._sock, self._poller
+        if handle is None or sock is None or poll is None:
             return False
         with self._gate:
             if self.mode is not RxMode.LOOP:
@@ -338,14 +346,20 @@ class ReceiveThread:
             self._last_drain = self._clock()
             self.drains += 1
             recv, bufsize, dontwait = sock.recv, self._bufsize, socket.MSG_DONTWAIT
-            now = time.time()
             try:
+                # poll(0) before each recv: an empty socket costs no EAGAIN (an exception);
+                # a closed peer shows as readable, and recv() then returns b""
+                if not poll.poll(0):
+                    return True
+                now = time.time()
                 for _ in range(DRAIN_MAX):
                     try:
                         raw = recv(bufsize, dontwait)
                     except BlockingIOError:
                         break
                     handle(raw, now)
+                    if not poll.poll(0):
+                        break
                 else:
                     self.drains_cut += 1
             except (can.CanError, OSError, ValueError) as exc:  # the bus failed, not our code
@@ -431,55 +445,73 @@ class ReceiveThread:
     def _datagram_handler(
         self, decode: Callable[[bytes, float], tuple[int, bytes] | can.Message]
     ) -> Callable[[bytes, float], None]:
-        """handle(raw, timestamp): one datagram's frames to the handlers, counted; raises
-        can.CanOperationError for a closed or malformed datagram (`decode`)."""
-        on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
+        """handle(raw, timestamp): one datagram's frames to the handlers, in order, counted;
+        raises can.CanOperationError for a closed or malformed datagram (`decode`).
+
+        The plain data frames go to on_frames as one list per run of them (one call for
+        the answers to a SYNC in one datagram), or one by one to on_frame without it."""
+        on_frame, on_frames = self._on_frame, self._on_frames
+        on_message, on_bug = self._on_message, self._on_bug
         bits_of, stats = FRAME_BITS, self.stats
         size = self._size
         # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
-        pair = batches = self.kind == "socketpair"
-        unpack = PAIR_FRAME.unpack if pair else CAN_FRAME.unpack
+        pair = self.kind == "socketpair"
+        iter_unpack = PAIR_FRAME.iter_unpack if pair else CAN_FRAME.iter_unpack
+
+        def hand_over(plain: list[tuple[int, bytes]], now: float) -> None:
+            for cob, data in plain:
+                try:
+                    on_frame(cob, data, now)
+                except Exception as exc:  # stored, re-raised by the next cycle()
+                    on_bug(exc)
+
+        if on_frames is not None:
+            many = on_frames
+
+            def hand_over(plain: list[tuple[int, bytes]], now: float) -> None:
+                try:
+                    many(plain, now)
+                except Exception as exc:  # stored, re-raised by the next cycle()
+                    on_bug(exc)
 
         def handle(raw: bytes, now: float) -> None:
-            if len(raw) == size or not batches or not raw or len(raw) % size:
-                parts: tuple[bytes, ...] | list[bytes] = (raw,)
-            else:
-                parts = [raw[k : k + size] for k in range(0, len(raw), size)]
-            for one in parts:
-                if len(one) == size:  # a plain data frame: decoded here, no Message
-                    if pair:
-                        cob, flags, dlc, data = unpack(one)
-                    else:
-                        cob, dlc, _, data = unpack(one)
-                        flags = cob & _CAN_FLAGS
-                    if not flags:
-                        if dlc < 8:
-                            data = data[:dlc]
-                        stats.rx_frames += 1
-                        stats.rx_bits += bits_of[len(data)]
-                        try:
-                            on_frame(cob, data, now)
-                        except Exception as exc:  # stored, re-raised by the next cycle()
-                            on_bug(exc)
-                        continue
-                got = decode(one, now)  # the other frames, and the failures
-                if type(got) is tuple:
-                    cob, data = got
-                    stats.rx_frames += 1
-                    stats.rx_bits += bits_of[len(data)]
-                    try:
-                        on_frame(cob, data, now)
-                    except Exception as exc:  # stored, re-raised by the next cycle()
-                        on_bug(exc)
+            n = len(raw)
+            if not n or n % size or (not pair and n != size):
+                decode(raw, now)  # raises: closed, or the wrong size
+                raise can.CanOperationError(f"malformed datagram of {n} bytes")  # not reached
+            plain: list[tuple[int, bytes]] = []
+            bits = 0
+            for fields in iter_unpack(raw):
+                if pair:
+                    cob, flags, dlc, data = fields
                 else:
-                    assert isinstance(got, can.Message)
-                    if not got.is_error_frame:
-                        stats.rx_frames += 1
-                        stats.rx_bits += bits_of[min(got.dlc, 8)]
-                    try:
-                        on_message(got)
-                    except Exception as exc:
-                        on_bug(exc)
+                    cob, dlc, _, data = fields
+                    flags = cob & _CAN_FLAGS
+                if not flags:  # a plain data frame: no Message
+                    if dlc < 8:
+                        data = data[:dlc]
+                    bits += bits_of[len(data)]
+                    plain.append((cob, data))
+                    continue
+                if plain:  # in order: the data frames before this one first
+                    stats.rx_frames += len(plain)
+                    stats.rx_bits += bits
+                    hand_over(plain, now)
+                    plain, bits = [], 0
+                one = PAIR_FRAME.pack(*fields) if pair else raw  # (one frame: raw)
+                got = decode(one, now)
+                assert isinstance(got, can.Message)
+                if not got.is_error_frame:
+                    stats.rx_frames += 1
+                    stats.rx_bits += bits_of[min(got.dlc, 8)]
+                try:
+                    on_message(got)
+                except Exception as exc:
+                    on_bug(exc)
+            if plain:
+                stats.rx_frames += len(plain)
+                stats.rx_bits += bits
+                hand_over(plain, now)
 
         return handle
 

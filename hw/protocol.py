@@ -117,6 +117,21 @@ class DriveProtocol(abc.ABC):
             can.Message(timestamp=timestamp, arbitration_id=cob_id, data=data, is_extended_id=False)
         )
 
+    def receive_frames(self, frames: list[tuple[int, bytes]], timestamp: float) -> None:
+        """Several plain data frames, in order (a datagram's batch, e.g. the answers to a
+        SYNC): `receive_frame` of each; every frame is handed on even if one raises (the
+        first exception is raised after the last frame). A protocol may override it with a
+        bulk path for its cyclic frames (`hw.cia402.Cia402Protocol` does)."""
+        first: Exception | None = None
+        for cob_id, data in frames:
+            try:
+                self.receive_frame(cob_id, data, timestamp)
+            except Exception as exc:
+                if first is None:
+                    first = exc
+        if first is not None:
+            raise first
+
     @abc.abstractmethod
     def start(self, deadline: float) -> None:
         """Configure every motor and bring it to the enabled state by `deadline` (clock time).
