@@ -337,6 +337,7 @@ class UndercarriageDriver:
     def _arm(self) -> None:
         """(Re)start supervision: ages count from now, stale state is forgotten."""
         fb = self._protocol.feedback()
+        self._snap = None  # taken before: the next cycle takes its own
         self._watch_since = self._clock()
         self._synced = False
         self._missed[:] = 0
