@@ -163,10 +163,10 @@ def test_sdo_transfers_while_the_loop_runs_complete(sim: SimProcess) -> None:
         i = 2
         node = drv.config.drives.motors[i].node_id
         drv._protocol.nodes[i].nmt.send_command(0x80)  # to pre-operational: a fault
-        until = time.monotonic() + 5.0
-        while drv.state is not DriveChainState.FAULT and time.monotonic() < until:
+        until = time.monotonic() + 5.0  # its heartbeat says so (the recovery restarts it)
+        while (node, FaultCause.NMT_STATE) not in _causes(drv) and time.monotonic() < until:
             time.sleep(0.01)
-        assert node in {n for n, _ in _causes(drv)}  # PDO timeout, NMT state
+        assert (node, FaultCause.NMT_STATE) in _causes(drv)
         drains = rx.drains
         drv.reset_faults(timeout_s=5.0)  # reconfigures node 3 by SDO, enables all by SDO
         assert drv.state is DriveChainState.OPERATIONAL, drv.faults()
