@@ -2,8 +2,16 @@
 
 The service calls, each cycle of its own loop::
 
-    meas = driver.measurements()                  # latest wheel states
+    meas = driver.measurements(now)               # reads the bus, latest wheel states
     driver.cycle(steer_rate, drive_rate, now)     # eight set points, one SYNC, host heartbeat
+
+`measurements` starts the cycle (`poll`): on the loop thread (the one that calls `cycle`), in
+cyclic operation, on a raw bus (SocketPairBus, SocketCAN), it handles what the socket holds
+itself, with the receive thread parked (`hw.frame_io`: no thread wake-up per cycle; the
+thread reads during start-up, SDO transfers, recovery, shutdown, and when the loop stalls for
+`hw.frame_io.TAKEOVER_S`), and takes the cycle's one feedback snapshot, which the supervision
+of the following `cycle` reuses. On python-can's other buses the receive thread reads, as
+before.
 
 Supervision runs at the top of every `cycle`: each drive's heartbeat (its configured timeout),
 TPDO freshness (the answer to the previous SYNC must be in), EMCY frames, the drives' state,

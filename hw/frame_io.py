@@ -13,11 +13,26 @@ two buses whose socket is at hand the driver reads and writes the frames itself:
 `ReceiveThread` reads the socket with one blocking recv() per datagram (SO_RCVTIMEO bounds
 the wait, so that the thread sees `stop()`): no select() and no exception per wake-up, and a
 frame already queued costs one system call. A SocketPairBus datagram may carry a batch of
-frames (`SocketPairBus.send_frames`). A plain data frame (11-bit identifier, no flag) goes
-to `on_frame(cob_id, data, timestamp)` as bytes; every other frame (error, remote, 29-bit:
-rare) is built into a `can.Message` for `on_message`, the checked path. Every other bus type
-(python-can's virtual bus in the tests, vendor interfaces) is read with `bus.recv()` and goes
-to `on_message`.
+frames (`SocketPairBus.send_frames`). The plain data frames (11-bit identifier, no flag) of a
+datagram go to `on_frames([(cob_id, data), ...], timestamp)` as one list (the protocol's bulk
+decode, `DriveProtocol.receive_frames`), or one by one to `on_frame(cob_id, data, timestamp)`;
+every other frame (error, remote, 29-bit: rare) is built into a `can.Message` for
+`on_message`, the checked path, in order. Every other bus type (python-can's virtual bus in
+the tests, vendor interfaces) is read with `bus.recv()` and goes to `on_message`.
+
+The loop's drain (raw buses only). Waking the thread costs more than handling the frames it
+wakes for (a thread that slept pays for cold caches), so in cyclic operation the control loop
+reads the socket itself at the start of its cycle (`ReceiveThread.drain`: poll(0), then
+non-blocking recv() until empty, at most DRAIN_MAX datagrams, through the same handlers) and
+the thread is parked (`mode` LOOP: it waits on an event and reads nothing). Exactly one of
+them reads at any time: the thread parks itself between two recv() when asked
+(`request_park`); `unpark`, `hold` (nestable: start-up, SDO transfers, recovery, shutdown) and
+the takeover below give it the socket back under the lock a drain holds while it reads. A
+dead or stalled loop: the parked thread looks every TAKEOVER_S at the time of the last drain
+and reads again when the loop is later than that (`takeovers`), so heartbeats, EMCY and SDO
+answers are still handled (and stamped) within TAKEOVER_S, and a peer never blocks on a full
+socket; the loop's next drain parks it again. A drain that finds the bus failed reports it to
+`on_failure` as the thread would.
 
 Failures keep their old meaning: a bus that fails (`can.CanError`, `OSError`, the other end
 of a socket pair closed, a datagram of the wrong size) goes to `on_failure` (the driver
