@@ -749,14 +749,18 @@ class UndercarriageDriver:
         # rounds it (the same IEEE operations as numpy's), for the 2M motors at once; the
         # heading is the encoder angle + the heading at encoder 0 (Harmonicas: the neutral
         # angle); one array of six rows
-        cpr, scale = self._cpr_list, self._scale_list
-        angle = [p / c / k for p, c, k in zip(ints[0], cpr, scale, strict=True)]
-        rate = [v / c / k for v, c, k in zip(ints[1], cpr, scale, strict=True)]
-        rows = [z + a for z, a in zip(self._heading_zero_list, angle[:m], strict=True)]
-        rows += rate[:m]
-        rows += angle[m:]
-        rows += rate[m:]
-        rows += [t - x for x in times[0]]
+        # (one loop, no comprehensions: each would be a function call of its own)
+        rows = [0.0] * (6 * m)
+        zero = self._heading_zero_list
+        motors = zip(ints[0], ints[1], times[0], self._cpr_list, self._scale_list, strict=True)
+        for j, (p, v, at, c, k) in enumerate(motors):
+            if j < m:  # steer: heading, rate
+                rows[j] = zero[j] + p / c / k
+                rows[m + j] = v / c / k
+            else:  # drive (j = m + wheel): angle, rate
+                rows[m + j] = p / c / k
+                rows[2 * m + j] = v / c / k
+            rows[4 * m + j] = t - at  # steer_age, then drive_age
         steer_angle, steer_rate, drive_angle, drive_rate, steer_age, drive_age = np.array(
             rows
         ).reshape(6, m)
