@@ -350,8 +350,9 @@ class ReceiveThread:
         loop): non-blocking recv() until it is empty, at most DRAIN_MAX datagrams (a flood
         waits for the next call). False, reading nothing, unless the thread is parked.
 
-        A failing bus goes to on_failure (as in the thread; the rest waits for the next
-        call), a handler's exception to on_bug."""
+        A failing bus goes to on_failure as in the thread (a malformed datagram is
+        dropped and the drain goes on; a closed peer or a failing socket ends it), a
+        handler's exception to on_bug."""
         handle, sock, poll = self._handle, self._sock, self._poller
         if handle is None or sock is None or poll is None:
             return False
@@ -372,7 +373,12 @@ class ReceiveThread:
                         raw = recv(bufsize, dontwait)
                     except BlockingIOError:
                         break
-                    handle(raw, now)
+                    try:
+                        handle(raw, now)
+                    except can.CanError as exc:  # a malformed datagram, taken: go on
+                        self._on_failure(exc)
+                        if not raw:
+                            break  # the other end closed: again next time
                     if not poll.poll(0):
                         break
                 else:

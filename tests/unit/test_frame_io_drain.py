@@ -141,10 +141,19 @@ def test_a_malformed_datagram_is_a_failure_and_the_frames_around_it_are_read(rig
     assert rig.rx.drain()
     assert len(rig.failures) == 1 and isinstance(rig.failures[0], can.CanOperationError)
     assert "malformed" in str(rig.failures[0])
-    assert rig.counts()[3] == 1  # the one before; the rest waits for the next drain
+    assert rig.counts()[3] == 2 and rig.proto.feedback().position[3] == 2  # in order
+    assert rig.stats.rx_frames == 2
     assert rig.rx.drain()
-    assert rig.counts()[3] == 2 and rig.proto.feedback().position[3] == 2
-    assert len(rig.failures) == 1
+    assert rig.counts()[3] == 2 and len(rig.failures) == 1
+
+
+def test_a_flood_of_malformed_datagrams_does_not_back_up(rig: Rig) -> None:
+    rig.park()
+    for _ in range(40):
+        rig.peer.socket.send(b"\x02" * 5)
+    rig.send_tpdo1(3, 9)
+    assert rig.rx.drain()
+    assert len(rig.failures) == 40 and rig.counts()[3] == 1
 
 
 def test_frames_while_the_reader_changes_hands_are_read_once_in_order() -> None:
