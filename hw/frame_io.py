@@ -278,7 +278,8 @@ class ReceiveThread:
         self.drains_cut = 0
         self._sock: socket.socket | None = None
         self._poller: select.poll | None = None  # drain(): is a datagram queued? (no EAGAIN)
-        self._handle: Callable[[bytes, float], None] | None = None
+        self._handle: Callable[[bytes, float, list[tuple[int, bytes]]], None] | None = None
+        self._hand_over: Callable[[list[tuple[int, bytes]], float], None] = self._frame_by_frame
         self._size = 0
         self._bufsize = 0
         if self.kind == "socketpair":
@@ -356,6 +357,7 @@ class ReceiveThread:
         handle, sock, poll = self._handle, self._sock, self._poller
         if handle is None or sock is None or poll is None:
             return False
+        plain: list[tuple[int, bytes]] = []  # every datagram's data frames: one hand-over
         with self._gate:
             if self.mode is not RxMode.LOOP:
                 return False
@@ -368,21 +370,25 @@ class ReceiveThread:
                 if not poll.poll(0):
                     return True
                 now = time.time()
-                for _ in range(DRAIN_MAX):
-                    try:
-                        raw = recv(bufsize, dontwait)
-                    except BlockingIOError:
-                        break
-                    try:
-                        handle(raw, now)
-                    except can.CanError as exc:  # a malformed datagram, taken: go on
-                        self._on_failure(exc)
-                        if not raw:
-                            break  # the other end closed: again next time
-                    if not poll.poll(0):
-                        break
-                else:
-                    self.drains_cut += 1
+                try:
+                    for _ in range(DRAIN_MAX):
+                        try:
+                            raw = recv(bufsize, dontwait)
+                        except BlockingIOError:
+                            break
+                        try:
+                            handle(raw, now, plain)
+                        except can.CanError as exc:  # a malformed datagram, taken: go on
+                            self._on_failure(exc)
+                            if not raw:
+                                break  # the other end closed: again next time
+                        if not poll.poll(0):
+                            break
+                    else:
+                        self.drains_cut += 1
+                finally:
+                    if plain:
+                        self._hand_over(plain, now)
             except (can.CanError, OSError, ValueError) as exc:  # the bus failed, not our code
                 self._on_failure(exc)
         return True
@@ -447,7 +453,7 @@ class ReceiveThread:
         """Read datagrams until stopped: a blocking recv() per datagram (SO_RCVTIMEO, set by
         `_run`, bounds the wait to poll_s), no select() and no exception per wake-up; park
         when the loop asks (`request_park`)."""
-        recv, bufsize, handle = sock.recv, self._bufsize, self._handle
+        recv, bufsize, handle, hand_over = sock.recv, self._bufsize, self._handle, self._hand_over
         assert handle is not None
 
         def pump() -> None:
@@ -459,19 +465,41 @@ class ReceiveThread:
                     raw = recv(bufsize)
                 except BlockingIOError:  # SO_RCVTIMEO: nothing for poll_s
                     continue
-                handle(raw, time.time())
+                plain: list[tuple[int, bytes]] = []
+                now = time.time()
+                handle(raw, now, plain)
+                if plain:
+                    hand_over(plain, now)
 
         return pump
 
+    def _frame_by_frame(self, plain: list[tuple[int, bytes]], now: float) -> None:
+        """Data frames to on_frame one by one (no on_frames given)."""
+        for cob, data in plain:
+            try:
+                self._on_frame(cob, data, now)
+            except Exception as exc:  # stored, re-raised by the next cycle()
+                self._on_bug(exc)
+
+    def _frames_at_once(self, plain: list[tuple[int, bytes]], now: float) -> None:
+        """Data frames to on_frames in one call."""
+        assert self._on_frames is not None
+        try:
+            self._on_frames(plain, now)
+        except Exception as exc:  # stored, re-raised by the next cycle()
+            self._on_bug(exc)
+
     def _datagram_handler(
         self, decode: Callable[[bytes, float], tuple[int, bytes] | can.Message]
-    ) -> Callable[[bytes, float], None]:
-        """handle(raw, timestamp): one datagram's frames to the handlers, in order, counted;
-        raises can.CanOperationError for a closed or malformed datagram (`decode`).
-
-        The plain data frames go to on_frames as one list per run of them (one call for
-        the answers to a SYNC in one datagram), or one by one to on_frame without it."""
-        on_frame, on_frames = self._on_frame, self._on_frames
+    ) -> Callable[[bytes, float, list[tuple[int, bytes]]], None]:
+        """handle(raw, timestamp, plain): one datagram's frames, counted: its plain data
+        frames appended to `plain` (the caller hands them over: to on_frames as one list,
+        or one by one to on_frame without it; a drain's datagrams in one hand-over), every
+        other frame to on_message, after the data frames before it, in order. Raises
+        can.CanOperationError for a closed or malformed datagram (`decode`), taking none of
+        its frames."""
+        if self._on_frames is not None:
+            self._hand_over = self._frames_at_once
         on_message, on_bug = self._on_message, self._on_bug
         bits_of, stats = FRAME_BITS, self.stats
         size = self._size
@@ -479,29 +507,12 @@ class ReceiveThread:
         pair = self.kind == "socketpair"
         iter_unpack = PAIR_FRAME.iter_unpack if pair else CAN_FRAME.iter_unpack
 
-        def hand_over(plain: list[tuple[int, bytes]], now: float) -> None:
-            for cob, data in plain:
-                try:
-                    on_frame(cob, data, now)
-                except Exception as exc:  # stored, re-raised by the next cycle()
-                    on_bug(exc)
-
-        if on_frames is not None:
-            many = on_frames
-
-            def hand_over(plain: list[tuple[int, bytes]], now: float) -> None:
-                try:
-                    many(plain, now)
-                except Exception as exc:  # stored, re-raised by the next cycle()
-                    on_bug(exc)
-
-        def handle(raw: bytes, now: float) -> None:
+        def handle(raw: bytes, now: float, plain: list[tuple[int, bytes]]) -> None:
             n = len(raw)
             if not n or n % size or (not pair and n != size):
                 decode(raw, now)  # raises: closed, or the wrong size
                 raise can.CanOperationError(f"malformed datagram of {n} bytes")  # not reached
-            plain: list[tuple[int, bytes]] = []
-            bits = 0
+            bits = count = 0
             for fields in iter_unpack(raw):
                 if pair:
                     cob, flags, dlc, data = fields
@@ -512,13 +523,12 @@ class ReceiveThread:
                     if dlc < 8:
                         data = data[:dlc]
                     bits += bits_of[len(data)]
+                    count += 1
                     plain.append((cob, data))
                     continue
                 if plain:  # in order: the data frames before this one first
-                    stats.rx_frames += len(plain)
-                    stats.rx_bits += bits
-                    hand_over(plain, now)
-                    plain, bits = [], 0
+                    self._hand_over(plain, now)
+                    del plain[:]
                 one = PAIR_FRAME.pack(*fields) if pair else raw  # (one frame: raw)
                 got = decode(one, now)
                 assert isinstance(got, can.Message)
@@ -529,10 +539,8 @@ class ReceiveThread:
                     on_message(got)
                 except Exception as exc:
                     on_bug(exc)
-            if plain:
-                stats.rx_frames += len(plain)
-                stats.rx_bits += bits
-                hand_over(plain, now)
+            stats.rx_frames += count
+            stats.rx_bits += bits
 
         return handle
 
