@@ -14,9 +14,10 @@ exclusive: a stage nested in another (the PPF step inside the controller) is sub
 its parent. "cycle glue" is what the cycle spends outside every wrapped stage. The timer
 itself costs about 2 x 0.3 us per wrapped call; the "timer overhead" line estimates it.
 
-The CAN receive thread (ppf-can-rx, hw/frame_io.py: TPDO / heartbeat decode) is a separate
-thread of the service process and is not in the table; the whole process's CPU per cycle is
-printed below it.
+On the socket pair (the default) the loop reads the bus itself in "measurements" (the TPDO /
+heartbeat decode, hw/frame_io.py's drain); with --virtual the CAN receive thread (ppf-can-rx)
+does, a separate thread of the service process, not in the table; the whole process's CPU
+per cycle is printed below it.
 
     .venv/bin/python benchmarks/bench_cycle.py [--rate 200] [--seconds 10] [--cprofile 25]
         [--virtual] [--subscribe]
@@ -124,7 +125,7 @@ def instrument(service: Any, timer: StageTimer) -> None:
     patch_attr(timer, z, "feed", "zenoh inputs")
     patch_attr(timer, service.filter, "step", "command filter")
     d = service.driver
-    patch_attr(timer, d, "measurements", "measurements (feedback decode)")
+    patch_attr(timer, d, "measurements", "measurements (bus read, feedback decode)")
     patch_attr(timer, d, "cycle", "driver: set point scaling")
     patch_attr(timer, d, "_supervise", "driver: supervision")
     p = d._protocol
