@@ -282,3 +282,56 @@ def test_the_bulk_path_decodes_like_the_frame_by_frame_path() -> None:
     assert [bulk.describe(i) for i in range(8)] == [single.describe(i) for i in range(8)]
     assert bulk.malformed_frames == single.malformed_frames == 2
     assert bulk.feedback_lists().feedback().position.tolist() == a.position.tolist()
+
+
+def test_the_socketcan_drain_reads_can_frames_in_order() -> None:
+    """The SocketCAN drain on a real socket carrying struct can_frame bytes (as in
+    test_frame_io: a SocketcanBus object, not opened, on one end of a datagram pair)."""
+    from can.interfaces.socketcan import SocketcanBus
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    ours, theirs = socket_pair()
+    bus = object.__new__(SocketcanBus)
+    bus.socket = ours
+    bus._can_protocol = can.CanProtocol.CAN_20
+    bus._filters = None
+    got: list[tuple[int, bytes, bool]] = []  # (cob, data, as a Message)
+    failures: list[BaseException] = []
+    stats = Stats()
+    rx = ReceiveThread(
+        bus,
+        on_frame=lambda cob, data, t: got.append((cob, data, False)),
+        on_frames=lambda frames, t: got.extend((cob, data, False) for cob, data in frames),
+        on_message=lambda msg: got.append((msg.arbitration_id, bytes(msg.data), True)),
+        on_failure=failures.append,
+        on_bug=lambda exc: None,
+        stats=stats,
+        poll_s=0.02,
+    ).start()
+    try:
+        rx.request_park()
+        theirs.send(build_can_frame(can.Message(arbitration_id=0x100, is_extended_id=False)))
+        until = time.monotonic() + 5.0
+        while rx.mode is not RxMode.LOOP and time.monotonic() < until:
+            time.sleep(0.002)
+        assert rx.mode is RxMode.LOOP and len(got) == 1  # the thread read that one
+        frames = [
+            can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True),
+            can.Message(arbitration_id=0x281, data=b"\x37\x02", is_extended_id=False),
+        ]
+        for msg in frames:
+            theirs.send(build_can_frame(msg))
+        theirs.send(b"\0" * 15)  # no struct can_frame
+        assert rx.drain()
+    finally:
+        rx.stop()
+        ours.close()
+        theirs.close()
+    assert got[1:] == [
+        (0x181, bytes(range(8)), False),
+        (0x1ABCDE, b"\x01", True),
+        (0x281, b"\x37\x02", False),
+    ]
+    assert len(failures) == 1 and "15 bytes" in str(failures[0])
+    assert stats.rx_frames == 4
