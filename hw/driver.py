@@ -760,7 +760,7 @@ class UndercarriageDriver:
             else:  # drive (j = m + wheel): angle, rate
                 rows[m + j] = p / c / k
                 rows[2 * m + j] = v / c / k
-            rows[4 * m + j] = t - at  # steer_age, then drive_age
+            rows[4 * m + j] = t - at if at < t else 0.0  # steer_age, drive_age (>= 0)
         steer_angle, steer_rate, drive_angle, drive_rate, steer_age, drive_age = np.array(
             rows
         ).reshape(6, m)

@@ -115,7 +115,9 @@ class WheelMeasurements:
     steer-drive coupling: the rolling rate is
     `ppf_driver.core.rolling_from_drive_rates(uc, drive_rate, steer_rate)`).
     steer_age, drive_age: seconds since that motor's feedback arrived, at `timestamp`
-    (inf before the first). fresh: all 2M motors answered the last SYNC.
+    (inf before the first; 0, never negative, for a frame read after `timestamp`, e.g. by
+    the loop's own read of the bus at the start of its cycle). fresh: all 2M motors answered
+    the last SYNC.
     """
 
     steer_angle: FloatArray

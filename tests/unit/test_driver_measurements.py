@@ -3,6 +3,8 @@ and every call gives new arrays (a reader may keep them across cycles)."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from hw import cia402_codec as c
@@ -43,12 +45,17 @@ def test_measurements_match_the_numpy_formulas_bit_for_bit() -> None:
     before = drv.measurements(5.0)
     assert np.all(np.isinf(before.steer_age))  # nothing received yet
     drv._protocol.receive_frames(frames[:6], 1.0)  # two motors still silent
-    meas = drv.measurements(1e4)
-    for name, want in _reference(drv, 1e4).items():
+    t = time.monotonic() + 5.0
+    meas = drv.measurements(t)
+    for name, want in _reference(drv, t).items():
         got = getattr(meas, name)
         assert got.dtype == np.float64 and got.shape == want.shape, name
         assert np.array_equal(got, want), (name, got, want)
-    again = drv.measurements(1e4)
+    again = drv.measurements(t)
     assert again.steer_angle is not meas.steer_angle
     assert not np.shares_memory(again.steer_angle, meas.steer_angle)
     assert not meas.fresh  # never synced
+    # frames stamped after the measurement's time (the loop reads the bus after taking `now`)
+    early = drv.measurements(0.0)
+    ages = np.concatenate([early.steer_age, early.drive_age])
+    assert ages[:6].tolist() == [0.0] * 6 and np.all(np.isinf(ages[6:]))
