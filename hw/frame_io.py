@@ -13,11 +13,26 @@ two buses whose socket is at hand the driver reads and writes the frames itself:
 `ReceiveThread` reads the socket with one blocking recv() per datagram (SO_RCVTIMEO bounds
 the wait, so that the thread sees `stop()`): no select() and no exception per wake-up, and a
 frame already queued costs one system call. A SocketPairBus datagram may carry a batch of
-frames (`SocketPairBus.send_frames`). A plain data frame (11-bit identifier, no flag) goes
-to `on_frame(cob_id, data, timestamp)` as bytes; every other frame (error, remote, 29-bit:
-rare) is built into a `can.Message` for `on_message`, the checked path. Every other bus type
-(python-can's virtual bus in the tests, vendor interfaces) is read with `bus.recv()` and goes
-to `on_message`.
+frames (`SocketPairBus.send_frames`). The plain data frames (11-bit identifier, no flag) of a
+datagram go to `on_frames([(cob_id, data), ...], timestamp)` as one list (the protocol's bulk
+decode, `DriveProtocol.receive_frames`), or one by one to `on_frame(cob_id, data, timestamp)`;
+every other frame (error, remote, 29-bit: rare) is built into a `can.Message` for
+`on_message`, the checked path, in order. Every other bus type (python-can's virtual bus in
+the tests, vendor interfaces) is read with `bus.recv()` and goes to `on_message`.
+
+The loop's drain (raw buses only). Waking the thread costs more than handling the frames it
+wakes for (a thread that slept pays for cold caches), so in cyclic operation the control loop
+reads the socket itself at the start of its cycle (`ReceiveThread.drain`: poll(0), then
+non-blocking recv() until empty, at most DRAIN_MAX datagrams, through the same handlers) and
+the thread is parked (`mode` LOOP: it waits on an event and reads nothing). Exactly one of
+them reads at any time: the thread parks itself between two recv() when asked
+(`request_park`); `unpark`, `hold` (nestable: start-up, SDO transfers, recovery, shutdown) and
+the takeover below give it the socket back under the lock a drain holds while it reads. A
+dead or stalled loop: the parked thread looks every TAKEOVER_S at the time of the last drain
+and reads again when the loop is later than that (`takeovers`), so heartbeats, EMCY and SDO
+answers are still handled (and stamped) within TAKEOVER_S, and a peer never blocks on a full
+socket; the loop's next drain parks it again. A drain that finds the bus failed reports it to
+`on_failure` as the thread would.
 
 Failures keep their old meaning: a bus that fails (`can.CanError`, `OSError`, the other end
 of a socket pair closed, a datagram of the wrong size) goes to `on_failure` (the driver
@@ -29,12 +44,14 @@ to `on_bug` and the thread goes on; any other exception goes to `on_bug` and end
 from __future__ import annotations
 
 import contextlib
+import enum
 import logging
+import select
 import socket
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 import can
@@ -46,6 +63,7 @@ from hw.socket_bus import FRAME_ERROR, FRAME_EXTENDED, FRAME_REMOTE, MAX_BATCH, 
 logger = logging.getLogger(__name__)
 
 FrameFn = Callable[[int, bytes, float], None]
+FramesFn = Callable[[list[tuple[int, bytes]], float], None]
 MessageFn = Callable[[can.Message], None]
 ErrorFn = Callable[[BaseException], None]
 SendFn = Callable[[int, bytes], None]
@@ -70,6 +88,10 @@ _CAN_FLAGS = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
 FRAME_BITS = tuple(cia402_codec.frame_bits(dlc) for dlc in range(9))
 #: After a bus failure the thread tries again after this long (s): no spinning on a dead bus.
 RETRY_S = 0.05
+#: A parked thread reads the socket again when the loop has not drained it for this long (s).
+TAKEOVER_S = 0.1
+#: At most this many datagrams per `ReceiveThread.drain` (a flood waits for the next one).
+DRAIN_MAX = 64
 
 
 def _socketcan_bus_class() -> type | None:
@@ -196,9 +218,20 @@ def _set_receive_timeout(sock: socket.socket, seconds: float) -> None:
     )
 
 
+class RxMode(enum.Enum):
+    """Who reads a raw bus's socket (`ReceiveThread.mode`)."""
+
+    THREAD = "thread"  # the receive thread, blocking in recv()
+    LOOP = "loop"  # the control loop, `ReceiveThread.drain()` each cycle; the thread is parked
+
+
 class ReceiveThread:
     """The driver's receive thread on `bus` (see the module docstring). It counts every
-    frame but the error frames in `stats` (rx_frames, rx_bits: 47 + 8 * dlc each)."""
+    frame but the error frames in `stats` (rx_frames, rx_bits: 47 + 8 * dlc each).
+
+    On a raw bus the control loop may read the socket itself instead (`drain`, the thread
+    parked; the module docstring says when).
+    """
 
     def __init__(
         self,
@@ -209,18 +242,59 @@ class ReceiveThread:
         on_failure: ErrorFn,
         on_bug: ErrorFn,
         stats: RxCounters,
+        on_frames: FramesFn | None = None,
         name: str = "ppf-can-rx",
         poll_s: float = 0.1,
+        clock: Callable[[], float] = time.monotonic,
+        takeover_s: float = TAKEOVER_S,
     ) -> None:
         self.bus = bus
         self.kind = raw_kind(bus)
         self._on_frame = on_frame
+        self._on_frames = on_frames
         self._on_message = on_message
         self._on_failure = on_failure
         self._on_bug = on_bug
         self._poll_s = poll_s
         self._running = False
         self.stats = stats
+        self._clock = clock
+        self.takeover_s = takeover_s
+        #: Who reads the socket now. Only a drain (the loop) or the thread reads, never both:
+        #: THREAD -> LOOP is the thread's own step, between two recv() (`_park`); LOOP ->
+        #: THREAD happens under `_gate`, which a drain holds while it reads and handles.
+        self.mode = RxMode.THREAD
+        self._gate = threading.RLock()
+        self._wake = threading.Event()  # set: the parked thread reads again (or stops)
+        self._park_wanted = False
+        self._holds = 0
+        self._last_drain = -float("inf")
+        #: Switches of `mode` so far (a reader can tell that nothing was read in between).
+        self.mode_changes = 0
+        #: Times the parked thread took the socket back from a late loop (`takeover_s`).
+        self.takeovers = 0
+        #: drain() calls that read the socket, and drains cut at DRAIN_MAX datagrams.
+        self.drains = 0
+        self.drains_cut = 0
+        self._sock: socket.socket | None = None
+        self._poller: select.poll | None = None  # drain(): is a datagram queued? (no EAGAIN)
+        self._handle: Callable[[bytes, float, list[tuple[int, bytes]]], None] | None = None
+        self._hand_over: Callable[[list[tuple[int, bytes]], float], None] = self._frame_by_frame
+        self._size = 0
+        self._bufsize = 0
+        if self.kind == "socketpair":
+            assert isinstance(bus, SocketPairBus)
+            self._sock = bus.socket
+            self._size, self._bufsize = PAIR_FRAME.size, PAIR_FRAME.size * MAX_BATCH + 1
+            self._handle = self._datagram_handler(decode_socketpair)
+        elif self.kind == "socketcan":
+            self._sock = bus.socket  # type: ignore[attr-defined]
+            self._size = self._bufsize = CAN_FRAME.size
+            self._bufsize += 1  # too long shows, not cut
+            self._handle = self._datagram_handler(decode_socketcan)
+        if self._sock is not None:
+            self._poller = select.poll()
+            self._poller.register(self._sock, select.POLLIN)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def start(self) -> ReceiveThread:
@@ -230,6 +304,7 @@ class ReceiveThread:
 
     def stop(self, timeout: float = 2.0) -> None:
         self._running = False
+        self._wake.set()  # a parked thread ends at once
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout)
 
@@ -237,20 +312,123 @@ class ReceiveThread:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    # ------------------------------------------------------------------ park and drain
+    @property
+    def drainable(self) -> bool:
+        """Whether the loop may read this bus itself (a raw bus: SocketPairBus, SocketCAN)."""
+        return self._handle is not None
+
+    def request_park(self) -> None:
+        """Ask the thread to leave the socket to `drain` (it parks after the datagram it
+        waits for, or after poll_s); nothing while a `hold` is on or on a python-can bus."""
+        if self._handle is not None and not self._holds:
+            self._park_wanted = True
+
+    def unpark(self) -> None:
+        """The thread reads the socket again from now (until the next `request_park`)."""
+        with self._gate:  # a drain in progress ends first
+            self._park_wanted = False
+            if self.mode is RxMode.LOOP:
+                self.mode = RxMode.THREAD
+                self.mode_changes += 1
+            self._wake.set()
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """The thread reads the socket for the block, whatever the loop asks (nestable): for
+        traffic that needs prompt answers without the loop (SDO, start-up, recovery)."""
+        with self._gate:
+            self._holds += 1
+        self.unpark()
+        try:
+            yield
+        finally:
+            with self._gate:
+                self._holds -= 1
+
+    def drain(self) -> bool:
+        """Read and handle what the socket holds, now, on the caller's thread (the control
+        loop): non-blocking recv() until it is empty, at most DRAIN_MAX datagrams (a flood
+        waits for the next call). False, reading nothing, unless the thread is parked.
+
+        A failing bus goes to on_failure as in the thread (a malformed datagram is
+        dropped and the drain goes on; a closed peer or a failing socket ends it), a
+        handler's exception to on_bug."""
+        handle, sock, poll = self._handle, self._sock, self._poller
+        if handle is None or sock is None or poll is None:
+            return False
+        plain: list[tuple[int, bytes]] = []  # every datagram's data frames: one hand-over
+        with self._gate:
+            if self.mode is not RxMode.LOOP:
+                return False
+            self._last_drain = self._clock()
+            self.drains += 1
+            recv, bufsize, dontwait = sock.recv, self._bufsize, socket.MSG_DONTWAIT
+            try:
+                # poll(0) before each recv: an empty socket costs no EAGAIN (an exception);
+                # a closed peer shows as readable, and recv() then returns b""
+                if not poll.poll(0):
+                    return True
+                now = time.time()
+                try:
+                    for _ in range(DRAIN_MAX):
+                        try:
+                            raw = recv(bufsize, dontwait)
+                        except BlockingIOError:
+                            break
+                        try:
+                            handle(raw, now, plain)
+                        except can.CanError as exc:  # a malformed datagram, taken: go on
+                            self._on_failure(exc)
+                            if not raw:
+                                break  # the other end closed: again next time
+                        if not poll.poll(0):
+                            break
+                    else:
+                        self.drains_cut += 1
+                finally:
+                    if plain:
+                        self._hand_over(plain, now)
+            except (can.CanError, OSError, ValueError) as exc:  # the bus failed, not our code
+                self._on_failure(exc)
+        return True
+
+    def _park(self) -> None:
+        """THREAD -> LOOP (the thread's own step, between two recv()), then wait: for
+        `unpark`, `stop`, or a loop that has not drained for takeover_s (then the thread
+        reads again, `takeovers` + 1, until the loop asks again)."""
+        with self._gate:
+            wanted, self._park_wanted = self._park_wanted, False
+            if not wanted or self._holds or not self._running:
+                return
+            self.mode = RxMode.LOOP
+            self.mode_changes += 1
+            self._last_drain = self._clock()
+            self._wake.clear()
+        while self._running:
+            left = self._last_drain + self.takeover_s - self._clock()
+            if self._wake.wait(max(left, 0.001)):
+                return  # unparked (mode THREAD) or stopped
+            with self._gate:
+                if self.mode is not RxMode.LOOP:
+                    return
+                late = self._clock() - self._last_drain
+                if late > self.takeover_s:
+                    self.mode = RxMode.THREAD
+                    self.mode_changes += 1
+                    self.takeovers += 1
+                    logger.info("no drain for %.3f s: the receive thread reads again", late)
+                    return
+
+    # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
         pump: Callable[[], None]
-        sock: socket.socket | None = None
-        if self.kind == "socketpair":
-            assert isinstance(self.bus, SocketPairBus)
-            sock = self.bus.socket
-            pump = self._raw_pump(sock, decode_socketpair, PAIR_FRAME.size)
-        elif self.kind == "socketcan":
-            sock = self.bus.socket  # type: ignore[attr-defined]
-            pump = self._raw_pump(sock, decode_socketcan, CAN_FRAME.size)
+        sock = self._sock
+        if sock is not None:
+            pump = self._raw_pump(sock)
+            _set_receive_timeout(sock, self._poll_s)
         else:
             pump = self._recv_pump
-        if sock is not None:
-            _set_receive_timeout(sock, self._poll_s)
         try:
             self._loop(pump)
         finally:
@@ -271,70 +449,100 @@ class ReceiveThread:
                 self._on_bug(exc)
                 return  # not handled: the thread ends, cycle() re-raises
 
-    def _raw_pump(
-        self,
-        sock: socket.socket,
-        decode: Callable[[bytes, float], tuple[int, bytes] | can.Message],
-        size: int,
-    ) -> Callable[[], None]:
+    def _raw_pump(self, sock: socket.socket) -> Callable[[], None]:
         """Read datagrams until stopped: a blocking recv() per datagram (SO_RCVTIMEO, set by
-        `_run`, bounds the wait to poll_s), no select() and no exception per wake-up."""
-        recv = sock.recv
-        on_frame, on_message, on_bug = self._on_frame, self._on_message, self._on_bug
-        bits_of, stats = FRAME_BITS, self.stats
-        # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
-        pair = batches = self.kind == "socketpair"
-        bufsize = size * MAX_BATCH + 1 if batches else size + 1  # too long shows, not cut
-        unpack = PAIR_FRAME.unpack if pair else CAN_FRAME.unpack
+        `_run`, bounds the wait to poll_s), no select() and no exception per wake-up; park
+        when the loop asks (`request_park`)."""
+        recv, bufsize, handle, hand_over = sock.recv, self._bufsize, self._handle, self._hand_over
+        assert handle is not None
 
         def pump() -> None:
             while self._running:
+                if self._park_wanted:
+                    self._park()
+                    continue
                 try:
                     raw = recv(bufsize)
                 except BlockingIOError:  # SO_RCVTIMEO: nothing for poll_s
                     continue
+                plain: list[tuple[int, bytes]] = []
                 now = time.time()
-                if len(raw) == size or not batches or not raw or len(raw) % size:
-                    parts: tuple[bytes, ...] | list[bytes] = (raw,)
-                else:
-                    parts = [raw[k : k + size] for k in range(0, len(raw), size)]
-                for one in parts:
-                    if len(one) == size:  # a plain data frame: decoded here, no Message
-                        if pair:
-                            cob, flags, dlc, data = unpack(one)
-                        else:
-                            cob, dlc, _, data = unpack(one)
-                            flags = cob & _CAN_FLAGS
-                        if not flags:
-                            if dlc < 8:
-                                data = data[:dlc]
-                            stats.rx_frames += 1
-                            stats.rx_bits += bits_of[len(data)]
-                            try:
-                                on_frame(cob, data, now)
-                            except Exception as exc:  # stored, re-raised by the next cycle()
-                                on_bug(exc)
-                            continue
-                    got = decode(one, now)  # the other frames, and the failures
-                    if type(got) is tuple:
-                        cob, data = got
-                        stats.rx_frames += 1
-                        stats.rx_bits += bits_of[len(data)]
-                        try:
-                            on_frame(cob, data, now)
-                        except Exception as exc:  # stored, re-raised by the next cycle()
-                            on_bug(exc)
-                    else:
-                        assert isinstance(got, can.Message)
-                        if not got.is_error_frame:
-                            stats.rx_frames += 1
-                            stats.rx_bits += bits_of[min(got.dlc, 8)]
-                        try:
-                            on_message(got)
-                        except Exception as exc:
-                            on_bug(exc)
+                handle(raw, now, plain)
+                if plain:
+                    hand_over(plain, now)
 
         return pump
+
+    def _frame_by_frame(self, plain: list[tuple[int, bytes]], now: float) -> None:
+        """Data frames to on_frame one by one (no on_frames given)."""
+        for cob, data in plain:
+            try:
+                self._on_frame(cob, data, now)
+            except Exception as exc:  # stored, re-raised by the next cycle()
+                self._on_bug(exc)
+
+    def _frames_at_once(self, plain: list[tuple[int, bytes]], now: float) -> None:
+        """Data frames to on_frames in one call."""
+        assert self._on_frames is not None
+        try:
+            self._on_frames(plain, now)
+        except Exception as exc:  # stored, re-raised by the next cycle()
+            self._on_bug(exc)
+
+    def _datagram_handler(
+        self, decode: Callable[[bytes, float], tuple[int, bytes] | can.Message]
+    ) -> Callable[[bytes, float, list[tuple[int, bytes]]], None]:
+        """handle(raw, timestamp, plain): one datagram's frames, counted: its plain data
+        frames appended to `plain` (the caller hands them over: to on_frames as one list,
+        or one by one to on_frame without it; a drain's datagrams in one hand-over), every
+        other frame to on_message, after the data frames before it, in order. Raises
+        can.CanOperationError for a closed or malformed datagram (`decode`), taking none of
+        its frames."""
+        if self._on_frames is not None:
+            self._hand_over = self._frames_at_once
+        on_message, on_bug = self._on_message, self._on_bug
+        bits_of, stats = FRAME_BITS, self.stats
+        size = self._size
+        # a SocketPairBus datagram may hold a batch of frames (`SocketPairBus.send_frames`)
+        pair = self.kind == "socketpair"
+        iter_unpack = PAIR_FRAME.iter_unpack if pair else CAN_FRAME.iter_unpack
+
+        def handle(raw: bytes, now: float, plain: list[tuple[int, bytes]]) -> None:
+            n = len(raw)
+            if not n or n % size or (not pair and n != size):
+                decode(raw, now)  # raises: closed, or the wrong size
+                raise can.CanOperationError(f"malformed datagram of {n} bytes")  # not reached
+            bits = count = 0
+            for fields in iter_unpack(raw):
+                if pair:
+                    cob, flags, dlc, data = fields
+                else:
+                    cob, dlc, _, data = fields
+                    flags = cob & _CAN_FLAGS
+                if not flags:  # a plain data frame: no Message
+                    if dlc < 8:
+                        data = data[:dlc]
+                    bits += bits_of[len(data)]
+                    count += 1
+                    plain.append((cob, data))
+                    continue
+                if plain:  # in order: the data frames before this one first
+                    self._hand_over(plain, now)
+                    del plain[:]
+                one = PAIR_FRAME.pack(*fields) if pair else raw  # (one frame: raw)
+                got = decode(one, now)
+                assert isinstance(got, can.Message)
+                if not got.is_error_frame:
+                    stats.rx_frames += 1
+                    stats.rx_bits += bits_of[min(got.dlc, 8)]
+                try:
+                    on_message(got)
+                except Exception as exc:
+                    on_bug(exc)
+            stats.rx_frames += count
+            stats.rx_bits += bits
+
+        return handle
 
     def _recv_pump(self) -> None:
         """python-can's recv: one frame (waiting up to poll_s), then whatever is queued."""
