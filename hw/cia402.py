@@ -26,7 +26,7 @@ from canopen.emcy import EmcyError
 
 from hw import cia402_codec as c
 from hw.config import HwConfig, MotorConfig
-from hw.protocol import ClockFn, DriveProtocol, Feedback, IntArray, SendFn
+from hw.protocol import ClockFn, CycleTemplate, DriveProtocol, Feedback, IntArray, SendFn
 from hw.types import EmcyRecord, Fault, FaultCause, MotorState
 from ppf_driver.errors import BusError, DriveError
 
@@ -63,6 +63,8 @@ BOOT_LOG_S = 2.0
 
 
 PdoEntries = tuple[tuple[int, int, int], ...]
+#: Where the target velocity sits in an RPDO1 (after the controlword, `cia402_codec.RPDO1`).
+RPDO1_VELOCITY_AT = struct.calcsize("<H")
 
 
 @dataclass(frozen=True)
@@ -153,6 +155,7 @@ class Cia402Protocol(DriveProtocol):
         self._keepalive = False
         self._keepalive_s = config.drives.host_heartbeat_timeout_ms / 1000.0 / 4.0
         self._hb_sent = -float("inf")
+        self._template: CycleTemplate | None = None
         for i, mc in enumerate(self.motors):
             node = canopen.RemoteNode(mc.node_id, canopen.ObjectDictionary())
             node.sdo.RESPONSE_TIMEOUT = config.drives.sdo_timeout_s
@@ -330,10 +333,27 @@ class Cia402Protocol(DriveProtocol):
         self.send(self._hb_id, self._hb_frame)
         self._hb_sent = self.clock()
 
+    def cycle_template(self) -> CycleTemplate:
+        """RPDO1 per motor (enabled: ENABLE_OPERATION and the set point; disabled: QUICK_STOP
+        and 0), the SYNC, the host heartbeat: what `write_setpoints` and `sync` send."""
+        if self._template is None:
+            pack = c.RPDO1.pack
+            tail = [(c.SYNC_COB_ID, self._sync_frame), (self._hb_id, self._hb_frame)]
+            enabled = [(cob, pack(c.Controlword.ENABLE_OPERATION, 0)) for cob in self._rpdo_ids]
+            disabled = [(cob, pack(c.Controlword.QUICK_STOP, 0)) for cob in self._rpdo_ids]
+            self._template = CycleTemplate(
+                enabled=tuple(enabled + tail),
+                disabled=tuple(disabled + tail),
+                setpoints=tuple((k, RPDO1_VELOCITY_AT) for k in range(len(self._rpdo_ids))),
+            )
+        return self._template
+
     def _keep_host_alive(self) -> None:
         """During a blocking recovery: the host heartbeat, so that no drive's watchdog fires."""
         if self._keepalive:
             now = self.clock()
+            if self._template is not None and self._template.last_sent > self._hb_sent:
+                self._hb_sent = self._template.last_sent  # the driver's last cycle
             if now - self._hb_sent >= self._keepalive_s:
                 self.send(self._hb_id, self._hb_frame)
                 self._hb_sent = now

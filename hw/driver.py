@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 from hw import cia402_codec
 from hw.bus import describe_error_frame, health_from_error_frame, open_bus
 from hw.config import HwConfig, MotorKind
-from hw.frame_io import ReceiveThread, batch_sender, raw_sender
+from hw.frame_io import CycleSender, ReceiveThread, cycle_sender, raw_sender
 from hw.protocol import ClockFn, DriveProtocol, Feedback, make_protocol
 from hw.types import (
     BusHealth,
@@ -48,6 +48,7 @@ _FAULT_LOG_LEN = 256
 _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 #: When answers to the last SYNC are missing, wait at most this long (s) before judging.
 _STALL_GRACE_S = 0.002
+_F64 = np.dtype(np.float64)
 
 
 def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:
@@ -104,9 +105,9 @@ class UndercarriageDriver:
         self._rx_lock = threading.Lock()  # what the receive thread hands over (never waits long)
         self._receiver: ReceiveThread | None = None
         self._raw_send: Callable[[int, bytes], None] | None = None
-        # SocketPairBus: the cycle's frames (set points, SYNC, heartbeat) in one datagram
-        self._send_batch: Callable[[list[tuple[int, bytes]]], None] | None = None
-        self._batch: list[tuple[int, bytes]] | None = None
+        # SocketPairBus and SocketCAN: the cycle's frames (set points, SYNC, heartbeat) from
+        # one preallocated buffer, encoded and sent by `cycle` (`hw.frame_io.CycleSender`)
+        self._tx: CycleSender | None = None
         self._state = DriveChainState.STOPPED
         self._protocol: DriveProtocol = make_protocol(config, self._send, clock)
         self._motors = config.drives.motors
@@ -128,6 +129,7 @@ class UndercarriageDriver:
             zip(self._scale.tolist(), self._cpr.tolist(), self._vmax.tolist(), strict=True)
         )
         self._setpoint_limits = [int(v) for v in self._vmax.tolist()]
+        self._tx_scaling = [(scale, cpr, vmax) for scale, cpr, vmax in self._scale_cpr]
         self._any_missed = False
         self._hb_timeout = np.array([mc.heartbeat_timeout_ms / 1000.0 for mc in self._motors])
         self._active: dict[tuple[int | None, FaultCause], Fault] = {}
@@ -151,12 +153,6 @@ class UndercarriageDriver:
         bus = self._bus
         if bus is None:
             raise BusError(f"{self.config.bus.spec}: not open")
-        batch = self._batch
-        if batch is not None and threading.get_ident() == self._loop_thread:
-            batch.append((cob_id, data))  # sent by _send_cycle, after the SYNC
-            self.stats.tx_frames += 1
-            self.stats.tx_bits += _FRAME_BITS[len(data)]
-            return
         raw = self._raw_send
         if raw is not None:  # SocketPairBus / SocketCAN: the frame's bytes onto the socket
             try:
@@ -248,7 +244,9 @@ class UndercarriageDriver:
                         stats=self.stats,
                     ).start()
                 self._raw_send = raw_sender(self._bus)
-                self._send_batch = batch_sender(self._bus)
+                self._tx = cycle_sender(
+                    self._bus, self._protocol.cycle_template(), self._tx_scaling, self.stats
+                )
                 self._protocol.start(self._clock() + timeout_s)
             except BaseException:
                 self._state = DriveChainState.STOPPED
@@ -284,17 +282,54 @@ class UndercarriageDriver:
         steer_rate, drive_rate: (M,) wheel-level rad/s (drive rate includes the coupling
         compensation, `ppf_driver.core.drive_rates_from_rolling`). Outside OPERATIONAL every
         motor gets the quick stop command instead. Faults never raise here; they show in
-        `state` and `faults()`. Raises ValueError for bad set points, DriveError before
-        `start()`, and re-raises an exception from the receive thread.
+        `state` and `faults()`. Raises ValueError for bad set points (nothing sent),
+        DriveError before `start()`, and re-raises an exception from the receive thread.
         """
-        velocity = self._counts(steer_rate, drive_rate)
-        with self._lock:
-            self._raise_background_error()
-            if self._state in (DriveChainState.STOPPED, DriveChainState.STARTING):
-                raise DriveError(f"cycle(): the drive chain is {self._state.value}; call start()")
-            self._loop_thread = threading.get_ident()
+        m = self._m
+        with self._lock:  # against reset_faults, stop_all and shutdown of other threads
+            tx = self._tx
+            velocity = None
+            if tx is None:  # python-can's send (or not started): set points as an array
+                velocity = self._counts(steer_rate, drive_rate)
+                self._loop_thread = threading.get_ident()
+            elif (
+                type(steer_rate) is np.ndarray
+                and type(drive_rate) is np.ndarray
+                and steer_rate.shape == (m,)
+                and drive_rate.shape == (m,)
+                and steer_rate.dtype is _F64
+                and drive_rate.dtype is _F64
+            ):
+                # the loop's arrays: scaled, rounded, clipped into the cycle's frames at once
+                try:
+                    clipped = tx.encode(steer_rate.tolist() + drive_rate.tolist())
+                except (ValueError, OverflowError):  # NaN or inf (named), or a huge value
+                    clipped = self._encode_checked(tx, steer_rate, drive_rate)
+                if clipped:
+                    self.stats.clipped_setpoints += clipped
+            else:
+                clipped = self._encode_checked(tx, steer_rate, drive_rate)
+                if clipped:
+                    self.stats.clipped_setpoints += clipped
+            if self._bg_error is not None:
+                self._raise_background_error()
+            state = self._state
+            if state is DriveChainState.STOPPED or state is DriveChainState.STARTING:
+                raise DriveError(f"cycle(): the drive chain is {state.value}; call start()")
             self._supervise(now)
             self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
+
+    def _encode_checked(self, tx: CycleSender, steer_rate: ArrayLike, drive_rate: ArrayLike) -> int:
+        """`tx.encode` of set points that are not the loop's (M,) float64 arrays, or that it
+        refused: ValueError (nothing sent) for a wrong shape or a value that is not finite;
+        a finite value whose counts overflow a float is clipped (`_counts_numpy`) -> how many
+        set points `tx.encode` clipped (`_counts_numpy` counts its own)."""
+        wheel = _setpoints(steer_rate, drive_rate, self._m)
+        try:
+            return tx.encode(wheel.tolist())
+        except OverflowError:
+            tx.encode_counts(self._counts_numpy(wheel).tolist())
+            return 0
 
     def _counts(self, steer_rate: ArrayLike, drive_rate: ArrayLike) -> np.ndarray:
         """(2M,) int64 set points (counts/s) of the motors, clipped to max_velocity; a
@@ -342,35 +377,30 @@ class UndercarriageDriver:
             counts = np.clip(counts, -self._vmax, self._vmax)
         return counts.astype(np.int64)
 
-    def _send_cycle(self, velocity: np.ndarray, enable: bool, now: float) -> None:
+    def _send_cycle(self, velocity: np.ndarray | None, enable: bool, now: float) -> None:
+        """The cycle's frames: with a `CycleSender` its buffer (the set points `cycle`
+        encoded, or the quick stop), else the protocol's `write_setpoints(velocity)` and
+        `sync`. A failed send is a BUS_ERROR fault, not an exception."""
         self._pos_count_at_sync, self._status_count_at_sync = self._protocol.answer_counts()
         self._sync_time = now
-        send_batch = self._send_batch
-        if send_batch is not None and threading.get_ident() == self._loop_thread:
-            self._batch = []
+        tx = self._tx
         try:
-            self._protocol.write_setpoints(velocity, enable)
-            self._protocol.sync()
-            if self._batch:
-                frames, self._batch = self._batch, None
-                self._flush(frames)
+            if tx is not None:
+                try:
+                    tx.send(enable, now)
+                except OSError as err:
+                    raise BusError(
+                        f"{self.config.bus.spec}: send of {tx.frames} frames failed: {err}"
+                    ) from err
+            else:
+                if velocity is None:
+                    raise BusError(f"{self.config.bus.spec}: not open")
+                self._protocol.write_setpoints(velocity, enable)
+                self._protocol.sync()
         except BusError as err:
             self._add_faults([Fault(None, None, FaultCause.BUS_ERROR, str(err), now)])
-        finally:
-            self._batch = None
         self._synced = True
         self.stats.cycles += 1
-
-    def _flush(self, frames: list[tuple[int, bytes]]) -> None:
-        send_batch = self._send_batch
-        if send_batch is None or self._bus is None:
-            raise BusError(f"{self.config.bus.spec}: not open")
-        try:
-            send_batch(frames)
-        except OSError as err:
-            raise BusError(
-                f"{self.config.bus.spec}: send of {len(frames)} frames failed: {err}"
-            ) from err
 
     def stop_all(self) -> None:
         """Command every motor to stop together (quick stop), now; stays HALTED until
@@ -424,7 +454,7 @@ class UndercarriageDriver:
             self._close_bus()
 
     def _close_bus(self) -> None:
-        self._raw_send = self._send_batch = None
+        self._raw_send = self._tx = None
         if self._receiver is not None:
             self._receiver.stop()
             self._receiver = None

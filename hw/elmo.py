@@ -31,7 +31,7 @@ from hw import elmo_codec as e
 from hw.cia402 import Cia402Protocol
 from hw.config import ElmoConfig, HwConfig
 from hw.pacing import Deadlines
-from hw.protocol import ClockFn, IntArray, SendFn
+from hw.protocol import ClockFn, CycleTemplate, IntArray, SendFn
 from hw.types import MotorState
 from ppf_driver.core import drive_rates_from_rolling
 from ppf_driver.errors import BusError, ConfigError, DriveError
@@ -58,6 +58,7 @@ _MF_QUERY = e.pack_query("MF")
 #: JV[0] = value, packed without pack_set's checks (the driver's counts are int32-clipped
 #: by max_velocity); the same bytes as e.pack_set("JV", value).
 _JV = struct.Struct("<2sHi")
+_JV_VALUE_AT = struct.calcsize("<2sH")
 
 
 class ElmoProtocol(Cia402Protocol):
@@ -170,7 +171,13 @@ class ElmoProtocol(Cia402Protocol):
 
     def _poll_status(self) -> None:
         """SR of the next motor(s) round-robin; MF instead for a motor with a latched failure."""
+        for cob, query in self._status_polls():
+            self.send(cob, query)
+
+    def _status_polls(self) -> list[tuple[int, bytes]]:
+        """The cycle's status_polls_per_cycle queries (round-robin state advanced)."""
         n = len(self.motors)
+        polls = []
         for _ in range(self.elmo.status_polls_per_cycle):
             wanted = None
             if self._mf_wanted:  # (read without the lock: a set's truth is atomic)
@@ -179,10 +186,34 @@ class ElmoProtocol(Cia402Protocol):
                     if wanted is not None:
                         self._mf_wanted.discard(wanted)
             if wanted is not None:
-                self.send(self._cmd_ids[wanted], _MF_QUERY)
+                polls.append((self._cmd_ids[wanted], _MF_QUERY))
             else:
-                self.send(self._cmd_ids[self._poll_next], _SR_QUERY)
+                polls.append((self._cmd_ids[self._poll_next], _SR_QUERY))
                 self._poll_next = (self._poll_next + 1) % n
+        return polls
+
+    def cycle_template(self) -> CycleTemplate:
+        """JV (the set point; 0 when disabled) and BG per motor, the status polls (their
+        frames from `_status_polls` each cycle), the SYNC, the host heartbeat: what
+        `write_setpoints` and `sync` send."""
+        if self._template is None:
+            frames: list[tuple[int, bytes]] = []
+            setpoints = []
+            for cob in self._cmd_ids:
+                setpoints.append((len(frames), _JV_VALUE_AT))
+                frames += [(cob, _JV.pack(b"JV", 0, 0)), (cob, _BG)]
+            k = self.elmo.status_polls_per_cycle
+            polls = tuple(range(len(frames), len(frames) + k))
+            frames += [(self._cmd_ids[0], _SR_QUERY)] * k
+            frames += [(c.SYNC_COB_ID, self._sync_frame), (self._hb_id, self._hb_frame)]
+            self._template = CycleTemplate(
+                enabled=tuple(frames),
+                disabled=tuple(frames),
+                setpoints=tuple(setpoints),
+                polls=polls,
+                next_polls=self._status_polls if k else None,
+            )
+        return self._template
 
     def _motor_states(self) -> tuple[MotorState, ...]:
         """From the SR polls, not a statusword (called with the lock held)."""

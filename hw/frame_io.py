@@ -34,14 +34,17 @@ import socket
 import struct
 import threading
 import time
-from collections.abc import Callable
-from typing import Protocol
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol
 
 import can
 
 from hw import cia402_codec
 from hw.socket_bus import FRAME as PAIR_FRAME
 from hw.socket_bus import FRAME_ERROR, FRAME_EXTENDED, FRAME_REMOTE, MAX_BATCH, SocketPairBus
+
+if TYPE_CHECKING:
+    from hw.protocol import CycleTemplate
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +59,13 @@ class RxCounters(Protocol):
 
     rx_frames: int
     rx_bits: int
+
+
+class TxCounters(Protocol):
+    """Where `CycleSender` counts the frames it sent (`hw.driver.TrafficStats`)."""
+
+    tx_frames: int
+    tx_bits: int
 
 
 #: struct can_frame (linux/can.h): can_id (u32, host order), len (u8), 2 bytes pad, len8_dlc
@@ -148,20 +158,6 @@ def encode_socketcan(cob_id: int, data: bytes) -> bytes:
     return CAN_FRAME.pack(cob_id, len(data), len(data), data)
 
 
-def batch_sender(bus: can.BusABC) -> Callable[[list[tuple[int, bytes]]], None] | None:
-    """send_batch([(cob_id, data), ...]): classic 11-bit data frames in one datagram (None:
-    the bus has no batches, i.e. it is no SocketPairBus); OSError when the socket fails."""
-    if raw_kind(bus) != "socketpair":
-        return None
-    assert isinstance(bus, SocketPairBus)
-    send_frames, pack = bus.send_frames, PAIR_FRAME.pack
-
-    def send_batch(frames: list[tuple[int, bytes]]) -> None:
-        send_frames([pack(cob_id, 0, len(data), data) for cob_id, data in frames])
-
-    return send_batch
-
-
 def raw_sender(bus: can.BusABC) -> SendFn | None:
     """send(cob_id, data) of a classic 11-bit data frame straight onto `bus`'s socket (None:
     use bus.send). OSError when the socket fails; SocketCAN does not block on a full
@@ -184,6 +180,154 @@ def raw_sender(bus: can.BusABC) -> SendFn | None:
 
         return send_can
     return None
+
+
+_I32 = struct.Struct("<i")
+_INT32_MAX = 2**31 - 1
+
+
+class CycleSender:
+    """The frames of every control cycle (a protocol's `CycleTemplate`) encoded once into two
+    preallocated buffers in the bus's wire format, enabled and disabled (quick stop); each
+    cycle `encode` writes the set points into the enabled one and `send` puts one of them
+    onto the socket: one send() of the whole buffer on a SocketPairBus (one datagram per
+    MAX_BATCH frames, as `SocketPairBus.send_frames`), one send() per frame on SocketCAN
+    (memoryview slices of the buffer, MSG_DONTWAIT: as python-can's send with no timeout, a
+    full transmit queue is an error). The bytes are those of the template's frames packed
+    one by one (`encode_socketcan`, `hw.socket_bus.FRAME`); no objects are built per cycle.
+
+    Build it with `cycle_sender` (None for a bus without a raw socket). `scaling`: per motor
+    (scale, cpr, max_velocity), the set point in counts/s being round(wheel * scale * cpr)
+    (round half to even), clipped to +-int(max_velocity): `hw.driver`'s set point arithmetic.
+    """
+
+    def __init__(
+        self,
+        template: CycleTemplate,
+        kind: str,
+        sock: socket.socket,
+        scaling: Sequence[tuple[float, float, float]],
+        stats: TxCounters,
+    ) -> None:
+        if len(scaling) != len(template.setpoints):
+            raise ValueError(
+                f"CycleSender: {len(scaling)} motors scaled, {len(template.setpoints)} set points"
+            )
+        self.template = template
+        self.kind = kind
+        self.stats = stats
+        pair = kind == "socketpair"
+        size = PAIR_FRAME.size if pair else CAN_FRAME.size
+        data_at = PAIR_FRAME.size - 8 if pair else CAN_FRAME.size - 8
+        self._pack_frame = self._pair_frame if pair else self._can_frame
+        self.frames = len(template.enabled)
+        self._enabled = self._encode(template.enabled, size)
+        self._disabled = self._encode(template.disabled, size)
+        #: per motor: scale, cpr, max_velocity, the clipped value, where its int32 goes
+        self._scaling = [
+            (scale, cpr, vmax, int(vmax), k * size + data_at + offset)
+            for (scale, cpr, vmax), (k, offset) in zip(scaling, template.setpoints, strict=True)
+        ]
+        self._pack_i32 = _I32.pack_into
+        self._poll_at = [k * size for k in template.polls]
+        self._next_polls = template.next_polls
+        self._bits = sum(
+            FRAME_BITS[len(data)]
+            for k, (_, data) in enumerate(template.enabled)
+            if k not in template.polls
+        )
+        step = size * MAX_BATCH if pair else size
+        #: what one send() takes, per enable: slices of the buffer (valid while it lives)
+        self._parts = {
+            enable: [memoryview(buf)[k : k + step] for k in range(0, len(buf), step)]
+            for enable, buf in ((True, self._enabled), (False, self._disabled))
+        }
+        self._send = sock.send
+        self._flags = 0 if pair else socket.MSG_DONTWAIT
+        self._pair = pair
+
+    @staticmethod
+    def _pair_frame(buf: bytearray, at: int, cob_id: int, data: bytes) -> None:
+        PAIR_FRAME.pack_into(buf, at, cob_id, 0, len(data), data)
+
+    @staticmethod
+    def _can_frame(buf: bytearray, at: int, cob_id: int, data: bytes) -> None:
+        CAN_FRAME.pack_into(buf, at, cob_id, len(data), len(data), data)
+
+    def _encode(self, frames: Sequence[tuple[int, bytes]], size: int) -> bytearray:
+        buf = bytearray(size * len(frames))
+        for k, (cob_id, data) in enumerate(frames):
+            if not 0 <= cob_id <= 0x7FF or len(data) > 8:
+                raise ValueError(f"CycleSender: 0x{cob_id:X} {data.hex()}: no 11-bit data frame")
+            self._pack_frame(buf, k * size, cob_id, data)
+        return buf
+
+    def encode(self, wheel: Sequence[float]) -> int:
+        """The (N,) set points (wheel level, rad/s) into the enabled buffer -> how many were
+        clipped. ValueError or OverflowError for NaN, inf or a product that overflows (then
+        the buffer holds some of the set points: `encode_counts` the checked ones), a
+        ValueError or TypeError for a sequence of the wrong length or type."""
+        buf, pack, clipped = self._enabled, self._pack_i32, 0
+        for w, (scale, cpr, vmax, limit, at) in zip(wheel, self._scaling, strict=True):
+            k = round(w * scale * cpr)
+            if k > vmax or k < -vmax:
+                clipped += 1
+                k = limit if k > 0 else -limit
+            pack(buf, at, k)
+        return clipped
+
+    def encode_counts(self, counts: Sequence[int]) -> None:
+        """(N,) set points already in counts/s and clipped into the enabled buffer."""
+        for k, (_, _, _, _, at) in zip(counts, self._scaling, strict=True):
+            self._pack_i32(self._enabled, at, k)
+
+    def send(self, enable: bool, now: float) -> None:
+        """The cycle's frames onto the socket (enable: the set points `encode` wrote, else the
+        quick stop), the template's polls filled in first; `template.last_sent` = now.
+        OSError when the socket fails (the frames sent until then are counted)."""
+        buf = self._enabled if enable else self._disabled
+        bits = self._bits
+        if self._next_polls is not None:
+            for at, (cob_id, data) in zip(self._poll_at, self._next_polls(), strict=True):
+                self._pack_frame(buf, at, cob_id, data)
+                bits += FRAME_BITS[len(data)]
+        self.template.last_sent = now
+        send, flags = self._send, self._flags
+        if self._pair:
+            for part in self._parts[enable]:
+                send(part)
+        else:
+            sent = 0
+            try:
+                for part in self._parts[enable]:
+                    send(part, flags)
+                    sent += 1
+            except OSError:
+                self.stats.tx_frames += sent
+                self.stats.tx_bits += sum(
+                    FRAME_BITS[buf[k * CAN_FRAME.size + 4]] for k in range(sent)
+                )
+                raise
+        self.stats.tx_frames += self.frames
+        self.stats.tx_bits += bits
+
+
+def cycle_sender(
+    bus: can.BusABC,
+    template: CycleTemplate | None,
+    scaling: Sequence[tuple[float, float, float]],
+    stats: TxCounters,
+) -> CycleSender | None:
+    """A `CycleSender` on `bus`'s socket, or None (send each frame on its own): no template,
+    a bus without a raw socket (`raw_kind`), or a max_velocity whose set points do not fit
+    the int32 of the frames (the protocol's own packing then says so)."""
+    kind = raw_kind(bus)
+    if template is None or kind is None:
+        return None
+    if any(not int(vmax) <= _INT32_MAX for _, _, vmax in scaling):
+        return None
+    sock: socket.socket = bus.socket  # type: ignore[attr-defined]
+    return CycleSender(template, kind, sock, scaling, stats)
 
 
 def _set_receive_timeout(sock: socket.socket, seconds: float) -> None:

@@ -19,6 +19,7 @@ the SR register mapped onto `MotorState`, steering homing; docs/elmo.md).
 from __future__ import annotations
 
 import abc
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -58,6 +59,45 @@ class Feedback:
     comm_ok: tuple[bool, ...]
 
 
+Frames = tuple[tuple[int, bytes], ...]
+
+
+@dataclass(eq=False)
+class CycleTemplate:
+    """The frames a protocol sends each control cycle (what `write_setpoints` then `sync`
+    send), as a template that the driver encodes once into its send buffers
+    (`hw.frame_io.CycleSender`); each cycle it writes only the set points (and the polls)
+    and sends the buffer.
+
+    enabled: (cob_id, data) of every frame of a cycle in send order, every set point 0;
+    disabled: the same for `write_setpoints(..., enable=False)` (quick stop), as many frames.
+    setpoints: per motor, (frame index, byte offset in the frame's data) of its set point
+    (counts/s, int32 little endian) in `enabled`.
+    polls: indexes of the frames that change from cycle to cycle (a protocol's status
+    queries); `next_polls()` gives them for the cycle being sent, one (cob_id, data) per index
+    (the driver calls it once per cycle, with its lock held, as it calls `write_setpoints`).
+    last_sent: clock time of the last cycle sent through the template (the driver sets it):
+    the cycle's host heartbeat went out then.
+    """
+
+    enabled: Frames
+    disabled: Frames
+    setpoints: tuple[tuple[int, int], ...]
+    polls: tuple[int, ...] = ()
+    next_polls: Callable[[], list[tuple[int, bytes]]] | None = None
+    last_sent: float = -math.inf
+
+    def __post_init__(self) -> None:
+        n = len(self.enabled)
+        if len(self.disabled) != n:
+            raise ValueError(f"CycleTemplate: {n} enabled but {len(self.disabled)} disabled frames")
+        for k, off in self.setpoints:
+            if not (0 <= k < n and 0 <= off <= len(self.enabled[k][1]) - 4):
+                raise ValueError(f"CycleTemplate: set point at frame {k} byte {off}: not in it")
+        if any(not 0 <= k < n for k in self.polls) or (self.next_polls is None) != (not self.polls):
+            raise ValueError("CycleTemplate: polls need frames and next_polls, both or neither")
+
+
 class DriveProtocol(abc.ABC):
     """One drive protocol spoken to all motors of the undercarriage over one CAN bus."""
 
@@ -92,6 +132,11 @@ class DriveProtocol(abc.ABC):
     @abc.abstractmethod
     def sync(self) -> None:
         """End of a cycle's writes: the one SYNC (drives sample and answer) and host heartbeat."""
+
+    @abc.abstractmethod
+    def cycle_template(self) -> CycleTemplate | None:
+        """The frames of `write_setpoints` + `sync` as a `CycleTemplate` (the same object on
+        every call), or None: the driver then calls those two each cycle."""
 
     @abc.abstractmethod
     def feedback(self) -> Feedback:
