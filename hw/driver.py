@@ -48,7 +48,6 @@ _FAULT_LOG_LEN = 256
 _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 #: When answers to the last SYNC are missing, wait at most this long (s) before judging.
 _STALL_GRACE_S = 0.002
-_F64 = np.dtype(np.float64)
 
 
 def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:
@@ -285,30 +284,22 @@ class UndercarriageDriver:
         `state` and `faults()`. Raises ValueError for bad set points (nothing sent),
         DriveError before `start()`, and re-raises an exception from the receive thread.
         """
-        m = self._m
         with self._lock:  # against reset_faults, stop_all and shutdown of other threads
             tx = self._tx
             velocity = None
             if tx is None:  # python-can's send (or not started): set points as an array
                 velocity = self._counts(steer_rate, drive_rate)
                 self._loop_thread = threading.get_ident()
-            elif (
-                type(steer_rate) is np.ndarray
-                and type(drive_rate) is np.ndarray
-                and steer_rate.shape == (m,)
-                and drive_rate.shape == (m,)
-                and steer_rate.dtype is _F64
-                and drive_rate.dtype is _F64
-            ):
-                # the loop's arrays: scaled, rounded, clipped into the cycle's frames at once
-                try:
-                    clipped = tx.encode(steer_rate.tolist() + drive_rate.tolist())
-                except (ValueError, OverflowError):  # NaN or inf (named), or a huge value
-                    clipped = self._encode_checked(tx, steer_rate, drive_rate)
-                if clipped:
-                    self.stats.clipped_setpoints += clipped
             else:
-                clipped = self._encode_checked(tx, steer_rate, drive_rate)
+                # the loop's arrays: scaled, rounded, clipped into the cycle's frames at once
+                clipped = -2
+                if type(steer_rate) is np.ndarray and type(drive_rate) is np.ndarray:
+                    try:
+                        clipped = tx.encode_arrays(steer_rate, drive_rate)
+                    except TypeError:  # compiled: not C-contiguous writable float64 arrays
+                        clipped = -2
+                if clipped < 0:  # not finite (named), huge, or not the loop's arrays
+                    clipped = self._encode_checked(tx, steer_rate, drive_rate)
                 if clipped:
                     self.stats.clipped_setpoints += clipped
             if self._bg_error is not None:

@@ -29,15 +29,18 @@ to `on_bug` and the thread goes on; any other exception goes to `on_bug` and end
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import socket
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Protocol
 
 import can
+import numpy as np
 
 from hw import cia402_codec
 from hw.socket_bus import FRAME as PAIR_FRAME
@@ -183,6 +186,7 @@ def raw_sender(bus: can.BusABC) -> SendFn | None:
 
 
 _I32 = struct.Struct("<i")
+_F64 = np.dtype(np.float64)
 _INT32_MAX = 2**31 - 1
 
 
@@ -199,7 +203,11 @@ class CycleSender:
     Build it with `cycle_sender` (None for a bus without a raw socket). `scaling`: per motor
     (scale, cpr, max_velocity), the set point in counts/s being round(wheel * scale * cpr)
     (round half to even), clipped to +-int(max_velocity): `hw.driver`'s set point arithmetic.
+    `encode_arrays(steer, drive)` does `encode` from the loop's two (M,) float64 arrays:
+    compiled (`hw.setpoint_kernel`, compiled=True) or in plain Python.
     """
+
+    encode_arrays: Callable[[np.ndarray, np.ndarray], int]
 
     def __init__(
         self,
@@ -208,6 +216,8 @@ class CycleSender:
         sock: socket.socket,
         scaling: Sequence[tuple[float, float, float]],
         stats: TxCounters,
+        *,
+        compiled: bool = False,
     ) -> None:
         if len(scaling) != len(template.setpoints):
             raise ValueError(
@@ -229,6 +239,16 @@ class CycleSender:
             for (scale, cpr, vmax), (k, offset) in zip(scaling, template.setpoints, strict=True)
         ]
         self._pack_i32 = _I32.pack_into
+        self._m = len(scaling) // 2
+        self.compiled = compiled
+        if compiled:
+            from hw.setpoint_kernel import encode_setpoints
+
+            table = np.array(self._scaling, dtype=np.float64)
+            out = np.frombuffer(self._enabled, dtype=np.uint8)  # a view: writes go to the buffer
+            self.encode_arrays = functools.partial(encode_setpoints, table, out)
+        else:
+            self.encode_arrays = self._encode_arrays
         self._poll_at = [k * size for k in template.polls]
         self._next_polls = template.next_polls
         self._bits = sum(
@@ -276,6 +296,21 @@ class CycleSender:
             pack(buf, at, k)
         return clipped
 
+    def _encode_arrays(self, steer: np.ndarray, drive: np.ndarray) -> int:
+        """`encode` of two (M,) float64 arrays -> how many were clipped; -1 (some written)
+        for a value that is not finite or whose counts overflow a float; -2 (nothing
+        written) for arrays of another shape or type: as the compiled twin
+        (`hw.setpoint_kernel.encode_setpoints`; TypeError for another dtype, there)."""
+        m = self._m
+        if steer.shape != (m,) or drive.shape != (m,):
+            return -2
+        if steer.dtype != _F64 or drive.dtype != _F64:
+            return -2
+        try:
+            return self.encode(steer.tolist() + drive.tolist())
+        except (ValueError, OverflowError):
+            return -1
+
     def encode_counts(self, counts: Sequence[int]) -> None:
         """(N,) set points already in counts/s and clipped into the enabled buffer."""
         for k, (_, _, _, _, at) in zip(counts, self._scaling, strict=True):
@@ -317,16 +352,29 @@ def cycle_sender(
     template: CycleTemplate | None,
     scaling: Sequence[tuple[float, float, float]],
     stats: TxCounters,
+    *,
+    compiled: bool | None = None,
 ) -> CycleSender | None:
     """A `CycleSender` on `bus`'s socket, or None (send each frame on its own): no template,
     a bus without a raw socket (`raw_kind`), or a max_velocity whose set points do not fit
-    the int32 of the frames (the protocol's own packing then says so)."""
+    the int32 of the frames (the protocol's own packing then says so).
+
+    compiled: encode with `hw.setpoint_kernel` (numba); None: where numba is loaded already
+    (the compiled controller backend), so that the driver alone never loads numba. Without
+    numba, or if it fails to compile, the plain-Python encoder (the same bytes)."""
     kind = raw_kind(bus)
     if template is None or kind is None:
         return None
     if any(not int(vmax) <= _INT32_MAX for _, _, vmax in scaling):
         return None
     sock: socket.socket = bus.socket  # type: ignore[attr-defined]
+    if compiled is None:
+        compiled = "numba" in sys.modules
+    if compiled:
+        try:
+            return CycleSender(template, kind, sock, scaling, stats, compiled=True)
+        except Exception as err:  # numba missing or broken: the plain encoder
+            logger.warning("set point kernel unavailable (%r): plain-Python encoding", err)
     return CycleSender(template, kind, sock, scaling, stats)
 
 

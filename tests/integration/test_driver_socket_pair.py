@@ -12,13 +12,16 @@ import time
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import pytest
 
 from hw import cia402_codec as c
+from hw import driver as driver_module
 from hw.config import DEFAULT_CONFIG_PATH, HwConfig, hw_config_from_dict
 from hw.driver import UndercarriageDriver
+from hw.frame_io import cycle_sender
 from hw.protocol import make_protocol
 from hw.socket_bus import SocketPairBus
 from hw.types import DriveChainState, FaultCause
@@ -48,8 +51,13 @@ class PairRig:
         return self.relay.drain() == []
 
 
-@pytest.fixture
-def rig() -> Iterator[PairRig]:
+@pytest.fixture(params=["compiled", "plain"])
+def rig(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Iterator[PairRig]:
+    """Both set point encoders (`hw.setpoint_kernel` where numba runs, plain Python)."""
+    compiled = request.param == "compiled"
+    if compiled:
+        pytest.importorskip("numba")
+    monkeypatch.setattr(driver_module, "cycle_sender", partial(cycle_sender, compiled=compiled))
     data = tomllib.loads(DEFAULT_CONFIG_PATH.read_text())
     data["drives"].update(
         {
@@ -66,6 +74,7 @@ def rig() -> Iterator[PairRig]:
     drv = UndercarriageDriver(cfg, bus=bus)
     try:
         drv.start()
+        assert drv._tx is not None and drv._tx.compiled is compiled
         r = PairRig(cfg, relay, sim, drv)
         r.cycle(np.zeros(M), np.zeros(M))
         relay.drain()

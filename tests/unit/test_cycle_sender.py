@@ -67,9 +67,12 @@ def wheel_cases(rng: np.random.Generator, n: int, scaling: list) -> Iterator[np.
 
 @pytest.mark.parametrize("protocol", sorted(PROTOCOLS))
 @pytest.mark.parametrize("kind", ["socketpair", "socketcan"])
+@pytest.mark.parametrize("compiled", [False, True], ids=["plain", "compiled"])
 def test_the_buffer_holds_the_old_frames_bytes(
-    protocol: str, kind: str, link: tuple[socket.socket, socket.socket]
+    protocol: str, kind: str, compiled: bool, link: tuple[socket.socket, socket.socket]
 ) -> None:
+    if compiled:
+        pytest.importorskip("numba")
     a, b = link
     cfg = load(protocol)
     scaling = scaling_of(cfg)
@@ -78,17 +81,26 @@ def test_the_buffer_holds_the_old_frames_bytes(
     template = new.cycle_template()
     assert template is not None and new.cycle_template() is template
     stats = Stats()
-    tx = CycleSender(template, kind, a, scaling, stats)
+    tx = CycleSender(template, kind, a, scaling, stats, compiled=compiled)
+    n = len(scaling)
+    assert tx.compiled is compiled
     rng = np.random.default_rng(18)
-    n, ties = len(scaling), 0
+    ties = 0
     for k, wheel in enumerate(wheel_cases(rng, len(scaling), scaling)):
         counts, want_clipped = reference_counts(wheel, scaling)
         with np.errstate(over="ignore"):
             products = wheel * scale * cpr  # the driver's order of operations
         ties += int(np.sum(np.abs(products) % 1.0 == 0.5))
-        try:
-            clipped = tx.encode(wheel.tolist())
-        except OverflowError:  # the driver then encodes its checked counts
+        m = n // 2
+        if compiled or k % 2:  # (the kernel clips an overflowing product itself)
+            clipped = tx.encode_arrays(wheel[:m].copy(), wheel[m:].copy())
+        else:  # the driver's checked path: a list
+            try:
+                clipped = tx.encode(wheel.tolist())
+            except OverflowError:
+                clipped = -1
+        if clipped == -1:  # plain: the product overflowed; the driver encodes checked counts
+            assert not compiled
             assert not np.isfinite(products).all()
             tx.encode_counts(counts.tolist())
             clipped = want_clipped
@@ -134,6 +146,38 @@ def test_not_finite_set_points_raise_and_the_disabled_frames_stay(
     ]
     want += [(c.SYNC_COB_ID, b""), (0x700 + cfg.bus.host_node_id, b"\x05")]
     assert b.recv(4096) == pair_datagram(want)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["plain", "compiled"])
+def test_encode_arrays_refuses_what_the_driver_then_checks(
+    compiled: bool, link: tuple[socket.socket, socket.socket]
+) -> None:
+    if compiled:
+        pytest.importorskip("numba")
+    a, _ = link
+    cfg = load("cia402")
+    template = make_protocol(cfg, print, time.monotonic).cycle_template()
+    assert template is not None
+    tx = CycleSender(template, "socketpair", a, scaling_of(cfg), Stats(), compiled=compiled)
+    z = np.zeros(4)
+    assert tx.encode_arrays(z, z) == 0
+    for bad in (np.nan, np.inf, -np.inf):
+        assert tx.encode_arrays(z, np.array([0.0, 0.0, bad, 0.0])) == -1
+        assert tx.encode_arrays(np.array([bad, 0.0, 0.0, 0.0]), z) == -1
+    assert tx.encode_arrays(np.zeros(3), z) == -2
+    assert tx.encode_arrays(z, np.zeros(5)) == -2
+    readonly = np.zeros(4)
+    readonly.flags.writeable = False
+    # not C-contiguous writable float64 (M,) arrays: compiled, TypeError; plain, -2 where the
+    # values would not be what the checked path converts (other dtype, shape), else encoded
+    others = {"float32": -2, "strided": 0, "readonly": 0, "2-d": -2}
+    arrays = [np.zeros(4, np.float32), np.zeros(8)[::2], readonly, np.zeros((1, 4))]
+    for (name, plain), other in zip(others.items(), arrays, strict=True):
+        if compiled:
+            with pytest.raises(TypeError):
+                tx.encode_arrays(other, z)
+        else:
+            assert tx.encode_arrays(other, z) == plain, name
 
 
 def test_a_long_template_goes_in_datagrams_of_max_batch(
