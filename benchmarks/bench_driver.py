@@ -7,10 +7,12 @@ service drives it: per cycle `measurements(now)`, `cycle(steer, drive, now)` (a 
 of set points) and `motor_states()`. Printed: the loop thread's CPU per call
 (time.thread_time_ns), the receive thread's CPU per cycle (/proc/.../schedstat, ns) and the
 frames per cycle. --baseline REF measures git revision REF too (`git archive`), in turns,
-each in a fresh process, and prints the ratios this/REF.
+each in a fresh process, and prints the ratios this/REF. --numba: numba is imported first, as
+in a service on the compiled controller backend (the driver then encodes its set points with
+`hw.setpoint_kernel`; without it, in plain Python).
 
     .venv/bin/python benchmarks/bench_driver.py [--rate 50] [--seconds 8] [--baseline main]
-        [--repeat 1]
+        [--repeat 1] [--numba]
 """
 
 from __future__ import annotations
@@ -104,9 +106,10 @@ def export_tree(ref: str) -> Path:
     return out
 
 
-def run_in(tree: Path, rate: float, seconds: float) -> dict[str, float]:
+def run_in(tree: Path, rate: float, seconds: float, numba: bool = False) -> dict[str, float]:
     env = dict(os.environ, PYTHONPATH=str(tree))
     cmd = [sys.executable, __file__, "--child", "--rate", str(rate), "--seconds", str(seconds)]
+    cmd += ["--numba"] if numba else []
     done = subprocess.run(cmd, env=env, cwd=tree, check=True, capture_output=True, text=True)
     return dict(json.loads(done.stdout.strip().splitlines()[-1]))
 
@@ -117,10 +120,14 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=8.0)
     parser.add_argument("--baseline", metavar="REF")
     parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--numba", action="store_true", help="import numba first")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         import logging
+
+        if args.numba:
+            import numba  # as the compiled controller backend has: hw.setpoint_kernel runs
 
         logging.basicConfig(level=logging.ERROR)
         print(json.dumps(run_once(args.rate, args.seconds)))
@@ -132,9 +139,10 @@ def main() -> int:
     runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
     for _ in range(args.repeat):
         for name, tree in trees.items():
-            runs[name].append(run_in(tree, args.rate, args.seconds))
+            runs[name].append(run_in(tree, args.rate, args.seconds, args.numba))
     keys = ["measurements_us", "cycle_us", "motor_states_us", "loop_us", "rx_thread_us"]
-    print(f"CAN path of the service at {args.rate:g} Hz, CPU per cycle (us), median of runs")
+    numba = ", numba loaded" if args.numba else ""
+    print(f"CAN path of the service at {args.rate:g} Hz{numba}, CPU per cycle (us), median of runs")
     print(f"{'tree':>8} " + " ".join(f"{k[:-3]:>13}" for k in keys) + "  frames  faults  load")
     med: dict[str, dict[str, float]] = {}
     for name, rs in runs.items():
