@@ -48,6 +48,8 @@ _FAULT_LOG_LEN = 256
 _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 #: When answers to the last SYNC are missing, wait at most this long (s) before judging.
 _STALL_GRACE_S = 0.002
+_STOPPED, _STARTING = DriveChainState.STOPPED, DriveChainState.STARTING
+_OPERATIONAL = DriveChainState.OPERATIONAL
 
 
 def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:
@@ -305,10 +307,22 @@ class UndercarriageDriver:
             if self._bg_error is not None:
                 self._raise_background_error()
             state = self._state
-            if state is DriveChainState.STOPPED or state is DriveChainState.STARTING:
+            if state is _STOPPED or state is _STARTING:
                 raise DriveError(f"cycle(): the drive chain is {state.value}; call start()")
             self._supervise(now)
-            self._send_cycle(velocity, self._state is DriveChainState.OPERATIONAL, now)
+            enable = self._state is _OPERATIONAL
+            if tx is None:
+                self._send_cycle(velocity, enable, now)
+                return
+            # `_send_cycle` with the CycleSender, inline (the loop's every cycle)
+            self._pos_count_at_sync, self._status_count_at_sync = self._protocol.answer_counts()
+            self._sync_time = now
+            try:
+                tx.send(enable, now)
+            except OSError as err:
+                self._send_failed(tx, err, now)
+            self._synced = True
+            self.stats.cycles += 1
 
     def _encode_checked(self, tx: CycleSender, steer_rate: ArrayLike, drive_rate: ArrayLike) -> int:
         """`tx.encode` of set points that are not the loop's (M,) float64 arrays, or that it
@@ -380,9 +394,7 @@ class UndercarriageDriver:
                 try:
                     tx.send(enable, now)
                 except OSError as err:
-                    raise BusError(
-                        f"{self.config.bus.spec}: send of {tx.frames} frames failed: {err}"
-                    ) from err
+                    self._send_failed(tx, err, now)
             else:
                 if velocity is None:
                     raise BusError(f"{self.config.bus.spec}: not open")
@@ -392,6 +404,11 @@ class UndercarriageDriver:
             self._add_faults([Fault(None, None, FaultCause.BUS_ERROR, str(err), now)])
         self._synced = True
         self.stats.cycles += 1
+
+    def _send_failed(self, tx: CycleSender, err: OSError, now: float) -> None:
+        """The CycleSender's send failed: a BUS_ERROR fault (the chain goes to FAULT)."""
+        text = f"{self.config.bus.spec}: send of {tx.frames} frames failed: {err}"
+        self._add_faults([Fault(None, None, FaultCause.BUS_ERROR, text, now)])
 
     def stop_all(self) -> None:
         """Command every motor to stop together (quick stop), now; stays HALTED until
