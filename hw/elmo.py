@@ -76,6 +76,7 @@ class ElmoProtocol(Cia402Protocol):
         n = len(self.motors)
         m = config.num_wheels
         self._cmd_ids = [e.RPDO2_BASE + mc.node_id for mc in self.motors]
+        self._sr_polls = [(cob, _SR_QUERY) for cob in self._cmd_ids]  # (no tuple per cycle)
         self._sr: list[e.StatusRegister | None] = [None] * n
         self._mf: list[int | None] = [None] * n
         self._mf_wanted: set[int] = set()
@@ -188,7 +189,7 @@ class ElmoProtocol(Cia402Protocol):
             if wanted is not None:
                 polls.append((self._cmd_ids[wanted], _MF_QUERY))
             else:
-                polls.append((self._cmd_ids[self._poll_next], _SR_QUERY))
+                polls.append(self._sr_polls[self._poll_next])
                 self._poll_next = (self._poll_next + 1) % n
         return polls
 

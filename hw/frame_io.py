@@ -226,10 +226,11 @@ class CycleSender:
         self.template = template
         self.kind = kind
         self.stats = stats
-        pair = kind == "socketpair"
+        self._pair = pair = kind == "socketpair"
         size = PAIR_FRAME.size if pair else CAN_FRAME.size
         data_at = PAIR_FRAME.size - 8 if pair else CAN_FRAME.size - 8
-        self._pack_frame = self._pair_frame if pair else self._can_frame
+        #: pack_into(buf, at, cob_id, flags or dlc, dlc, data): one frame of the wire format
+        self._pack_into = PAIR_FRAME.pack_into if pair else CAN_FRAME.pack_into
         self.frames = len(template.enabled)
         self._enabled = self._encode(template.enabled, size)
         self._disabled = self._encode(template.disabled, size)
@@ -264,15 +265,12 @@ class CycleSender:
         }
         self._send = sock.send
         self._flags = 0 if pair else socket.MSG_DONTWAIT
-        self._pair = pair
 
-    @staticmethod
-    def _pair_frame(buf: bytearray, at: int, cob_id: int, data: bytes) -> None:
-        PAIR_FRAME.pack_into(buf, at, cob_id, 0, len(data), data)
-
-    @staticmethod
-    def _can_frame(buf: bytearray, at: int, cob_id: int, data: bytes) -> None:
-        CAN_FRAME.pack_into(buf, at, cob_id, len(data), len(data), data)
+    def _pack_frame(self, buf: bytearray, at: int, cob_id: int, data: bytes) -> None:
+        """One frame at buf[at:]: SocketPairBus (cob_id, flags 0, dlc, data) or struct
+        can_frame (can_id, len, len8_dlc = len, data), as `encode_socketcan`."""
+        n = len(data)
+        self._pack_into(buf, at, cob_id, 0 if self._pair else n, n, data)
 
     def _encode(self, frames: Sequence[tuple[int, bytes]], size: int) -> bytearray:
         buf = bytearray(size * len(frames))
@@ -323,9 +321,11 @@ class CycleSender:
         buf = self._enabled if enable else self._disabled
         bits = self._bits
         if self._next_polls is not None:
+            pack, pair = self._pack_into, self._pair
             for at, (cob_id, data) in zip(self._poll_at, self._next_polls(), strict=True):
-                self._pack_frame(buf, at, cob_id, data)
-                bits += FRAME_BITS[len(data)]
+                n = len(data)
+                pack(buf, at, cob_id, 0 if pair else n, n, data)
+                bits += FRAME_BITS[n]
         self.template.last_sent = now
         send, flags = self._send, self._flags
         if self._pair:
