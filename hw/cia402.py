@@ -333,9 +333,16 @@ class Cia402Protocol(DriveProtocol):
         self.send(self._hb_id, self._hb_frame)
         self._hb_sent = self.clock()
 
-    def cycle_template(self) -> CycleTemplate:
+    def cycle_template(self) -> CycleTemplate | None:
         """RPDO1 per motor (enabled: ENABLE_OPERATION and the set point; disabled: QUICK_STOP
-        and 0), the SYNC, the host heartbeat: what `write_setpoints` and `sync` send."""
+        and 0), the SYNC, the host heartbeat: what `write_setpoints` and `sync` send. None
+        for a subclass that overrides either of them but not this (its own frames then go
+        out one by one, as it sends them)."""
+        cls = type(self)
+        if cls.write_setpoints is not Cia402Protocol.write_setpoints or (
+            cls.sync is not Cia402Protocol.sync
+        ):
+            return None
         if self._template is None:
             pack = c.RPDO1.pack
             tail = [(c.SYNC_COB_ID, self._sync_frame), (self._hb_id, self._hb_frame)]

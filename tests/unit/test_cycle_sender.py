@@ -242,3 +242,16 @@ def test_a_template_that_does_not_hold_together_is_refused() -> None:
         CycleTemplate(frames, frames, setpoints=((0, 3),))
     with pytest.raises(ValueError, match="polls"):
         CycleTemplate(frames, frames, setpoints=(), polls=(1,))
+
+
+def test_a_subclass_that_sends_other_cyclic_frames_gets_no_template() -> None:
+    from hw.cia402 import Cia402Protocol
+
+    class Other(Cia402Protocol):
+        def write_setpoints(self, velocity: np.ndarray, enable: bool) -> None:
+            super().write_setpoints(velocity, enable)
+            self.send(0x123, b"extra")
+
+    cfg = load("cia402")
+    assert Other(cfg, print, time.monotonic).cycle_template() is None
+    assert Cia402Protocol(cfg, print, time.monotonic).cycle_template() is not None
