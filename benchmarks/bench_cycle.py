@@ -130,8 +130,17 @@ def instrument(service: Any, timer: StageTimer) -> None:
     p = d._protocol
     patch_attr(timer, p, "write_setpoints", "CAN: RPDO encode + send")
     patch_attr(timer, p, "sync", "CAN: SYNC + heartbeat send")
-    if hasattr(d, "_flush"):  # SocketPairBus: the cycle's frames leave in one datagram here
-        patch_attr(timer, d, "_flush", "CAN: cycle's frames to the socket")
+    # SocketPairBus / SocketCAN: the cycle's frames from one buffer (hw.frame_io.CycleSender),
+    # its set points written by the kernel (numba loaded) or in plain Python; patched on the
+    # class and module, since the sender is built by start()
+    from hw import frame_io
+
+    patch_attr(timer, frame_io.CycleSender, "send", "CAN: cycle's frames to the socket")
+    patch_attr(timer, frame_io.CycleSender, "_encode_arrays", "CAN: set points into the frames")
+    if "numba" in sys.modules:
+        import hw.setpoint_kernel as kernel
+
+        patch_attr(timer, kernel, "encode_setpoints", "CAN: set points into the frames")
     c = service.controller
     patch_attr(timer, c, "step", "controller: glue + checks")
     patch_attr(timer, c.controller, "step", "controller: PPF step")
