@@ -135,6 +135,71 @@ class CycleCommand:
     limited: bool
 
 
+class CompiledCycleCommand(CycleCommand):
+    """The CycleCommand of a compiled service cycle (`BaseController.service_kernel`): each
+    field is read from that cycle's output array when asked (a view of it, or a float), so
+    a cycle whose command nobody reads but the set points builds none of it. The output
+    array is new every cycle and never written again; the same fields as CycleCommand
+    (`dataclasses.fields`, `replace` and `asdict` work on it)."""
+
+    __slots__ = ("_lay", "_out")
+
+    def __init__(self, out: FloatArray, layout: Any) -> None:
+        object.__setattr__(self, "_out", out)
+        object.__setattr__(self, "_lay", layout)
+
+    def _scalar(self, k: int) -> float:
+        return float(self._out[self._lay.scalars.start + k])
+
+    def _wheels(self, b: int) -> FloatArray:
+        return self._out[self._lay.wheels[b]]
+
+    target_icm = property(lambda self: self._out[0:3])  # type: ignore[assignment]
+    icm = property(lambda self: self._out[3:6])  # type: ignore[assignment]
+    icm_rate = property(lambda self: self._out[6:9])  # type: ignore[assignment]
+    twist = property(lambda self: self._out[9:12])  # type: ignore[assignment]
+    predicted = property(  # type: ignore[assignment]
+        lambda self: self._out[self._lay.plan].reshape(self._lay.n, 2)
+    )
+    steer_target = property(lambda self: self._wheels(0))  # type: ignore[assignment]
+    steer_rate_demand = property(lambda self: self._wheels(1))  # type: ignore[assignment]
+    steer_rate_cmd = property(lambda self: self._wheels(2))  # type: ignore[assignment]
+    rolling_cmd = property(lambda self: self._wheels(3))  # type: ignore[assignment]
+    drive_rate_cmd = property(lambda self: self._wheels(4))  # type: ignore[assignment]
+    steer_error = property(lambda self: self._wheels(5))  # type: ignore[assignment]
+    icm_measured = property(lambda self: self._out[self._lay.measured])  # type: ignore[assignment]
+    desaturation = property(lambda self: self._scalar(0))  # type: ignore[assignment]
+    agreement_scale = property(lambda self: self._scalar(1))  # type: ignore[assignment]
+    steer_inconsistency = property(lambda self: self._scalar(2))  # type: ignore[assignment]
+    icm_disagreement = property(lambda self: self._scalar(3))  # type: ignore[assignment]
+    limited = property(lambda self: self._scalar(4) != 0.0)  # type: ignore[assignment]
+
+
+class _ArrayRhoLaw(RhoLaw):
+    """RhoLaw whose state (rho, rho') is slots 0 and 1 of an array (the compiled backend's
+    scalar state, which the service's compiled cycle updates in place)."""
+
+    def __init__(self, params: ControllerParams, scalars: FloatArray) -> None:
+        self._scalars = scalars
+        super().__init__(params)
+
+    @property  # type: ignore[override]
+    def rho(self) -> float:
+        return float(self._scalars[0])
+
+    @rho.setter
+    def rho(self, value: float) -> None:
+        self._scalars[0] = value
+
+    @property  # type: ignore[override]
+    def rate(self) -> float:
+        return float(self._scalars[1])
+
+    @rate.setter
+    def rate(self, value: float) -> None:
+        self._scalars[1] = value
+
+
 def icm_from_steer_angles(
     undercarriage: Undercarriage,
     steer: ArrayLike,
@@ -229,6 +294,12 @@ class BaseController:
             )
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
+        # rho, rho', the side slip per m/s of rho and the hold flag (`compiled.S_` slots):
+        # one array, which the service's compiled cycle updates in place (the rho law's
+        # state is a view of it on the compiled backend)
+        self._scalars = np.zeros(4)
+        if self._compiled:
+            self.rho_law = _ArrayRhoLaw(params, self._scalars)
         # After a reset from angles that agree on no ICM the wheels stay where they are until
         # the first motion is commanded.
         self._hold_wheels = False
@@ -241,6 +312,24 @@ class BaseController:
         self._meas = np.zeros(m)  # the compiled cycle's copy of the measured angles
 
     # ------------------------------------------------------------------ state
+    @property
+    def _side_slip_per_rho(self) -> float:
+        """Last cycle's largest side slip per m/s of rho (a slot of the scalar state)."""
+        return float(self._scalars[2])
+
+    @_side_slip_per_rho.setter
+    def _side_slip_per_rho(self, value: float) -> None:
+        self._scalars[2] = value
+
+    @property
+    def _hold_wheels(self) -> bool:
+        """The wheels are held where they stand (a slot of the scalar state)."""
+        return bool(self._scalars[3] != 0.0)
+
+    @_hold_wheels.setter
+    def _hold_wheels(self, value: bool) -> None:
+        self._scalars[3] = 1.0 if value else 0.0
+
     @property
     def _p(self) -> FloatArray:
         """The commanded (phi, theta) (a view of the state)."""
@@ -649,6 +738,38 @@ class BaseController:
             limited=limited,
         )
 
+    def service_kernel(
+        self, odometry: FloatArray, window: FloatArray, head: Any
+    ) -> tuple[Any, tuple[Any, ...], Any] | None:
+        """The service's one-call cycle (compiled backend with the compiled PPF; else None):
+        (kernel, args, layout) for `compiled.service_cycle_k`, which is called as
+        ``kernel(mode, a0, a1, a2, steer, steer_rate, drive_rate, dt, odometry_dt, *args,
+        out)`` with out = np.empty(layout.size + M + 7) (a new array every cycle):
+        the controller's cycle (`step`/`step_icm`, the state here updated in place), the
+        measured motion, the odometry on `odometry` (5,) and one row of the agreement
+        `window` (W, 4) with its `head` (2,) int64. A trusted path for a caller that builds
+        its inputs itself (float64 arrays of shape (M,), float dt; the kernel still refuses
+        a non-finite one with its BAD_ code, nothing changed); the output's command is
+        `CompiledCycleCommand(out, layout)`, a guard restart `count_guard_restart()`."""
+        ctl: Any = self.controller
+        if not self._compiled or type(ctl) is not _kernels().CompiledPpfController:
+            return None
+        args = (
+            self._scalars,
+            self._state,
+            self._cycle.axes,
+            self._cycle.consts,
+            *ctl.kernel_args,
+            odometry,
+            window,
+            head,
+        )
+        return _kernels().service_cycle_k, args, self._cycle.ppf_layout
+
+    def count_guard_restart(self) -> None:
+        """A compiled service cycle's guard restarted the descent (a non-finite result)."""
+        self._count_restart("not finite")
+
     def slip_residual(
         self, steer: ArrayLike, steer_rate: ArrayLike, drive_rate: ArrayLike
     ) -> float:
@@ -674,6 +795,7 @@ class BaseController:
 __all__ = [
     "ICM_CONSISTENCY_TOLERANCE",
     "BaseController",
+    "CompiledCycleCommand",
     "CycleCommand",
     "icm_from_steer_angles",
 ]

@@ -32,6 +32,10 @@ they are read from the numpy objects, so a change to how they are built reaches 
     desaturation_k           wheel_modules.desaturation_scale
     drive_rates_k            wheel_modules.drive_rates_from_rolling
     slip_residual_k          the RMS residual of slip.slip_fit (one set of wheel states)
+    measured_motion_k        service.measured.MeasuredMotion.step (the closed-form fit)
+    odometry_k               service.telemetry.OdometryIntegrator.step (_pose_step)
+    service_cycle_k          the service's cycle in one call: BaseController.step, the
+                             measured motion, the odometry and the agreement window's row
     demand_k                 the eq. 4 demand of BaseController.step_icm
 
 `CompiledPpfController` is `PpfController` with `ppf_iterate`/`ppf_finish_terms` as its
@@ -1849,7 +1853,7 @@ def cycle_tail_k(
 
 
 @_jit
-def cycle_k(
+def _cycle(
     mode: int,
     a0: float,
     a1: float,
@@ -1965,6 +1969,272 @@ def cycle_k(
     return CYCLE_OK
 
 
+@_jit
+def cycle_k(
+    mode: int,
+    a0: float,
+    a1: float,
+    a2: float,
+    meas: FloatArray,
+    dt: float,
+    rho: float,
+    rho_rate: float,
+    side_slip: float,
+    hold_wheels: bool,
+    state: FloatArray,
+    axes: FloatArray,
+    c: FloatArray,
+    u: FloatArray,
+    tracking: FloatArray,
+    p1: FloatArray,
+    p2: FloatArray,
+    v_all: FloatArray,
+    images_m2t: FloatArray,
+    images_sq: FloatArray,
+    images_one: FloatArray,
+    ppf_consts: FloatArray,
+    counts: IntArray,
+    out: FloatArray,
+) -> int:
+    """`_cycle` as an entry point (BaseController.step and step_icm)."""
+    return _cycle(
+        mode,
+        a0,
+        a1,
+        a2,
+        meas,
+        dt,
+        rho,
+        rho_rate,
+        side_slip,
+        hold_wheels,
+        state,
+        axes,
+        c,
+        u,
+        tracking,
+        p1,
+        p2,
+        v_all,
+        images_m2t,
+        images_sq,
+        images_one,
+        ppf_consts,
+        counts,
+        out,
+    )
+
+
+# ----------------------------------------------------------------------------- service cycle
+#: `service_cycle_k`'s flags (added to CYCLE_OK): the guard restarted the descent; the
+#: measured wheel states fit no twist (a singular normal matrix: the measured motion, the
+#: odometry and the agreement window were left to the caller); the measured twist or the
+#: odometry's dt is not finite (the same left to the caller, whose odometry refuses it).
+FLAG_GUARD, FLAG_DEGENERATE_FIT, FLAG_BAD_ODOMETRY = 8, 16, 32
+#: Slots of a BaseController's scalar state (`BaseController._scalars`).
+S_RHO, S_RHO_RATE, S_SIDE_SLIP, S_HOLD = 0, 1, 2, 3
+#: Slots of an odometry state (`OdometryIntegrator.state`): pose, path length, |rotation|.
+O_X, O_Y, O_YAW, O_DISTANCE, O_TURNED = 0, 1, 2, 3, 4
+#: Slots of an agreement window's head (`AgreementMonitor`): the next row, the rows filled.
+W_NEXT, W_COUNT = 0, 1
+
+
+@_jit
+def _remainder_2pi(a: float) -> float:
+    """telemetry._wrap: math.remainder(a, 2 pi), -pi as pi (exact for |a| < 3 pi)."""
+    while a > _PI:
+        a -= _TWO_PI
+    while a < -_PI:
+        a += _TWO_PI
+    return _PI if a == -_PI else a
+
+
+@_jit
+def measured_motion_k(
+    axes: FloatArray,
+    c: FloatArray,
+    steer: FloatArray,
+    steer_rate: FloatArray,
+    drive_rate: FloatArray,
+    out: FloatArray,
+    o: int,
+) -> bool:
+    """MeasuredMotion.step (service/measured.py, the closed-form fit) into out[o:]: rolling
+    (M), twist (3), slip; False (only rolling written) for a singular normal matrix."""
+    m = axes.shape[0]
+    off = c[_C_OFFSET]
+    radius = c[_C_RADIUS]
+    coupling = c[_C_COUPLING]
+    sum_x = 0.0
+    sum_y = 0.0
+    r_const = 0.0
+    for i in range(m):
+        sum_x += axes[i, 0]
+        sum_y += axes[i, 1]
+        r_const += axes[i, 0] ** 2 + axes[i, 1] ** 2
+    r_const += m * off**2
+    g0 = g1 = g2 = sum_c = sum_s = r_var = 0.0
+    for i in range(m):
+        x = axes[i, 0]
+        y = axes[i, 1]
+        roll = drive_rate[i] - coupling * steer_rate[i]
+        out[o + i] = roll
+        ch = math.cos(steer[i])
+        sh = math.sin(steer[i])
+        k_along = sh * x - ch * y + off
+        speed = roll * radius
+        g0 += ch * speed
+        g1 += sh * speed
+        g2 += k_along * speed
+        sum_c += ch
+        sum_s += sh
+        r_var += (2.0 * off * x) * sh - (2.0 * off * y) * ch
+    p = off * sum_c - sum_y
+    q = off * sum_s + sum_x
+    r = r_const + r_var
+    schur = r - (p * p + q * q) / m
+    if not schur > 1e-9 * max(r, 1e-300):
+        return False
+    wz = (g2 - (p * g0 + q * g1) / m) / schur
+    vx = (g0 - p * wz) / m
+    vy = (g1 - q * wz) / m
+    sq = 0.0
+    for i in range(m):
+        x = axes[i, 0]
+        y = axes[i, 1]
+        ch = math.cos(steer[i])
+        sh = math.sin(steer[i])
+        k_along = sh * x - ch * y + off
+        along = ch * vx + sh * vy + k_along * wz - out[o + i] * radius
+        across = ch * vy - sh * vx + (sh * y + ch * x) * wz
+        sq += along * along + across * across
+    out[o + m] = vx
+    out[o + m + 1] = vy
+    out[o + m + 2] = wz
+    out[o + m + 3] = math.sqrt(sq / (2 * m))
+    return True
+
+
+@_jit
+def odometry_k(odo: FloatArray, vx: float, vy: float, wz: float, dt: float) -> bool:
+    """OdometryIntegrator.step (telemetry._pose_step, the exact arc) on the state `odo`
+    (x, y, yaw, distance, turned) in place; False (nothing changed) for a non-finite twist
+    or dt, or dt < 0."""
+    if not (math.isfinite(dt) and dt >= 0.0):
+        return False
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
+        return False
+    a = wz * dt
+    if abs(a) < 1e-6:  # series of sin(a)/a and (1-cos(a))/a
+        s = 1.0 - a * a / 6.0
+        k = a / 2.0 - a**3 / 24.0
+    else:
+        s = math.sin(a) / a
+        k = (1.0 - math.cos(a)) / a
+    dx_body = (s * vx - k * vy) * dt
+    dy_body = (k * vx + s * vy) * dt
+    yaw = odo[O_YAW]
+    cos_y = math.cos(yaw)
+    sin_y = math.sin(yaw)
+    odo[O_X] = odo[O_X] + cos_y * dx_body - sin_y * dy_body
+    odo[O_Y] = odo[O_Y] + sin_y * dx_body + cos_y * dy_body
+    odo[O_YAW] = _remainder_2pi(yaw + a)
+    odo[O_DISTANCE] += math.hypot(vx, vy) * dt
+    odo[O_TURNED] += abs(wz) * dt
+    return True
+
+
+@_jit
+def service_cycle_k(
+    mode: int,
+    a0: float,
+    a1: float,
+    a2: float,
+    steer: FloatArray,
+    steer_rate: FloatArray,
+    drive_rate: FloatArray,
+    dt: float,
+    odo_dt: float,
+    scalars: FloatArray,
+    state: FloatArray,
+    axes: FloatArray,
+    c: FloatArray,
+    u: FloatArray,
+    tracking: FloatArray,
+    p1: FloatArray,
+    p2: FloatArray,
+    v_all: FloatArray,
+    images_m2t: FloatArray,
+    images_sq: FloatArray,
+    images_one: FloatArray,
+    ppf_consts: FloatArray,
+    counts: IntArray,
+    odo: FloatArray,
+    window: FloatArray,
+    head: IntArray,
+    out: FloatArray,
+) -> int:
+    """One service cycle in one call: `_cycle` (rho, rho', the side slip and the hold flag
+    read from and written back to `scalars`, `S_` slots), then the measured motion of the
+    measured wheel states (`measured_motion_k` into out after the cycle's layout), the
+    odometry (`odometry_k` on `odo`, with odo_dt; the pose after it copied to the last 3
+    slots of out) and one row (slip, icm_disagreement, steer_inconsistency,
+    agreement_scale) of the agreement window (rows (W, 4), `head`: `W_` slots). Returns a
+    BAD_ code (nothing changed), or CYCLE_OK plus the `FLAG_`s."""
+    code = _cycle(
+        mode,
+        a0,
+        a1,
+        a2,
+        steer,
+        dt,
+        scalars[S_RHO],
+        scalars[S_RHO_RATE],
+        scalars[S_SIDE_SLIP],
+        scalars[S_HOLD] != 0.0,
+        state,
+        axes,
+        c,
+        u,
+        tracking,
+        p1,
+        p2,
+        v_all,
+        images_m2t,
+        images_sq,
+        images_one,
+        ppf_consts,
+        counts,
+        out,
+    )
+    if code != CYCLE_OK:
+        return code
+    m = axes.shape[0]
+    o = _layout(m, u.shape[0])[3]  # the scalars (CYCLE_SCALARS)
+    scalars[S_RHO] = out[o + 5]
+    scalars[S_RHO_RATE] = out[o + 6]
+    scalars[S_SIDE_SLIP] = out[o + 7]
+    scalars[S_HOLD] = out[o + 8]
+    flags = FLAG_GUARD if out[o + 9] != 0.0 else 0
+    mo = o + _N_SCALARS
+    if not measured_motion_k(axes, c, steer, steer_rate, drive_rate, out, mo):
+        return flags + FLAG_DEGENERATE_FIT
+    if not odometry_k(odo, out[mo + m], out[mo + m + 1], out[mo + m + 2], odo_dt):
+        return flags + FLAG_BAD_ODOMETRY
+    po = mo + m + 4
+    out[po] = odo[O_X]
+    out[po + 1] = odo[O_Y]
+    out[po + 2] = odo[O_YAW]
+    row = head[W_NEXT]
+    window[row, 0] = out[mo + m + 3]
+    window[row, 1] = out[o + 3]
+    window[row, 2] = out[o + 2]
+    window[row, 3] = out[o + 1]
+    head[W_NEXT] = (row + 1) % window.shape[0]
+    head[W_COUNT] = min(head[W_COUNT] + 1, window.shape[0])
+    return flags
+
+
 class CompiledCycle:
     """The constants of `cycle_k` and `cycle_tail_k` for one BaseController (undercarriage,
     gains, limits or None) and the output layouts by plan length."""
@@ -2071,6 +2341,27 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
         *ctl.kernel_args,
         out,
     )
+    # the service's one-call cycle (state, odometry and agreement window thrown away)
+    out = np.empty(cycle.layout(params.horizon).size + m + 7)
+    service_cycle_k(
+        MODE_TWIST,
+        0.1,
+        0.0,
+        0.1,
+        meas,
+        z,
+        z,
+        0.01,
+        0.01,
+        np.zeros(4),
+        np.zeros(4 + 3 * m),
+        *args,
+        *ctl.kernel_args,
+        np.zeros(5),
+        np.zeros((2, 4)),
+        np.zeros(2, dtype=np.int64),
+        out,
+    )
     out = np.empty(cycle.layout(0).size)
     plan = np.zeros((0, 2))
     cycle_tail_k(
@@ -2090,10 +2381,13 @@ __all__ = [
     "icm_fit_k",
     "icm_rows_k",
     "limit_velocity_k",
+    "measured_motion_k",
     "mid_step_jacobian_k",
+    "odometry_k",
     "ppf_finish_terms",
     "ppf_iterate",
     "rho_rate_limit_k",
+    "service_cycle_k",
     "servo_feedback_change_k",
     "slip_residual_k",
     "steer_rate_jacobian_k",

@@ -51,7 +51,7 @@ from ppf_driver.service.decision import (
     decide_target,
 )
 from ppf_driver.service.loop import FixedRateLoop
-from ppf_driver.service.measured import MeasuredMotion, Motion
+from ppf_driver.service.measured import MeasuredMotion, Motion, ServiceCycle
 from ppf_driver.service.reset import (
     ResetReport,
     ResetState,
@@ -206,6 +206,9 @@ class DriverService:
         self.odometry = OdometryIntegrator()
         self.measured = MeasuredMotion(uc)
         self.agreement = AgreementMonitor(uc)
+        self.service_cycle = ServiceCycle(
+            self.controller, self.measured, self.odometry, self.agreement
+        )
         self._zones = singular_points(uc)
         self._zone_axes = np.array([config.controller.a, config.controller.b])
         self._zone_r0 = float(config.controller.r_0)
@@ -340,13 +343,8 @@ class DriverService:
             stop_requested=self._begin_shutdown(now),
             held=self._held_for_fault,
         )
-        cycle = self._control(decision, command, meas.steer_angle)
+        cycle, motion, pose = self._control(decision, command, meas, dt)
         self._send_setpoints(decision, cycle, now)
-        motion = self.measured.step(meas.steer_angle, meas.steer_rate, meas.drive_rate)
-        pose = self.odometry.step(motion.twist, dt)
-        self.agreement.update(
-            cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate, slip=motion.slip
-        )
         self._cycle_count += 1
         self._publish_ros(now, pose, motion, meas)
         self._take_reset_request(now, meas, command, decision)
@@ -373,9 +371,11 @@ class DriverService:
         return True
 
     def _control(
-        self, decision: TargetDecision, command: FilterOutput, steer_angle: np.ndarray
-    ) -> CycleCommand:
-        """Apply the decision's controller action, then one controller step."""
+        self, decision: TargetDecision, command: FilterOutput, meas: Any, dt: float
+    ) -> tuple[CycleCommand, Motion, Pose2D]:
+        """Apply the decision's controller action, then one controller step, the measured
+        motion of `meas`, the odometry over dt and the agreement update (`ServiceCycle`:
+        one kernel call on the compiled backend)."""
         action = decision.action
         if action is ControllerAction.HOLD:
             log.warning("drive chain %s: holding the ICM at zero speed", self.driver.state.value)
@@ -383,11 +383,11 @@ class DriverService:
             self._held_for_fault = True
         elif action is ControllerAction.RESUME:
             # Back from a fault: start again from where the wheels really are.
-            self.controller.reset(steer_angle)
+            self.controller.reset(meas.steer_angle)
             self._held_for_fault = False
         if decision.limit_speed:
             self._limit_speed(command.twist)
-        return self.controller.step(decision.target, steer_angle, self._period)
+        return self.service_cycle.step(decision.target, meas, self._period, dt)
 
     def _send_setpoints(self, decision: TargetDecision, cycle: CycleCommand, now: float) -> None:
         if decision.setpoints is SetPoints.COMMAND:

@@ -23,12 +23,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ppf_driver.core import twist_from_wheel_states
+from ppf_driver.core.base_controller import BaseController, CompiledCycleCommand, CycleCommand
 from ppf_driver.core.undercarriage import Undercarriage
 from ppf_driver.core.validation import FloatArray
+from ppf_driver.service.telemetry import AgreementMonitor, OdometryIntegrator, Pose2D
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -120,4 +123,139 @@ class MeasuredMotion:
         return Motion(rolling, twist, float(rms))
 
 
-__all__ = ["MeasuredMotion", "Motion"]
+class _OutMotion(Motion):
+    """The Motion of a compiled service cycle: read from its output array when asked
+    (rolling (M,) at `_at`, then twist (3,), then slip)."""
+
+    __slots__ = ("_at", "_m", "_out")
+
+    def __init__(self, out: FloatArray, at: int, m: int) -> None:
+        object.__setattr__(self, "_out", out)
+        object.__setattr__(self, "_at", at)
+        object.__setattr__(self, "_m", m)
+
+    rolling = property(lambda self: self._out[self._at : self._at + self._m])  # type: ignore[assignment]
+    twist = property(  # type: ignore[assignment]
+        lambda self: self._out[self._at + self._m : self._at + self._m + 3]
+    )
+    slip = property(lambda self: float(self._out[self._at + self._m + 3]))  # type: ignore[assignment]
+
+
+class _OutPose(Pose2D):
+    """The Pose2D after a compiled service cycle: read from its output array when asked
+    (x, y, yaw: the last three slots)."""
+
+    __slots__ = ("_out",)
+
+    def __init__(self, out: FloatArray) -> None:
+        object.__setattr__(self, "_out", out)
+
+    x = property(lambda self: float(self._out[-3]))  # type: ignore[assignment]
+    y = property(lambda self: float(self._out[-2]))  # type: ignore[assignment]
+    yaw = property(lambda self: float(self._out[-1]))  # type: ignore[assignment]
+
+
+class ServiceCycle:
+    """The service loop's controller step, measured motion, odometry and agreement update
+    of one cycle, in one call.
+
+    On the compiled backend (with the compiled PPF) that is one kernel call
+    (`BaseController.service_kernel`): the inputs are the driver's measurements (float64
+    arrays (M,), built by the driver, finite by construction: not checked again here) and
+    the filter's target twist; the command, motion and pose are read from the kernel's
+    output when asked. Elsewhere it runs `BaseController.step`, `MeasuredMotion.step`,
+    `OdometryIntegrator.step` and `AgreementMonitor.update` one after the other (the
+    reference). Either way the measured twist comes from the MEASURED wheel states.
+    """
+
+    def __init__(
+        self,
+        controller: BaseController,
+        measured: MeasuredMotion,
+        odometry: OdometryIntegrator,
+        agreement: AgreementMonitor,
+    ) -> None:
+        self.controller = controller
+        self.measured = measured
+        self.odometry = odometry
+        self.agreement = agreement
+        m = measured.undercarriage.num_wheels
+        self._m = m
+        fused = controller.service_kernel(odometry.state, agreement.window, agreement.head)
+        self._kernel: Any = None
+        if fused is not None:
+            self._kernel, self._args, self._layout = fused
+            self._size = self._layout.size + m + 7
+            self._motion_at = self._layout.size
+
+    def step(
+        self, target: FloatArray, meas: Any, dt: float, odometry_dt: float
+    ) -> tuple[CycleCommand, Motion, Pose2D]:
+        """One cycle: the controller towards `target` (3,) twist from the measured steering
+        angles with dt (s), the measured motion of `meas` (hw.types.WheelMeasurements), the
+        odometry over odometry_dt (s), the agreement window's row."""
+        kernel = self._kernel
+        if kernel is None:
+            return self._reference(target, meas, dt, odometry_dt)
+        out = np.empty(self._size)
+        a0, a1, a2 = target.tolist()
+        code = kernel(
+            0,  # compiled.MODE_TWIST
+            a0,
+            a1,
+            a2,
+            meas.steer_angle,
+            meas.steer_rate,
+            meas.drive_rate,
+            dt,
+            odometry_dt,
+            *self._args,
+            out,
+        )
+        command = CompiledCycleCommand(out, self._layout)
+        if code:
+            return self._rare(code, out, command, target, meas, dt, odometry_dt)
+        self.agreement.last_cycle = command
+        return command, _OutMotion(out, self._motion_at, self._m), _OutPose(out)
+
+    def _reference(
+        self, target: FloatArray, meas: Any, dt: float, odometry_dt: float
+    ) -> tuple[CycleCommand, Motion, Pose2D]:
+        cycle = self.controller.step(target, meas.steer_angle, dt)
+        return (cycle, *self._measure(cycle, meas, odometry_dt))
+
+    def _measure(self, cycle: CycleCommand, meas: Any, odometry_dt: float) -> tuple[Motion, Pose2D]:
+        motion = self.measured.step(meas.steer_angle, meas.steer_rate, meas.drive_rate)
+        pose = self.odometry.step(motion.twist, odometry_dt)
+        self.agreement.update(
+            cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate, slip=motion.slip
+        )
+        return motion, pose
+
+    def _rare(
+        self,
+        code: int,
+        out: FloatArray,
+        command: CompiledCycleCommand,
+        target: FloatArray,
+        meas: Any,
+        dt: float,
+        odometry_dt: float,
+    ) -> tuple[CycleCommand, Motion, Pose2D]:
+        """A kernel answer other than CYCLE_OK: a refused input raises the ValueError of the
+        checked path; a guard restart is counted; a degenerate fit or a refused odometry
+        step are left to the reference (which falls back, or raises)."""
+        from ppf_driver.core import compiled
+
+        if code < compiled.FLAG_GUARD:  # a BAD_ code: nothing changed
+            self.controller.step(target, meas.steer_angle, dt)  # raises, naming the input
+            raise RuntimeError(f"compiled cycle refused inputs the checks pass (code {code})")
+        if code & compiled.FLAG_GUARD:
+            self.controller.count_guard_restart()
+        if code & (compiled.FLAG_DEGENERATE_FIT | compiled.FLAG_BAD_ODOMETRY):
+            return (command, *self._measure(command, meas, odometry_dt))
+        self.agreement.last_cycle = command
+        return command, _OutMotion(out, self._motion_at, self._m), _OutPose(out)
+
+
+__all__ = ["MeasuredMotion", "Motion", "ServiceCycle"]

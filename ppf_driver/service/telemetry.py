@@ -11,7 +11,6 @@ drive_rate_cmd: (M,); desaturation: float); it does not import the controller.
 
 from __future__ import annotations
 
-import collections
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -108,12 +107,31 @@ def _pose_step(pose: Pose2D, vx: float, vy: float, wz: float, dt: float) -> Pose
 
 
 class OdometryIntegrator:
-    """Integrates the measured body twist into a pose (pure: dt passed in, no clock)."""
+    """Integrates the measured body twist into a pose (pure: dt passed in, no clock).
+
+    Its state is one array, `state` (5,): x, y, yaw, path length (m), total |rotation|
+    (rad), which the service's compiled cycle advances in place
+    (`ppf_driver.core.compiled.odometry_k`, the same arithmetic as `step`).
+    """
 
     def __init__(self, pose: Pose2D | None = None) -> None:
-        self.pose = pose or Pose2D()
-        self.distance = 0.0  # path length so far (m)
-        self.turned = 0.0  # total |rotation| so far (rad)
+        self.state = np.zeros(5)
+        self.reset(pose)
+
+    @property
+    def pose(self) -> Pose2D:
+        x, y, yaw = self.state[:3].tolist()
+        return Pose2D(x, y, yaw)
+
+    @property
+    def distance(self) -> float:
+        """Path length so far (m)."""
+        return float(self.state[3])
+
+    @property
+    def turned(self) -> float:
+        """Total |rotation| so far (rad)."""
+        return float(self.state[4])
 
     def step(self, twist: ArrayLike, dt: float) -> Pose2D:
         """Advance by dt (s) with the measured twist (3,) (m/s, m/s, rad/s); returns the pose."""
@@ -121,15 +139,18 @@ class OdometryIntegrator:
             vx, vy, wz = twist.tolist()
         else:
             vx, vy, wz = _vec(twist, "twist", 3)
-        self.pose = _pose_step(self.pose, vx, vy, wz, dt)
-        self.distance += math.hypot(vx, vy) * dt
-        self.turned += abs(wz) * dt
-        return self.pose
+        pose = _pose_step(self.pose, vx, vy, wz, dt)
+        state = self.state
+        state[0] = pose.x
+        state[1] = pose.y
+        state[2] = pose.yaw
+        state[3] += math.hypot(vx, vy) * dt
+        state[4] += abs(wz) * dt
+        return pose
 
     def reset(self, pose: Pose2D | None = None) -> None:
-        self.pose = pose or Pose2D()
-        self.distance = 0.0
-        self.turned = 0.0
+        pose = pose or Pose2D()
+        self.state[:] = (pose.x, pose.y, pose.yaw, 0.0, 0.0)
 
 
 def odom_message(t: float, pose: Pose2D, twist: ArrayLike) -> dict[str, float]:
@@ -337,12 +358,14 @@ class AgreementMonitor:
         if window < 1:
             raise ValueError(f"AgreementMonitor window: must be >= 1, got {window!r}")
         self.undercarriage = undercarriage
-        # per cycle (slip, disagreement, inconsistency, speed scale): one append per cycle,
-        # the columns are taken apart only for summary() (a ppf/status query)
-        self._window: collections.deque[tuple[float, float, float, float]] = collections.deque(
-            maxlen=window
-        )
-        self._last_cycle: tuple[Any, float, float, float, float] | None = None
+        # per cycle one row (slip, disagreement, inconsistency, speed scale) of a ring of
+        # `window` rows; head: the next row, the rows filled. The service's compiled cycle
+        # writes the row itself (`ppf_driver.core.compiled.service_cycle_k`) and sets
+        # last_cycle; the columns are taken apart only for summary() (a ppf/status query).
+        self.window = np.zeros((window, 4))
+        self.head = np.zeros(2, dtype=np.int64)
+        #: The controller's result of the cycle of the last row (None before the first).
+        self.last_cycle: Any = None
 
     def update(
         self,
@@ -365,16 +388,22 @@ class AgreementMonitor:
         disagreement = float(getattr(cycle, "icm_disagreement", math.nan))
         inconsistency = float(getattr(cycle, "steer_inconsistency", math.nan))
         scale = float(getattr(cycle, "agreement_scale", 1.0))
-        self._window.append((slip, disagreement, inconsistency, scale))
+        head, rows = self.head, self.window.shape[0]
+        row = int(head[0])
+        self.window[row] = (slip, disagreement, inconsistency, scale)
+        head[0] = (row + 1) % rows
+        head[1] = min(int(head[1]) + 1, rows)
         # kept as is; section() shapes it, only for a cycle whose ppf/state is sent
-        self._last_cycle = (cycle, slip, disagreement, inconsistency, scale)
+        self.last_cycle = cycle
 
     def section(self) -> dict[str, Any]:
         """ppf/state ``agreement``: slip_residual (m/s), icm_measured (phi, theta),
         icm_disagreement, steer_inconsistency (rad), steer_error (M,) rad, speed_scale."""
-        if self._last_cycle is None:
+        cycle = self.last_cycle
+        if cycle is None:
             return {}
-        cycle, slip, disagreement, inconsistency, scale = self._last_cycle
+        last = (int(self.head[0]) - 1) % self.window.shape[0]
+        slip, disagreement, inconsistency, scale = self.window[last].tolist()
         measured = getattr(cycle, "icm_measured", None)
         error = getattr(cycle, "steer_error", None)
         return {
@@ -388,9 +417,10 @@ class AgreementMonitor:
 
     def summary(self) -> dict[str, Any]:
         """ppf/status ``agreement`` over the last cycles (empty before the first)."""
-        if not self._window:
+        filled = int(self.head[1])
+        if not filled:
             return {"cycles": 0}
-        columns = np.array(self._window, dtype=np.float64)
+        columns = self.window[:filled]
         slip, disagreement, inconsistency = columns[:, 0], columns[:, 1], columns[:, 2]
         return {
             "cycles": int(slip.size),
