@@ -140,13 +140,19 @@ class CompiledCycleCommand(CycleCommand):
     field is read from that cycle's output array when asked (a view of it, or a float), so
     a cycle whose command nobody reads but the set points builds none of it. The output
     array is new every cycle and never written again; the same fields as CycleCommand
-    (`dataclasses.fields`, `replace` and `asdict` work on it)."""
+    (`dataclasses.fields` and `asdict` work on it; `command()` is the plain CycleCommand)."""
 
     __slots__ = ("_lay", "_out")
+    _out: FloatArray
+    _lay: Any
 
     def __init__(self, out: FloatArray, layout: Any) -> None:
         object.__setattr__(self, "_out", out)
         object.__setattr__(self, "_lay", layout)
+
+    def command(self) -> CycleCommand:
+        """The same command as a plain CycleCommand."""
+        return CycleCommand(**{f: getattr(self, f) for f in CycleCommand.__dataclass_fields__})
 
     def _scalar(self, k: int) -> float:
         return float(self._out[self._lay.scalars.start + k])
@@ -154,25 +160,23 @@ class CompiledCycleCommand(CycleCommand):
     def _wheels(self, b: int) -> FloatArray:
         return self._out[self._lay.wheels[b]]
 
-    target_icm = property(lambda self: self._out[0:3])  # type: ignore[assignment]
-    icm = property(lambda self: self._out[3:6])  # type: ignore[assignment]
-    icm_rate = property(lambda self: self._out[6:9])  # type: ignore[assignment]
-    twist = property(lambda self: self._out[9:12])  # type: ignore[assignment]
-    predicted = property(  # type: ignore[assignment]
-        lambda self: self._out[self._lay.plan].reshape(self._lay.n, 2)
-    )
-    steer_target = property(lambda self: self._wheels(0))  # type: ignore[assignment]
-    steer_rate_demand = property(lambda self: self._wheels(1))  # type: ignore[assignment]
-    steer_rate_cmd = property(lambda self: self._wheels(2))  # type: ignore[assignment]
-    rolling_cmd = property(lambda self: self._wheels(3))  # type: ignore[assignment]
-    drive_rate_cmd = property(lambda self: self._wheels(4))  # type: ignore[assignment]
-    steer_error = property(lambda self: self._wheels(5))  # type: ignore[assignment]
-    icm_measured = property(lambda self: self._out[self._lay.measured])  # type: ignore[assignment]
-    desaturation = property(lambda self: self._scalar(0))  # type: ignore[assignment]
-    agreement_scale = property(lambda self: self._scalar(1))  # type: ignore[assignment]
-    steer_inconsistency = property(lambda self: self._scalar(2))  # type: ignore[assignment]
-    icm_disagreement = property(lambda self: self._scalar(3))  # type: ignore[assignment]
-    limited = property(lambda self: self._scalar(4) != 0.0)  # type: ignore[assignment]
+    target_icm = property(lambda self: self._out[0:3])
+    icm = property(lambda self: self._out[3:6])
+    icm_rate = property(lambda self: self._out[6:9])
+    twist = property(lambda self: self._out[9:12])
+    predicted = property(lambda self: self._out[self._lay.plan].reshape(self._lay.n, 2))
+    steer_target = property(lambda self: self._wheels(0))
+    steer_rate_demand = property(lambda self: self._wheels(1))
+    steer_rate_cmd = property(lambda self: self._wheels(2))
+    rolling_cmd = property(lambda self: self._wheels(3))
+    drive_rate_cmd = property(lambda self: self._wheels(4))
+    steer_error = property(lambda self: self._wheels(5))
+    icm_measured = property(lambda self: self._out[self._lay.measured])
+    desaturation = property(lambda self: self._scalar(0))
+    agreement_scale = property(lambda self: self._scalar(1))
+    steer_inconsistency = property(lambda self: self._scalar(2))
+    icm_disagreement = property(lambda self: self._scalar(3))
+    limited = property(lambda self: self._scalar(4) != 0.0)
 
 
 class _ArrayRhoLaw(RhoLaw):
@@ -183,7 +187,7 @@ class _ArrayRhoLaw(RhoLaw):
         self._scalars = scalars
         super().__init__(params)
 
-    @property  # type: ignore[override]
+    @property
     def rho(self) -> float:
         return float(self._scalars[0])
 
@@ -191,7 +195,7 @@ class _ArrayRhoLaw(RhoLaw):
     def rho(self, value: float) -> None:
         self._scalars[0] = value
 
-    @property  # type: ignore[override]
+    @property
     def rate(self) -> float:
         return float(self._scalars[1])
 

@@ -128,17 +128,18 @@ class _OutMotion(Motion):
     (rolling (M,) at `_at`, then twist (3,), then slip)."""
 
     __slots__ = ("_at", "_m", "_out")
+    _out: FloatArray
+    _at: int
+    _m: int
 
     def __init__(self, out: FloatArray, at: int, m: int) -> None:
         object.__setattr__(self, "_out", out)
         object.__setattr__(self, "_at", at)
         object.__setattr__(self, "_m", m)
 
-    rolling = property(lambda self: self._out[self._at : self._at + self._m])  # type: ignore[assignment]
-    twist = property(  # type: ignore[assignment]
-        lambda self: self._out[self._at + self._m : self._at + self._m + 3]
-    )
-    slip = property(lambda self: float(self._out[self._at + self._m + 3]))  # type: ignore[assignment]
+    rolling = property(lambda self: self._out[self._at : self._at + self._m])
+    twist = property(lambda self: self._out[self._at + self._m : self._at + self._m + 3])
+    slip = property(lambda self: float(self._out[self._at + self._m + 3]))
 
 
 class _OutPose(Pose2D):
@@ -146,13 +147,24 @@ class _OutPose(Pose2D):
     (x, y, yaw: the last three slots)."""
 
     __slots__ = ("_out",)
+    _out: FloatArray
 
     def __init__(self, out: FloatArray) -> None:
         object.__setattr__(self, "_out", out)
 
-    x = property(lambda self: float(self._out[-3]))  # type: ignore[assignment]
-    y = property(lambda self: float(self._out[-2]))  # type: ignore[assignment]
-    yaw = property(lambda self: float(self._out[-1]))  # type: ignore[assignment]
+    x = property(lambda self: float(self._out[-3]))
+    y = property(lambda self: float(self._out[-2]))
+    yaw = property(lambda self: float(self._out[-1]))
+
+    def pose(self) -> Pose2D:
+        """The same pose as a plain Pose2D."""
+        return Pose2D(self.x, self.y, self.yaw)
+
+    def __eq__(self, other: object) -> bool:
+        return self.pose() == (other.pose() if isinstance(other, _OutPose) else other)
+
+    def __hash__(self) -> int:
+        return hash(self.pose())
 
 
 class ServiceCycle:

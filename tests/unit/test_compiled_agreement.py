@@ -5,6 +5,7 @@ made in its compiled twin fails here."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -17,7 +18,7 @@ pytest.importorskip("numba")
 
 from ppf_driver.core import compiled
 from ppf_driver.core.angles import wrap_angle
-from ppf_driver.core.base_controller import BaseController
+from ppf_driver.core.base_controller import BaseController, CycleCommand
 from ppf_driver.core.controllers import (
     ControllerBackend,
     ControllerKind,
@@ -45,6 +46,8 @@ from ppf_driver.core.wheel_modules import (
     servo_feedback_change,
     steer_servo_step,
 )
+from ppf_driver.service.measured import MeasuredMotion, ServiceCycle
+from ppf_driver.service.telemetry import AgreementMonitor, OdometryIntegrator, Pose2D
 
 UC = Undercarriage.care_o_bot_3()
 M = UC.num_wheels
@@ -322,8 +325,12 @@ def both(kind: ControllerKind, unlimited: bool) -> tuple[BaseController, BaseCon
 
 
 def same_command(a: Any, b: Any) -> None:
-    for name in a.__dataclass_fields__:
-        x, y = getattr(a, name), getattr(b, name)
+    for name in CycleCommand.__dataclass_fields__:
+        x, y = (
+            (c[name] for c in (a, b))
+            if isinstance(a, dict)
+            else (getattr(a, name), getattr(b, name))
+        )
         if isinstance(x, bool):
             assert x == y, name
         else:
@@ -455,3 +462,171 @@ def test_a_huge_finite_twist_is_followed_within_the_limits() -> None:
         same_command(a, b)
         assert np.all(np.isfinite(b.drive_rate_cmd)) and np.all(np.isfinite(b.steer_rate_cmd))
         meas = meas + PARAMS.h * a.steer_rate_cmd
+
+
+# ----------------------------------------------------------------------------- service cycle
+def service_pair(unlimited: bool = False) -> tuple[ServiceCycle, ServiceCycle]:
+    """A ServiceCycle on each backend (numpy: the reference path; compiled: one kernel)."""
+    out = []
+    for ctl in both(ControllerKind.PPF, unlimited):
+        out.append(
+            ServiceCycle(ctl, MeasuredMotion(UC), OdometryIntegrator(), AgreementMonitor(UC, 7))
+        )
+    assert out[0]._kernel is None and out[1]._kernel is not None
+    return out[0], out[1]
+
+
+def wheel_meas(steer: np.ndarray, steer_rate: np.ndarray, drive_rate: np.ndarray) -> Any:
+    """The driver's WheelMeasurements of these wheel states (fresh, no age)."""
+    from hw.types import WheelMeasurements
+
+    z = np.zeros(M)
+    return WheelMeasurements(steer, steer_rate, z, drive_rate, z, z, True, 0.0)
+
+
+def same_service_cycle(a: tuple[Any, Any, Any], b: tuple[Any, Any, Any]) -> None:
+    same_command(a[0], b[0])
+    close(a[1].rolling, b[1].rolling, "rolling")
+    close(a[1].twist, b[1].twist, "measured twist")
+    close(a[1].slip, b[1].slip, "slip")
+    close([a[2].x, a[2].y, a[2].yaw], [b[2].x, b[2].y, b[2].yaw], "pose")
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    sections=st.lists(st.tuples(twist_st, st.integers(1, 30)), min_size=1, max_size=5),
+    start=st.lists(st.floats(-4.0, 4.0), min_size=M, max_size=M),
+    noise=st.floats(0.0, 0.5),
+    unlimited=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_service_cycles_agree(
+    sections: list[tuple[tuple[float, float, float], int]],
+    start: list[float],
+    noise: float,
+    unlimited: bool,
+    seed: int,
+) -> None:
+    """The compiled service cycle (controller, measured motion, odometry, agreement window
+    in one kernel call) against the numpy reference, cycle after cycle: the wheels follow
+    the commands with measurement noise, so the measured motion is not the commanded one."""
+    ref, com = service_pair(unlimited)
+    rng = np.random.default_rng(seed)
+    steer = np.array(start)
+    for sc in (ref, com):
+        sc.controller.reset(steer)
+    steer_rate = np.zeros(M)
+    drive_rate = np.zeros(M)
+    dt = PARAMS.h
+    for twist, steps in sections:
+        for _ in range(steps):
+            meas = wheel_meas(steer, steer_rate, drive_rate)
+            a = ref.step(np.array(twist), meas, dt, 1.3 * dt)
+            b = com.step(np.array(twist), meas, dt, 1.3 * dt)
+            same_service_cycle(a, b)
+            steer = steer + dt * a[0].steer_rate_cmd + noise * 0.01 * rng.standard_normal(M)
+            steer_rate = a[0].steer_rate_cmd + noise * rng.standard_normal(M)
+            drive_rate = a[0].drive_rate_cmd + noise * rng.standard_normal(M)
+    close(ref.odometry.state, com.odometry.state, "odometry state")
+    close(ref.agreement.window, com.agreement.window, "agreement window")
+    assert np.array_equal(ref.agreement.head, com.agreement.head)
+    assert ref.agreement.summary() == pytest.approx(com.agreement.summary(), abs=1e-10)
+    assert ref.agreement.section().keys() == com.agreement.section().keys()
+    for key, value in ref.agreement.section().items():
+        close(value, com.agreement.section()[key], key)
+    # the public step continues from the state the service cycle left (rho law included)
+    for sc in (ref, com):
+        assert sc.controller.rho_law.rho == pytest.approx(a[0].icm[0], abs=1e-10)
+    same_command(
+        ref.controller.step(np.array([0.2, 0.1, 0.3]), steer, dt),
+        com.controller.step(np.array([0.2, 0.1, 0.3]), steer, dt),
+    )
+
+
+@SETTINGS
+@given(st.data())
+def test_measured_motion_agrees(data: st.DataObject) -> None:
+    steer = vec(data.draw, st.floats(-8.0, 8.0), M)
+    steer_rate = vec(data.draw, st.floats(-10.0, 10.0), M)
+    drive_rate = vec(data.draw, st.floats(-12.0, 12.0), M)
+    ref = MeasuredMotion(UC).step(steer, steer_rate, drive_rate)
+    cycle = compiled.CompiledCycle(UC, PARAMS, LIMITS, 0.03)
+    out = np.full(M + 6, np.nan)
+    assert compiled.measured_motion_k(
+        cycle.axes, cycle.consts, steer, steer_rate, drive_rate, out, 2
+    )
+    close(ref.rolling, out[2 : 2 + M], "rolling")
+    close(ref.twist, out[2 + M : 5 + M], "twist")
+    close(ref.slip, out[5 + M], "slip")
+
+
+def test_a_singular_fit_is_left_to_the_reference() -> None:
+    """All axes at the origin, no offset: no rotation can be told from the wheels."""
+    c = compiled.CompiledCycle(UC, PARAMS, LIMITS, 0.03).consts.copy()
+    c[1] = 0.0  # _C_OFFSET
+    out = np.zeros(M + 4)
+    z = np.zeros(M)
+    assert not compiled.measured_motion_k(np.zeros((M, 2)), c, z, z, z, out, 0)
+
+
+@SETTINGS
+@given(
+    vx=st.floats(-2.0, 2.0),
+    vy=st.floats(-2.0, 2.0),
+    wz=st.one_of(st.floats(-3.0, 3.0), st.floats(-1e-5, 1e-5), st.just(0.0)),
+    dt=st.floats(0.0, 0.1),
+    yaw=st.one_of(st.floats(-math.pi, math.pi), st.sampled_from([math.pi, -math.pi + 1e-9])),
+)
+def test_odometry_agrees(vx: float, vy: float, wz: float, dt: float, yaw: float) -> None:
+    ref = OdometryIntegrator(Pose2D(0.4, -1.0, yaw))
+    state = ref.state.copy()
+    pose = ref.step(np.array([vx, vy, wz]), dt)
+    assert compiled.odometry_k(state, vx, vy, wz, dt)
+    close([pose.x, pose.y, pose.yaw, ref.distance, ref.turned], state, "odometry")
+    assert not compiled.odometry_k(state, math.nan, vy, wz, dt)
+    assert not compiled.odometry_k(state, vx, vy, wz, -1.0)
+
+
+def test_a_non_finite_measurement_fails_as_before_and_changes_no_odometry() -> None:
+    """A NaN measured rate (the driver never gives one): the odometry refuses the twist
+    with the ValueError of OdometryIntegrator.step on either backend, its pose unchanged."""
+    for sc in service_pair():
+        sc.controller.reset(np.zeros(M))
+        before = sc.odometry.state.copy()
+        bad = wheel_meas(np.zeros(M), np.zeros(M), np.array([0.0, np.nan, 0.0, 0.0]))
+        with pytest.raises(ValueError, match="twist must be finite"):
+            sc.step(np.array([0.3, 0.0, 0.1]), bad, PARAMS.h, PARAMS.h)
+        assert np.array_equal(sc.odometry.state, before)
+
+
+def test_a_refused_target_changes_nothing_in_the_service_cycle() -> None:
+    ref, com = service_pair()
+    meas = wheel_meas(np.zeros(M), np.zeros(M), np.zeros(M))
+    for sc in (ref, com):
+        sc.controller.reset(np.zeros(M))
+        sc.step(np.array([0.3, 0.1, 0.2]), meas, PARAMS.h, PARAMS.h)
+        state = (sc.controller._state.copy(), sc.odometry.state.copy(), sc.agreement.head.copy())
+        with pytest.raises(ValueError, match="target_twist"):
+            sc.step(np.array([np.nan, 0.0, 0.0]), meas, PARAMS.h, PARAMS.h)
+        after = (sc.controller._state, sc.odometry.state, sc.agreement.head)
+        for x, y in zip(state, after, strict=True):
+            assert np.array_equal(x, y)
+
+
+def test_a_kept_service_cycle_is_not_overwritten() -> None:
+    """The command, motion and pose of a compiled service cycle stay as they were."""
+    _, com = service_pair()
+    com.controller.reset(np.zeros(M))
+    first = com.step(np.array([0.3, 0.1, 0.2]), wheel_meas(*(np.full(M, 0.1),) * 3), 0.01, 0.01)
+    kept = [np.array(getattr(first[0], n)) for n in first[0].__dataclass_fields__]
+    motion = (first[1].rolling.copy(), first[1].twist.copy(), first[1].slip)
+    pose = (first[2].x, first[2].y, first[2].yaw)
+    for _ in range(4):
+        com.step(np.array([-0.2, 0.3, -0.4]), wheel_meas(*(np.full(M, 0.3),) * 3), 0.01, 0.01)
+    for n, value in zip(first[0].__dataclass_fields__, kept, strict=True):
+        assert np.array_equal(np.asarray(getattr(first[0], n)), value), n
+    assert np.array_equal(first[1].rolling, motion[0]) and first[1].slip == motion[2]
+    assert np.array_equal(first[1].twist, motion[1])
+    assert (first[2].x, first[2].y, first[2].yaw) == pose
+    assert first[2] == Pose2D(*pose) and Pose2D(*pose) == first[2]  # a Pose2D like any
+    same_command(dataclasses.asdict(first[0]), dataclasses.asdict(first[0].command()))
