@@ -137,46 +137,63 @@ class CycleCommand:
 
 class CompiledCycleCommand(CycleCommand):
     """The CycleCommand of a compiled service cycle (`BaseController.service_kernel`): each
-    field is read from that cycle's output array when asked (a view of it, or a float), so
-    a cycle whose command nobody reads but the set points builds none of it. The output
-    array is new every cycle and never written again; the same fields as CycleCommand
-    (`dataclasses.fields` and `asdict` work on it; `command()` is the plain CycleCommand)."""
+    field is read from that cycle's output array `_out` when asked (a view of it, or a
+    float), so a cycle whose command nobody reads but the set points builds none of it.
+    The output array is new every cycle and never written again. The same fields as
+    CycleCommand (`dataclasses.fields` and `asdict` work on it; `command()` is the plain
+    CycleCommand). One subclass per output layout, `for_layout`, has the fields' places
+    fixed; an instance is made without an __init__ call (the loop pays for each call):
+    ``cmd = object.__new__(cls); object.__setattr__(cmd, "_out", out)``, or `of`."""
 
-    __slots__ = ("_lay", "_out")
+    __slots__ = ("_out",)
     _out: FloatArray
-    _lay: Any
 
-    def __init__(self, out: FloatArray, layout: Any) -> None:
-        object.__setattr__(self, "_out", out)
-        object.__setattr__(self, "_lay", layout)
+    @classmethod
+    def for_layout(cls, layout: Any) -> type[CompiledCycleCommand]:
+        """The subclass for outputs of that `compiled.CycleLayout`."""
+
+        def view(where: slice) -> property:
+            return property(lambda self: self._out[where])
+
+        def scalar(k: int) -> property:
+            at = layout.scalars.start + k
+            return property(lambda self: float(self._out[at]))
+
+        wheels, plan, n = layout.wheels, layout.plan, layout.n
+        limited_at = layout.scalars.start + 4
+        body: dict[str, Any] = {
+            "__slots__": (),
+            "target_icm": view(slice(0, 3)),
+            "icm": view(slice(3, 6)),
+            "icm_rate": view(slice(6, 9)),
+            "twist": view(slice(9, 12)),
+            "predicted": property(lambda self: self._out[plan].reshape(n, 2)),
+            "steer_target": view(wheels[0]),
+            "steer_rate_demand": view(wheels[1]),
+            "steer_rate_cmd": view(wheels[2]),
+            "rolling_cmd": view(wheels[3]),
+            "drive_rate_cmd": view(wheels[4]),
+            "steer_error": view(wheels[5]),
+            "icm_measured": view(layout.measured),
+            "desaturation": scalar(0),
+            "agreement_scale": scalar(1),
+            "steer_inconsistency": scalar(2),
+            "icm_disagreement": scalar(3),
+            "limited": property(lambda self: bool(self._out[limited_at] != 0.0)),
+        }
+        sub: type[CompiledCycleCommand] = type(cls.__name__, (cls,), body)
+        return sub
+
+    @staticmethod
+    def of(kind: type[CompiledCycleCommand], out: FloatArray) -> CompiledCycleCommand:
+        """The command of the output `out` (a `for_layout` subclass `kind`)."""
+        command = object.__new__(kind)
+        object.__setattr__(command, "_out", out)
+        return command
 
     def command(self) -> CycleCommand:
         """The same command as a plain CycleCommand."""
         return CycleCommand(**{f: getattr(self, f) for f in CycleCommand.__dataclass_fields__})
-
-    def _scalar(self, k: int) -> float:
-        return float(self._out[self._lay.scalars.start + k])
-
-    def _wheels(self, b: int) -> FloatArray:
-        return self._out[self._lay.wheels[b]]
-
-    target_icm = property(lambda self: self._out[0:3])
-    icm = property(lambda self: self._out[3:6])
-    icm_rate = property(lambda self: self._out[6:9])
-    twist = property(lambda self: self._out[9:12])
-    predicted = property(lambda self: self._out[self._lay.plan].reshape(self._lay.n, 2))
-    steer_target = property(lambda self: self._wheels(0))
-    steer_rate_demand = property(lambda self: self._wheels(1))
-    steer_rate_cmd = property(lambda self: self._wheels(2))
-    rolling_cmd = property(lambda self: self._wheels(3))
-    drive_rate_cmd = property(lambda self: self._wheels(4))
-    steer_error = property(lambda self: self._wheels(5))
-    icm_measured = property(lambda self: self._out[self._lay.measured])
-    desaturation = property(lambda self: self._scalar(0))
-    agreement_scale = property(lambda self: self._scalar(1))
-    steer_inconsistency = property(lambda self: self._scalar(2))
-    icm_disagreement = property(lambda self: self._scalar(3))
-    limited = property(lambda self: self._scalar(4) != 0.0)
 
 
 class _ArrayRhoLaw(RhoLaw):
@@ -747,14 +764,14 @@ class BaseController:
     ) -> tuple[Any, tuple[Any, ...], Any] | None:
         """The service's one-call cycle (compiled backend with the compiled PPF; else None):
         (kernel, args, layout) for `compiled.service_cycle_k`, which is called as
-        ``kernel(mode, a0, a1, a2, steer, steer_rate, drive_rate, dt, odometry_dt, *args,
-        out)`` with out = np.empty(layout.size + M + 7) (a new array every cycle):
+        ``code, out = kernel(mode, a0, a1, a2, steer, steer_rate, drive_rate, dt,
+        odometry_dt, *args)`` (out: a new array (layout.size + M + 7,) every cycle):
         the controller's cycle (`step`/`step_icm`, the state here updated in place), the
         measured motion, the odometry on `odometry` (5,) and one row of the agreement
         `window` (W, 4) with its `head` (2,) int64. A trusted path for a caller that builds
         its inputs itself (float64 arrays of shape (M,), float dt; the kernel still refuses
         a non-finite one with its BAD_ code, nothing changed); the output's command is
-        `CompiledCycleCommand(out, layout)`, a guard restart `count_guard_restart()`."""
+        `CompiledCycleCommand.for_layout(layout)`, a guard restart `count_guard_restart()`."""
         ctl: Any = self.controller
         if not self._compiled or type(ctl) is not _kernels().CompiledPpfController:
             return None

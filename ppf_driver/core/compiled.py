@@ -2172,15 +2172,19 @@ def service_cycle_k(
     odo: FloatArray,
     window: FloatArray,
     head: IntArray,
-    out: FloatArray,
-) -> int:
-    """One service cycle in one call: `_cycle` (rho, rho', the side slip and the hold flag
-    read from and written back to `scalars`, `S_` slots), then the measured motion of the
+) -> tuple[int, FloatArray]:
+    """One service cycle in one call, into a new output array `out`: `_cycle` (rho, rho',
+    the side slip and the hold flag read from and written back to `scalars`, `S_` slots),
+    then the measured motion of the
     measured wheel states (`measured_motion_k` into out after the cycle's layout), the
     odometry (`odometry_k` on `odo`, with odo_dt; the pose after it copied to the last 3
     slots of out) and one row (slip, icm_disagreement, steer_inconsistency,
-    agreement_scale) of the agreement window (rows (W, 4), `head`: `W_` slots). Returns a
-    BAD_ code (nothing changed), or CYCLE_OK plus the `FLAG_`s."""
+    agreement_scale) of the agreement window (rows (W, 4), `head`: `W_` slots). Returns
+    (a BAD_ code (nothing changed), or CYCLE_OK plus the `FLAG_`s; out)."""
+    m = axes.shape[0]
+    o = _layout(m, u.shape[0])[3]  # the scalars (CYCLE_SCALARS)
+    mo = o + _N_SCALARS  # the measured motion, then the pose
+    out = np.empty(mo + m + 7)
     code = _cycle(
         mode,
         a0,
@@ -2208,19 +2212,16 @@ def service_cycle_k(
         out,
     )
     if code != CYCLE_OK:
-        return code
-    m = axes.shape[0]
-    o = _layout(m, u.shape[0])[3]  # the scalars (CYCLE_SCALARS)
+        return code, out
     scalars[S_RHO] = out[o + 5]
     scalars[S_RHO_RATE] = out[o + 6]
     scalars[S_SIDE_SLIP] = out[o + 7]
     scalars[S_HOLD] = out[o + 8]
     flags = FLAG_GUARD if out[o + 9] != 0.0 else 0
-    mo = o + _N_SCALARS
     if not measured_motion_k(axes, c, steer, steer_rate, drive_rate, out, mo):
-        return flags + FLAG_DEGENERATE_FIT
+        return flags + FLAG_DEGENERATE_FIT, out
     if not odometry_k(odo, out[mo + m], out[mo + m + 1], out[mo + m + 2], odo_dt):
-        return flags + FLAG_BAD_ODOMETRY
+        return flags + FLAG_BAD_ODOMETRY, out
     po = mo + m + 4
     out[po] = odo[O_X]
     out[po + 1] = odo[O_Y]
@@ -2232,7 +2233,7 @@ def service_cycle_k(
     window[row, 3] = out[o + 1]
     head[W_NEXT] = (row + 1) % window.shape[0]
     head[W_COUNT] = min(head[W_COUNT] + 1, window.shape[0])
-    return flags
+    return flags, out
 
 
 class CompiledCycle:
@@ -2342,7 +2343,6 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
         out,
     )
     # the service's one-call cycle (state, odometry and agreement window thrown away)
-    out = np.empty(cycle.layout(params.horizon).size + m + 7)
     service_cycle_k(
         MODE_TWIST,
         0.1,
@@ -2360,7 +2360,6 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
         np.zeros(5),
         np.zeros((2, 4)),
         np.zeros(2, dtype=np.int64),
-        out,
     )
     out = np.empty(cycle.layout(0).size)
     plan = np.zeros((0, 2))

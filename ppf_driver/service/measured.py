@@ -124,33 +124,36 @@ class MeasuredMotion:
 
 
 class _OutMotion(Motion):
-    """The Motion of a compiled service cycle: read from its output array when asked
-    (rolling (M,) at `_at`, then twist (3,), then slip)."""
-
-    __slots__ = ("_at", "_m", "_out")
-    _out: FloatArray
-    _at: int
-    _m: int
-
-    def __init__(self, out: FloatArray, at: int, m: int) -> None:
-        object.__setattr__(self, "_out", out)
-        object.__setattr__(self, "_at", at)
-        object.__setattr__(self, "_m", m)
-
-    rolling = property(lambda self: self._out[self._at : self._at + self._m])
-    twist = property(lambda self: self._out[self._at + self._m : self._at + self._m + 3])
-    slip = property(lambda self: float(self._out[self._at + self._m + 3]))
-
-
-class _OutPose(Pose2D):
-    """The Pose2D after a compiled service cycle: read from its output array when asked
-    (x, y, yaw: the last three slots)."""
+    """The Motion of a compiled service cycle: read from its output array `_out` when
+    asked; one subclass per place in the output (`at`), made as CompiledCycleCommand's."""
 
     __slots__ = ("_out",)
     _out: FloatArray
 
-    def __init__(self, out: FloatArray) -> None:
-        object.__setattr__(self, "_out", out)
+    @classmethod
+    def at(cls, start: int, m: int) -> type[_OutMotion]:
+        """The subclass for rolling (M,) at `start`, then twist (3,), then slip."""
+        rolling, twist, slip = (
+            slice(start, start + m),
+            slice(start + m, start + m + 3),
+            start + m + 3,
+        )
+        body: dict[str, Any] = {
+            "__slots__": (),
+            "rolling": property(lambda self: self._out[rolling]),
+            "twist": property(lambda self: self._out[twist]),
+            "slip": property(lambda self: float(self._out[slip])),
+        }
+        sub: type[_OutMotion] = type(cls.__name__, (cls,), body)
+        return sub
+
+
+class _OutPose(Pose2D):
+    """The Pose2D after a compiled service cycle: read from its output array `_out` when
+    asked (x, y, yaw: the last three slots); made as CompiledCycleCommand's."""
+
+    __slots__ = ("_out",)
+    _out: FloatArray
 
     x = property(lambda self: float(self._out[-3]))
     y = property(lambda self: float(self._out[-2]))
@@ -196,9 +199,9 @@ class ServiceCycle:
         fused = controller.service_kernel(odometry.state, agreement.window, agreement.head)
         self._kernel: Any = None
         if fused is not None:
-            self._kernel, self._args, self._layout = fused
-            self._size = self._layout.size + m + 7
-            self._motion_at = self._layout.size
+            self._kernel, self._args, layout = fused
+            self._command_type = CompiledCycleCommand.for_layout(layout)
+            self._motion_type = _OutMotion.at(layout.size, m)
 
     def step(
         self, target: FloatArray, meas: Any, dt: float, odometry_dt: float
@@ -209,9 +212,8 @@ class ServiceCycle:
         kernel = self._kernel
         if kernel is None:
             return self._reference(target, meas, dt, odometry_dt)
-        out = np.empty(self._size)
         a0, a1, a2 = target.tolist()
-        code = kernel(
+        code, out = kernel(
             0,  # compiled.MODE_TWIST
             a0,
             a1,
@@ -222,13 +224,18 @@ class ServiceCycle:
             dt,
             odometry_dt,
             *self._args,
-            out,
         )
-        command = CompiledCycleCommand(out, self._layout)
+        # the three results without an __init__ call each (see CompiledCycleCommand)
+        command = _new(self._command_type)
+        _set(command, "_out", out)
+        motion = _new(self._motion_type)
+        _set(motion, "_out", out)
+        pose = _new(_OutPose)
+        _set(pose, "_out", out)
         if code:
-            return self._rare(code, out, command, target, meas, dt, odometry_dt)
+            return self._rare(code, command, motion, pose, target, meas, dt, odometry_dt)
         self.agreement.last_cycle = command
-        return command, _OutMotion(out, self._motion_at, self._m), _OutPose(out)
+        return command, motion, pose
 
     def _reference(
         self, target: FloatArray, meas: Any, dt: float, odometry_dt: float
@@ -247,8 +254,9 @@ class ServiceCycle:
     def _rare(
         self,
         code: int,
-        out: FloatArray,
-        command: CompiledCycleCommand,
+        command: CycleCommand,
+        motion: Motion,
+        pose: Pose2D,
         target: FloatArray,
         meas: Any,
         dt: float,
@@ -267,7 +275,11 @@ class ServiceCycle:
         if code & (compiled.FLAG_DEGENERATE_FIT | compiled.FLAG_BAD_ODOMETRY):
             return (command, *self._measure(command, meas, odometry_dt))
         self.agreement.last_cycle = command
-        return command, _OutMotion(out, self._motion_at, self._m), _OutPose(out)
+        return command, motion, pose
+
+
+_new = object.__new__
+_set = object.__setattr__
 
 
 __all__ = ["MeasuredMotion", "Motion", "ServiceCycle"]
