@@ -8,7 +8,7 @@ is time.thread_time_ns of this thread, per call.
 
 1. Breakdown: every part the cycle calls is wrapped in the module namespace of
    base_controller (and the PPF controller and rho law on the instance; on the compiled
-   backend the cycle is one kernel call, `compiled.cycle_k`, wrapped in its module), and
+   backend the cycle is one kernel call, `compiled.service_cycle_k`, wrapped in its module), and
    its exclusive time per cycle is printed; "cycle glue" is what step_icm (compiled: step)
    spends outside them. Each wrapped call adds about 0.3-0.6 us (the timer line estimates it).
 2. PPF step: the (p, v, p_cmd) inputs of the numpy run replayed on a fresh numpy
@@ -113,7 +113,7 @@ PARTS = [
 
 #: (attribute of ppf_driver.core.compiled, part): the compiled cycle's kernels.
 KERNELS = [
-    ("cycle_k", "compiled cycle (PPF, limits, wheels, fit)"),
+    ("service_cycle_k", "compiled cycle (PPF, limits, wheels, fit)"),
     ("cycle_tail_k", "compiled cycle after a Python controller"),
 ]
 

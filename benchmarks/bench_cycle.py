@@ -139,7 +139,7 @@ def instrument(service: Any, timer: StageTimer) -> None:
     if getattr(c, "_cycle", None) is not None:  # the compiled cycle: one kernel call
         import ppf_driver.core.compiled as compiled
 
-        patch_attr(timer, compiled, "cycle_k", "controller: compiled cycle kernel")
+        patch_attr(timer, compiled, "service_cycle_k", "controller: compiled cycle kernel")
         patch_attr(timer, compiled, "cycle_tail_k", "controller: compiled cycle kernel")
     for fn, stage in [
         ("wheel_states_from_twist", "kinematics"),
@@ -165,6 +165,11 @@ def instrument(service: Any, timer: StageTimer) -> None:
     for fn in ("rolling_from_drive_rates", "twist_from_wheel_states"):
         if hasattr(app, fn) and fn in app.DriverService._cycle.__code__.co_names:
             patch_attr(timer, app, fn, f"odometry: {fn}")
+    sc = getattr(service, "service_cycle", None)
+    if sc is not None:  # controller, measured motion, odometry, agreement: one call
+        patch_attr(timer, sc, "step", "service cycle: glue")
+        if getattr(sc, "_kernel", None) is not None:  # the compiled backend: one kernel
+            patch_attr(timer, sc, "_kernel", "service cycle: compiled kernel")
     if hasattr(service, "measured"):  # one fit: rolling, twist and slip (service.measured)
         patch_attr(timer, service.measured, "step", "odometry + slip: measured motion")
     if hasattr(app, "decide_target"):

@@ -17,7 +17,7 @@
 
 Backend (`params.backend`, `ppf_driver.core.backend`): numpy runs the functions named above;
 compiled runs their numba twins (`ppf_driver.core.compiled`), with the PPF the whole cycle in
-one kernel call (`compiled.cycle_k`: inputs checked there, the state updated in place, the
+one kernel call (`compiled.service_cycle_k`: inputs checked there, the state updated in place, the
 command's arrays views of one new output array; `_step_compiled`), with another controller its
 step and then `compiled.cycle_tail_k`; compiled or loaded from numba's cache in the
 constructor (`startup_compile_s`), so no cycle waits for a compiler.
@@ -331,6 +331,7 @@ class BaseController:
         self._steer_target[:] = undercarriage.neutral_steer
         self._side_slip_per_rho = 0.0
         self._meas = np.zeros(m)  # the compiled cycle's copy of the measured angles
+        self._sink: tuple[Any, ...] | None = None  # see _step_compiled
 
     # ------------------------------------------------------------------ state
     @property
@@ -494,7 +495,9 @@ class BaseController:
         self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float
     ) -> CycleCommand:
         """The cycle on the compiled backend: with the compiled PPF one kernel call
-        (`compiled.cycle_k`) from the inputs to the output; with any other controller its
+        (`compiled.service_cycle_k`, the same kernel as the service's, its measured motion,
+        odometry and agreement row thrown away: one kernel to compile) from the inputs to
+        the output; with any other controller its
         step here, then `compiled.cycle_tail_k`. The inputs are checked in the kernel
         (float64 arrays of the right shape and a float dt come in as they are; anything
         else is checked and converted first); a refused input is checked again the numpy
@@ -520,29 +523,31 @@ class BaseController:
         ctl: Any = self.controller
         if type(ctl) is not k.CompiledPpfController:
             return self._step_other_compiled(mode, target, steer_measured, dt)
-        lay = self._cycle.ppf_layout
-        out = np.empty(lay.size)
-        code = k.cycle_k(
+        sink = self._sink
+        if sink is None:  # the measured motion, odometry and agreement row nobody reads
+            z = np.zeros(meas.shape[0])
+            sink = self._sink = (z, np.zeros(5), np.zeros((1, 4)), np.zeros(2, dtype=np.int64))
+        code, out = k.service_cycle_k(
             mode,
             a0,
             a1,
             a2,
             meas,
+            sink[0],
+            sink[0],
             dt,
-            self.rho_law.rho,
-            self.rho_law.rate,
-            self._side_slip_per_rho,
-            self._hold_wheels,
+            0.0,
+            self._scalars,
             self._state,
             self._cycle.axes,
             self._cycle.consts,
             *ctl.kernel_args,
-            out,
+            *sink[1:],
         )
-        if code != k.CYCLE_OK:
+        if code != k.CYCLE_OK and code < k.FLAG_GUARD:
             self._checked(mode, target, steer_measured, dt)  # raises, naming the input
             raise RuntimeError(f"compiled cycle refused inputs the checks pass (code {code})")
-        return self._command(out, lay)
+        return self._command(out, self._cycle.ppf_layout)
 
     def _step_other_compiled(
         self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float

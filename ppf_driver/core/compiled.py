@@ -1488,10 +1488,10 @@ def slip_residual_k(
     _C_SIZE,
 ) = range(23)
 
-#: `cycle_k`'s modes: the target is a twist; an ICM (the nearer antipode chosen); an ICM
+#: `service_cycle_k`'s modes: the target is a twist; an ICM (the nearer antipode chosen); an ICM
 #: taken as given.
 MODE_TWIST, MODE_ICM, MODE_ICM_AS_GIVEN = 0, 1, 2
-#: `cycle_k`'s answers: done, or which input was refused (nothing changed).
+#: `service_cycle_k`'s answers: done, or which input was refused (nothing changed).
 CYCLE_OK, BAD_TARGET, BAD_STEER, BAD_DT, BAD_TARGET_ICM = 0, 1, 2, 3, 4
 #: The scalars at the end of a cycle's output (`CycleLayout.scalars`), in this order.
 CYCLE_SCALARS = (
@@ -1852,179 +1852,6 @@ def cycle_tail_k(
     )
 
 
-@_jit
-def _cycle(
-    mode: int,
-    a0: float,
-    a1: float,
-    a2: float,
-    meas: FloatArray,
-    dt: float,
-    rho: float,
-    rho_rate: float,
-    side_slip: float,
-    hold_wheels: bool,
-    state: FloatArray,
-    axes: FloatArray,
-    c: FloatArray,
-    u: FloatArray,
-    tracking: FloatArray,
-    p1: FloatArray,
-    p2: FloatArray,
-    v_all: FloatArray,
-    images_m2t: FloatArray,
-    images_sq: FloatArray,
-    images_one: FloatArray,
-    ppf_consts: FloatArray,
-    counts: IntArray,
-    out: FloatArray,
-) -> int:
-    """One whole BaseController cycle with the compiled PPF (BaseController.step for
-    MODE_TWIST, step_icm otherwise): the checks of the inputs (a refused input returns its
-    code before anything changes), the target ICM (icm_from_twist, phi wrapped,
-    nearer_antipode), `_ppf_step` (u and counts: the controller's warm start and monitor),
-    the guard against a non-finite force or plan (restart: u cleared, the streak reset;
-    the guard_restart scalar set), then `_cycle_tail`. Returns CYCLE_OK or a BAD_ code."""
-    p, v = state[0:2], state[2:4]
-    if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
-        return BAD_TARGET
-    for i in range(meas.shape[0]):
-        if not math.isfinite(meas[i]):
-            return BAD_STEER
-    if not (dt > 0.0 and math.isfinite(dt)):
-        return BAD_DT
-    if mode == MODE_TWIST:  # icm_from_twist
-        z = a2 * c[_C_D_MAX]
-        lin = math.hypot(a0, a1)
-        t_rho = math.hypot(lin, z)
-        t_phi = _wrap(math.atan2(a1, a0))
-        t_theta = math.atan2(z, lin)
-    else:
-        t_rho, t_phi, t_theta = a0, a1, a2
-    if not (math.isfinite(t_rho) and math.isfinite(t_phi) and math.isfinite(t_theta)):
-        return BAD_TARGET_ICM
-    t_phi = _wrap(t_phi)
-    if mode != MODE_ICM_AS_GIVEN:  # nearer_antipode
-        o_phi = _wrap(t_phi + _PI)
-        if math.hypot(_wrap(o_phi - p[0]), -t_theta - p[1]) < math.hypot(
-            _wrap(t_phi - p[0]), t_theta - p[1]
-        ):
-            t_rho, t_phi, t_theta = -t_rho, o_phi, -t_theta
-        if abs(t_rho) == 0.0:
-            t_rho, t_phi, t_theta = 0.0, p[0], p[1]
-    p_cmd = np.empty(2)
-    p_cmd[0] = t_phi
-    p_cmd[1] = t_theta
-    force = np.empty(2)
-    plan = np.empty((u.shape[0], 2))
-    _ppf_step(
-        u,
-        p,
-        v,
-        p_cmd,
-        tracking,
-        p1,
-        p2,
-        v_all,
-        images_m2t,
-        images_sq,
-        images_one,
-        ppf_consts,
-        counts,
-        force,
-        plan,
-    )
-    guard = not (math.isfinite(force[0]) and math.isfinite(force[1]))
-    for k in range(plan.shape[0]):
-        if not (math.isfinite(plan[k, 0]) and math.isfinite(plan[k, 1])):
-            guard = True
-    if guard:  # a diverged descent must not reach the wheels: restart it
-        u[:, :] = 0.0
-        counts[_REST] = 0
-        counts[_STATE] = _OK
-        force[0] = 0.0
-        force[1] = 0.0
-        for k in range(plan.shape[0]):
-            plan[k, 0] = p[0]
-            plan[k, 1] = p[1]
-    _cycle_tail(
-        t_rho,
-        t_phi,
-        t_theta,
-        meas,
-        dt,
-        force,
-        plan,
-        rho,
-        rho_rate,
-        side_slip,
-        hold_wheels,
-        state,
-        axes,
-        c,
-        out,
-    )
-    if guard:
-        out[out.shape[0] - 1] = 1.0
-    return CYCLE_OK
-
-
-@_jit
-def cycle_k(
-    mode: int,
-    a0: float,
-    a1: float,
-    a2: float,
-    meas: FloatArray,
-    dt: float,
-    rho: float,
-    rho_rate: float,
-    side_slip: float,
-    hold_wheels: bool,
-    state: FloatArray,
-    axes: FloatArray,
-    c: FloatArray,
-    u: FloatArray,
-    tracking: FloatArray,
-    p1: FloatArray,
-    p2: FloatArray,
-    v_all: FloatArray,
-    images_m2t: FloatArray,
-    images_sq: FloatArray,
-    images_one: FloatArray,
-    ppf_consts: FloatArray,
-    counts: IntArray,
-    out: FloatArray,
-) -> int:
-    """`_cycle` as an entry point (BaseController.step and step_icm)."""
-    return _cycle(
-        mode,
-        a0,
-        a1,
-        a2,
-        meas,
-        dt,
-        rho,
-        rho_rate,
-        side_slip,
-        hold_wheels,
-        state,
-        axes,
-        c,
-        u,
-        tracking,
-        p1,
-        p2,
-        v_all,
-        images_m2t,
-        images_sq,
-        images_one,
-        ppf_consts,
-        counts,
-        out,
-    )
-
-
 # ----------------------------------------------------------------------------- service cycle
 #: `service_cycle_k`'s flags (added to CYCLE_OK): the guard restarted the descent; the
 #: measured wheel states fit no twist (a singular normal matrix: the measured motion, the
@@ -2173,33 +2000,61 @@ def service_cycle_k(
     window: FloatArray,
     head: IntArray,
 ) -> tuple[int, FloatArray]:
-    """One service cycle in one call, into a new output array `out`: `_cycle` (rho, rho',
-    the side slip and the hold flag read from and written back to `scalars`, `S_` slots),
-    then the measured motion of the
-    measured wheel states (`measured_motion_k` into out after the cycle's layout), the
-    odometry (`odometry_k` on `odo`, with odo_dt; the pose after it copied to the last 3
-    slots of out) and one row (slip, icm_disagreement, steer_inconsistency,
+    """One service cycle in one call, into a new output array `out`.
+
+    One whole BaseController cycle with the compiled PPF (BaseController.step for
+    MODE_TWIST, step_icm otherwise): the checks of the inputs (a refused input returns its
+    code before anything changes), the target ICM (icm_from_twist, phi wrapped,
+    nearer_antipode), `_ppf_step` (u and counts: the controller's warm start and monitor),
+    the guard against a non-finite force or plan (restart: u cleared, the streak reset;
+    the guard_restart scalar set), then `_cycle_tail` (rho, rho', the side slip and the
+    hold flag read from and written back to `scalars`, `S_` slots). Then the measured
+    motion of the measured wheel states (`measured_motion_k` into out after the cycle's
+    layout), the odometry (`odometry_k` on `odo`, with odo_dt; the pose after it copied to
+    the last 3 slots of out) and one row (slip, icm_disagreement, steer_inconsistency,
     agreement_scale) of the agreement window (rows (W, 4), `head`: `W_` slots). Returns
     (a BAD_ code (nothing changed), or CYCLE_OK plus the `FLAG_`s; out)."""
     m = axes.shape[0]
     o = _layout(m, u.shape[0])[3]  # the scalars (CYCLE_SCALARS)
     mo = o + _N_SCALARS  # the measured motion, then the pose
     out = np.empty(mo + m + 7)
-    code = _cycle(
-        mode,
-        a0,
-        a1,
-        a2,
-        steer,
-        dt,
-        scalars[S_RHO],
-        scalars[S_RHO_RATE],
-        scalars[S_SIDE_SLIP],
-        scalars[S_HOLD] != 0.0,
-        state,
-        axes,
-        c,
+    p, v = state[0:2], state[2:4]
+    if not (math.isfinite(a0) and math.isfinite(a1) and math.isfinite(a2)):
+        return BAD_TARGET, out
+    for i in range(m):
+        if not math.isfinite(steer[i]):
+            return BAD_STEER, out
+    if not (dt > 0.0 and math.isfinite(dt)):
+        return BAD_DT, out
+    if mode == MODE_TWIST:  # icm_from_twist
+        z = a2 * c[_C_D_MAX]
+        lin = math.hypot(a0, a1)
+        t_rho = math.hypot(lin, z)
+        t_phi = _wrap(math.atan2(a1, a0))
+        t_theta = math.atan2(z, lin)
+    else:
+        t_rho, t_phi, t_theta = a0, a1, a2
+    if not (math.isfinite(t_rho) and math.isfinite(t_phi) and math.isfinite(t_theta)):
+        return BAD_TARGET_ICM, out
+    t_phi = _wrap(t_phi)
+    if mode != MODE_ICM_AS_GIVEN:  # nearer_antipode
+        o_phi = _wrap(t_phi + _PI)
+        if math.hypot(_wrap(o_phi - p[0]), -t_theta - p[1]) < math.hypot(
+            _wrap(t_phi - p[0]), t_theta - p[1]
+        ):
+            t_rho, t_phi, t_theta = -t_rho, o_phi, -t_theta
+        if abs(t_rho) == 0.0:
+            t_rho, t_phi, t_theta = 0.0, p[0], p[1]
+    p_cmd = np.empty(2)
+    p_cmd[0] = t_phi
+    p_cmd[1] = t_theta
+    force = np.empty(2)
+    plan = np.empty((u.shape[0], 2))
+    _ppf_step(
         u,
+        p,
+        v,
+        p_cmd,
         tracking,
         p1,
         p2,
@@ -2209,15 +2064,47 @@ def service_cycle_k(
         images_one,
         ppf_consts,
         counts,
+        force,
+        plan,
+    )
+    guard = not (math.isfinite(force[0]) and math.isfinite(force[1]))
+    for k in range(plan.shape[0]):
+        if not (math.isfinite(plan[k, 0]) and math.isfinite(plan[k, 1])):
+            guard = True
+    if guard:  # a diverged descent must not reach the wheels: restart it
+        u[:, :] = 0.0
+        counts[_REST] = 0
+        counts[_STATE] = _OK
+        force[0] = 0.0
+        force[1] = 0.0
+        for k in range(plan.shape[0]):
+            plan[k, 0] = p[0]
+            plan[k, 1] = p[1]
+    _cycle_tail(
+        t_rho,
+        t_phi,
+        t_theta,
+        steer,
+        dt,
+        force,
+        plan,
+        scalars[S_RHO],
+        scalars[S_RHO_RATE],
+        scalars[S_SIDE_SLIP],
+        scalars[S_HOLD] != 0.0,
+        state,
+        axes,
+        c,
         out,
     )
-    if code != CYCLE_OK:
-        return code, out
     scalars[S_RHO] = out[o + 5]
     scalars[S_RHO_RATE] = out[o + 6]
     scalars[S_SIDE_SLIP] = out[o + 7]
     scalars[S_HOLD] = out[o + 8]
-    flags = FLAG_GUARD if out[o + 9] != 0.0 else 0
+    flags = 0
+    if guard:
+        out[o + 9] = 1.0
+        flags = FLAG_GUARD
     if not measured_motion_k(axes, c, steer, steer_rate, drive_rate, out, mo):
         return flags + FLAG_DEGENERATE_FIT, out
     if not odometry_k(odo, out[mo + m], out[mo + m + 1], out[mo + m + 2], odo_dt):
@@ -2237,7 +2124,7 @@ def service_cycle_k(
 
 
 class CompiledCycle:
-    """The constants of `cycle_k` and `cycle_tail_k` for one BaseController (undercarriage,
+    """The constants of `service_cycle_k` and `cycle_tail_k` for one BaseController (undercarriage,
     gains, limits or None) and the output layouts by plan length."""
 
     def __init__(
@@ -2324,24 +2211,7 @@ def warm_up(undercarriage: Undercarriage, params: ControllerParams) -> float:
     )
     state = [np.zeros(4 + 3 * m)]
     meas = np.zeros(m)
-    out = np.empty(cycle.layout(params.horizon).size)
     args = (cycle.axes, cycle.consts)
-    cycle_k(
-        MODE_TWIST,
-        0.1,
-        0.0,
-        0.1,
-        meas,
-        0.01,
-        0.0,
-        0.0,
-        0.0,
-        False,
-        *state,
-        *args,
-        *ctl.kernel_args,
-        out,
-    )
     # the service's one-call cycle (state, odometry and agreement window thrown away)
     service_cycle_k(
         MODE_TWIST,
