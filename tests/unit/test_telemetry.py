@@ -224,6 +224,7 @@ def test_agreement_monitor_reports_slip_and_disagreement() -> None:
     summary = monitor.summary()
     assert summary["cycles"] == 3  # the window
     assert summary["slip_residual_max"] > 0.02
+    assert np.all(monitor.window[:, 0] > 0.02)  # the rigid cycle's row is the one replaced
     assert summary["slip_residual_p99"] <= summary["slip_residual_max"]
     with pytest.raises(ValueError, match="window"):
         AgreementMonitor(uc, window=0)
