@@ -17,7 +17,7 @@
 
 Backend (`params.backend`, `ppf_driver.core.backend`): numpy runs the functions named above;
 compiled runs their numba twins (`ppf_driver.core.compiled`), with the PPF the whole cycle in
-one kernel call (`compiled.cycle_k`: inputs checked there, the state updated in place, the
+one kernel call (`compiled.service_cycle_k`: inputs checked there, the state updated in place, the
 command's arrays views of one new output array; `_step_compiled`), with another controller its
 step and then `compiled.cycle_tail_k`; compiled or loaded from numba's cache in the
 constructor (`startup_compile_s`), so no cycle waits for a compiler.
@@ -135,6 +135,92 @@ class CycleCommand:
     limited: bool
 
 
+class CompiledCycleCommand(CycleCommand):
+    """The CycleCommand of a compiled service cycle (`BaseController.service_kernel`): each
+    field is read from that cycle's output array `_out` when asked (a view of it, or a
+    float), so a cycle whose command nobody reads but the set points builds none of it.
+    The output array is new every cycle and never written again. The same fields as
+    CycleCommand (`dataclasses.fields` and `asdict` work on it; `command()` is the plain
+    CycleCommand). One subclass per output layout, `for_layout`, has the fields' places
+    fixed; an instance is made without an __init__ call (the loop pays for each call):
+    ``cmd = object.__new__(cls); object.__setattr__(cmd, "_out", out)``, or `of`."""
+
+    __slots__ = ("_out",)
+    _out: FloatArray
+
+    @classmethod
+    def for_layout(cls, layout: Any) -> type[CompiledCycleCommand]:
+        """The subclass for outputs of that `compiled.CycleLayout`."""
+
+        def view(where: slice) -> property:
+            return property(lambda self: self._out[where])
+
+        def scalar(k: int) -> property:
+            at = layout.scalars.start + k
+            return property(lambda self: float(self._out[at]))
+
+        wheels, plan, n = layout.wheels, layout.plan, layout.n
+        limited_at = layout.scalars.start + 4
+        body: dict[str, Any] = {
+            "__slots__": (),
+            "target_icm": view(slice(0, 3)),
+            "icm": view(slice(3, 6)),
+            "icm_rate": view(slice(6, 9)),
+            "twist": view(slice(9, 12)),
+            "predicted": property(lambda self: self._out[plan].reshape(n, 2)),
+            "steer_target": view(wheels[0]),
+            "steer_rate_demand": view(wheels[1]),
+            "steer_rate_cmd": view(wheels[2]),
+            "rolling_cmd": view(wheels[3]),
+            "drive_rate_cmd": view(wheels[4]),
+            "steer_error": view(wheels[5]),
+            "icm_measured": view(layout.measured),
+            "desaturation": scalar(0),
+            "agreement_scale": scalar(1),
+            "steer_inconsistency": scalar(2),
+            "icm_disagreement": scalar(3),
+            "limited": property(lambda self: bool(self._out[limited_at] != 0.0)),
+        }
+        sub: type[CompiledCycleCommand] = type(cls.__name__, (cls,), body)
+        return sub
+
+    @staticmethod
+    def of(kind: type[CompiledCycleCommand], out: FloatArray) -> CompiledCycleCommand:
+        """The command of the output `out` (a `for_layout` subclass `kind`)."""
+        command = object.__new__(kind)
+        object.__setattr__(command, "_out", out)
+        return command
+
+    def command(self) -> CycleCommand:
+        """The same command as a plain CycleCommand."""
+        return CycleCommand(**{f: getattr(self, f) for f in CycleCommand.__dataclass_fields__})
+
+
+class _ArrayRhoLaw(RhoLaw):
+    """RhoLaw whose state (rho, rho') is slots 0 and 1 of an array (the compiled backend's
+    scalar state, which the service's compiled cycle updates in place)."""
+
+    def __init__(self, params: ControllerParams, scalars: FloatArray) -> None:
+        self._scalars = scalars
+        super().__init__(params)
+
+    @property
+    def rho(self) -> float:
+        return float(self._scalars[0])
+
+    @rho.setter
+    def rho(self, value: float) -> None:
+        self._scalars[0] = value
+
+    @property
+    def rate(self) -> float:
+        return float(self._scalars[1])
+
+    @rate.setter
+    def rate(self, value: float) -> None:
+        self._scalars[1] = value
+
+
 def icm_from_steer_angles(
     undercarriage: Undercarriage,
     steer: ArrayLike,
@@ -229,6 +315,12 @@ class BaseController:
             )
         #: How often the descent diverged and was restarted (see `step_icm`).
         self.divergences = 0
+        # rho, rho', the side slip per m/s of rho and the hold flag (`compiled.S_` slots):
+        # one array, which the service's compiled cycle updates in place (the rho law's
+        # state is a view of it on the compiled backend)
+        self._scalars = np.zeros(4)
+        if self._compiled:
+            self.rho_law = _ArrayRhoLaw(params, self._scalars)
         # After a reset from angles that agree on no ICM the wheels stay where they are until
         # the first motion is commanded.
         self._hold_wheels = False
@@ -239,8 +331,27 @@ class BaseController:
         self._steer_target[:] = undercarriage.neutral_steer
         self._side_slip_per_rho = 0.0
         self._meas = np.zeros(m)  # the compiled cycle's copy of the measured angles
+        self._sink: tuple[Any, ...] | None = None  # see _step_compiled
 
     # ------------------------------------------------------------------ state
+    @property
+    def _side_slip_per_rho(self) -> float:
+        """Last cycle's largest side slip per m/s of rho (a slot of the scalar state)."""
+        return float(self._scalars[2])
+
+    @_side_slip_per_rho.setter
+    def _side_slip_per_rho(self, value: float) -> None:
+        self._scalars[2] = value
+
+    @property
+    def _hold_wheels(self) -> bool:
+        """The wheels are held where they stand (a slot of the scalar state)."""
+        return bool(self._scalars[3] != 0.0)
+
+    @_hold_wheels.setter
+    def _hold_wheels(self, value: bool) -> None:
+        self._scalars[3] = 1.0 if value else 0.0
+
     @property
     def _p(self) -> FloatArray:
         """The commanded (phi, theta) (a view of the state)."""
@@ -384,7 +495,9 @@ class BaseController:
         self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float
     ) -> CycleCommand:
         """The cycle on the compiled backend: with the compiled PPF one kernel call
-        (`compiled.cycle_k`) from the inputs to the output; with any other controller its
+        (`compiled.service_cycle_k`, the same kernel as the service's, its measured motion,
+        odometry and agreement row thrown away: one kernel to compile) from the inputs to
+        the output; with any other controller its
         step here, then `compiled.cycle_tail_k`. The inputs are checked in the kernel
         (float64 arrays of the right shape and a float dt come in as they are; anything
         else is checked and converted first); a refused input is checked again the numpy
@@ -410,29 +523,31 @@ class BaseController:
         ctl: Any = self.controller
         if type(ctl) is not k.CompiledPpfController:
             return self._step_other_compiled(mode, target, steer_measured, dt)
-        lay = self._cycle.ppf_layout
-        out = np.empty(lay.size)
-        code = k.cycle_k(
+        sink = self._sink
+        if sink is None:  # the measured motion, odometry and agreement row nobody reads
+            z = np.zeros(meas.shape[0])
+            sink = self._sink = (z, np.zeros(5), np.zeros((1, 4)), np.zeros(2, dtype=np.int64))
+        code, out = k.service_cycle_k(
             mode,
             a0,
             a1,
             a2,
             meas,
+            sink[0],
+            sink[0],
             dt,
-            self.rho_law.rho,
-            self.rho_law.rate,
-            self._side_slip_per_rho,
-            self._hold_wheels,
+            0.0,
+            self._scalars,
             self._state,
             self._cycle.axes,
             self._cycle.consts,
             *ctl.kernel_args,
-            out,
+            *sink[1:],
         )
-        if code != k.CYCLE_OK:
+        if code != k.CYCLE_OK and code < k.FLAG_GUARD:
             self._checked(mode, target, steer_measured, dt)  # raises, naming the input
             raise RuntimeError(f"compiled cycle refused inputs the checks pass (code {code})")
-        return self._command(out, lay)
+        return self._command(out, self._cycle.ppf_layout)
 
     def _step_other_compiled(
         self, mode: int, target: ArrayLike, steer_measured: ArrayLike, dt: float
@@ -649,6 +764,38 @@ class BaseController:
             limited=limited,
         )
 
+    def service_kernel(
+        self, odometry: FloatArray, window: FloatArray, head: Any
+    ) -> tuple[Any, tuple[Any, ...], Any] | None:
+        """The service's one-call cycle (compiled backend with the compiled PPF; else None):
+        (kernel, args, layout) for `compiled.service_cycle_k`, which is called as
+        ``code, out = kernel(mode, a0, a1, a2, steer, steer_rate, drive_rate, dt,
+        odometry_dt, *args)`` (out: a new array (layout.size + M + 7,) every cycle):
+        the controller's cycle (`step`/`step_icm`, the state here updated in place), the
+        measured motion, the odometry on `odometry` (5,) and one row of the agreement
+        `window` (W, 4) with its `head` (2,) int64. A trusted path for a caller that builds
+        its inputs itself (float64 arrays of shape (M,), float dt; the kernel still refuses
+        a non-finite one with its BAD_ code, nothing changed); the output's command is
+        `CompiledCycleCommand.for_layout(layout)`, a guard restart `count_guard_restart()`."""
+        ctl: Any = self.controller
+        if not self._compiled or type(ctl) is not _kernels().CompiledPpfController:
+            return None
+        args = (
+            self._scalars,
+            self._state,
+            self._cycle.axes,
+            self._cycle.consts,
+            *ctl.kernel_args,
+            odometry,
+            window,
+            head,
+        )
+        return _kernels().service_cycle_k, args, self._cycle.ppf_layout
+
+    def count_guard_restart(self) -> None:
+        """A compiled service cycle's guard restarted the descent (a non-finite result)."""
+        self._count_restart("not finite")
+
     def slip_residual(
         self, steer: ArrayLike, steer_rate: ArrayLike, drive_rate: ArrayLike
     ) -> float:
@@ -674,6 +821,7 @@ class BaseController:
 __all__ = [
     "ICM_CONSISTENCY_TOLERANCE",
     "BaseController",
+    "CompiledCycleCommand",
     "CycleCommand",
     "icm_from_steer_angles",
 ]
