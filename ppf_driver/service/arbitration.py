@@ -348,6 +348,9 @@ class Arbiter:
         self._info = _RateLimit(self.config.log_interval_s)
         self._driver: tuple[str, str] | None = None
         self._accepted: Decision | None = None  # the last ACCEPTED decision
+        # The last offer, if it was accepted: (encoding, source, its input's state, its
+        # counts, the input's timeout); None after any other offer (see offer's first lines).
+        self._repeat: tuple[CommandEncoding, str, _InputState, _SourceCount, float] | None = None
         self._takeovers = 0
 
     # -------------------------------------------------------------------------------- core
@@ -358,6 +361,20 @@ class Arbiter:
 
     def offer(self, encoding: CommandEncoding, source: str, now: float) -> Decision:
         """Decide whether a command of `encoding` from `source`, arriving at `now`, drives."""
+        repeat = self._repeat
+        if repeat is not None and repeat[0] is encoding and repeat[1] == source:
+            # The sender of the last offer, which was accepted, and no offer since: it still
+            # holds its input; while that input is active it is still the winner (the other
+            # inputs cannot have become active without an offer, only gone silent), so the
+            # full rules below give ACCEPTED again, with these counts.
+            st, count = repeat[2], repeat[3]
+            if now - st.last_seen <= repeat[4]:
+                count.accepted += 1
+                count.last_seen = max(count.last_seen, now)
+                st.last_seen = max(st.last_seen, now)
+                assert self._accepted is not None
+                return self._accepted
+        self._repeat = None
         inp = self.config.input_for(encoding, source)
         st = self._state[inp.name]
         count = self._count(inp.name, source)
@@ -378,6 +395,7 @@ class Arbiter:
                 Verdict.OVERRIDDEN, inp.name, source, winner, self._state[winner].holder
             )
         count.accepted += 1
+        self._repeat = (encoding, source, st, count, inp.timeout_s)
         last = self._accepted
         if last is not None and last.input == inp.name and last.source == source:
             return last  # the same answer as the last time (immutable, so shared)

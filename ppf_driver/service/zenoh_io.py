@@ -36,6 +36,7 @@ Keys (prefix ``ppf`` by default, see ZenohKeys):
 from __future__ import annotations
 
 import logging
+import math
 import re
 import threading
 import time
@@ -50,8 +51,10 @@ import zenoh
 from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import (
+    _SCAN_JSON,
     ANONYMOUS_ESTOP,
     MAX_JSON_BYTES,
+    MAX_SOURCE_CHARS,
     CommandEncoding,
     EstopCommand,
     ResetCommand,
@@ -94,6 +97,7 @@ INPUT_CAPS = {
     "status query": MAX_JSON_BYTES,
 }
 _JSON_TWIST_CAP = INPUT_CAPS["cmd_vel"]
+_JSON = CommandEncoding.JSON.value  # the source of a JSON command that names none
 
 #: E-stop events kept per cycle (per source the newest engage and the newest release).
 _MAX_ESTOP_SOURCES = 32
@@ -376,7 +380,6 @@ class ZenohIO:
         self._background = background_publish
         self._twist_screen = twist_screen
         self._arbiter = arbiter
-        self._arb_lock = threading.Lock()  # offer + slot put in arrival order
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -393,6 +396,8 @@ class ZenohIO:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
+        # The counters below, and the arbiter's offer with the slot put after it (so that
+        # commands enter the slot in arrival order): one lock, taken once per command.
         self._lock = threading.Lock()
         self._received: dict[str, int] = {e.value: 0 for e in CommandEncoding} | {
             "estop": 0,
@@ -535,34 +540,34 @@ class ZenohIO:
         return sample.payload.to_bytes()
 
     def _put_twist(self, command: TwistCommand, sender: str | None = None) -> None:
-        """sender: the rmw GID (hex) if known; else the command's own source names it."""
+        """Screen, count, arbitrate and store one decoded command (its arrival time is taken
+        under the lock, so the slot sees commands in arrival order). sender: the rmw GID (hex)
+        if known; else the command's own source names it."""
         encoding = command.encoding
+        screen = self._twist_screen
+        rejection = screen(command) if screen is not None else None
         with self._lock:
             self._received[encoding._value_] += 1  # .value: a Python-level property
-        rejection = self._twist_screen(command) if self._twist_screen is not None else None
-        if rejection is not None:
-            self._rejects.add(*rejection)
-            self._inputs_pending = True
-            return
-        if self._arbiter is None:
-            self._put_accepted((command, self._clock()))
-            return
-        with self._arb_lock:
-            now = self._clock()
-            source = sender if sender is not None else command.source
-            if self._arbiter.offer(encoding, source, now).accepted:
-                self._put_accepted((command, now))
-
-    def _put_accepted(self, event: tuple[TwistCommand, float]) -> None:
-        command = event[0]
-        if not (command.vx or command.vy or command.wz):
-            self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
-        self._twist.put(event)
+            if rejection is None:
+                now = self._clock()
+                arbiter = self._arbiter
+                source = sender if sender is not None else command.source
+                if arbiter is None or arbiter.offer(encoding, source, now).accepted:
+                    event = (command, now)
+                    if not (command.vx or command.vy or command.wz):
+                        self._zero.put(event)  # the re-arm gate must see it, even if replaced
+                    self._twist.put(event)
+                    self._inputs_pending = True
+                return
+        self._rejects.add(*rejection)
         self._inputs_pending = True
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
-        # _guard and _payload written out: a twist arrives every 50 ms or so, on a thread whose
-        # caches are cold by then, where every call layer costs (the same checks, in order)
+        # _guard, _payload and the decoder's usual case written out: a twist arrives every
+        # 50 ms or so, on a thread whose caches are cold by then, where every call layer costs
+        # (the same checks, in order). The usual message, a JSON object of three finite floats
+        # with at most a valid source and a float stamp, is read here; anything else goes to
+        # twist_from_json, which raises what it always raised.
         try:
             payload = sample.payload
             size = len(payload)
@@ -570,7 +575,34 @@ class ZenohIO:
                 with self._lock:
                     self._oversize["cmd_vel"] += 1
                 check_size(size, _JSON_TWIST_CAP, "cmd_vel")
-            self._put_twist(twist_from_json(payload.to_bytes()))
+            raw = payload.to_bytes()
+            command = None
+            try:
+                text = raw.decode("utf-8")
+                obj, end = _SCAN_JSON(text, 0)
+            except Exception:  # not the usual case: the decoder says what is wrong
+                obj, end = None, -1
+            if type(obj) is dict and end == len(text):
+                vx, vy, wz = obj.get("vx"), obj.get("vy"), obj.get("wz")
+                source, stamp = obj.get("source", _JSON), obj.get("stamp")
+                isfinite = math.isfinite
+                if (
+                    type(vx) is float
+                    and type(vy) is float
+                    and type(wz) is float
+                    and isfinite(vx)
+                    and isfinite(vy)
+                    and isfinite(wz)
+                    and type(source) is str
+                    and 0 < len(source) <= MAX_SOURCE_CHARS
+                    and source.isprintable()
+                    and (
+                        (type(stamp) is float and isfinite(stamp))
+                        or (stamp is None and "stamp" not in obj)
+                    )
+                ):
+                    command = TwistCommand(vx, vy, wz, CommandEncoding.JSON, source, stamp)
+            self._put_twist(command if command is not None else twist_from_json(raw))
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
             self._inputs_pending = True
@@ -673,14 +705,14 @@ class ZenohIO:
         """The arbiter's state (JSON-ready): active input and source, counts per source."""
         if self._arbiter is None:
             return {"enabled": False}
-        with self._arb_lock:
+        with self._lock:
             return self._arbiter.snapshot(self._clock())
 
     def arbitration_active(self) -> dict[str, str] | None:
         """{"input", "source"} of the sender that drives now, None if none (or no arbiter)."""
         if self._arbiter is None:
             return None
-        with self._arb_lock:
+        with self._lock:
             active = self._arbiter.active(self._clock())
         return None if active is None else {"input": active[0], "source": active[1]}
 

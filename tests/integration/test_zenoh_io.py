@@ -19,13 +19,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ppf_driver.errors import ConfigError, PpfError, ZenohError
+from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import (
     CommandEncoding,
     EstopCommand,
     OdomMessage,
     TwistCommand,
+    twist_from_json,
     twist_to_cdr,
 )
 from ppf_driver.service.command_filter import (
@@ -33,6 +34,7 @@ from ppf_driver.service.command_filter import (
     CommandState,
     FilterConfig,
     RejectReason,
+    reason_for,
     screen_twist,
 )
 from ppf_driver.service.ros_messages import OdometrySample
@@ -284,6 +286,59 @@ def test_estop_stops_and_holds_until_released(service: ZenohIO, client: PpfClien
         "motion after the release",
         lambda: client.send_twist(0.4, 0.0, 0.0),
     )
+
+
+#: JSON twists the callback reads itself (the usual case) and ones it leaves to the decoder.
+JSON_TWISTS = [
+    b'{"vx":0.25,"vy":-0.5,"wz":0.125}',
+    b'{"vx":0.25,"vy":-0.5,"wz":0.125,"source":"teleop","stamp":12.5}',
+    b'{"vx":0.25,"vy":-0.5,"wz":0.125,"stamp":null}',
+    b'{"vx":1,"vy":0,"wz":0.5,"source":"ints"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":""}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"tab\\there"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"' + b"s" * 65 + b'"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"\\u00e9t\\u00e9"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":7}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"stamp":Infinity}',
+    b'{"vx":-Infinity,"vy":0.0,"wz":0.0}',
+    b'{"vx":0.1,"vy":0.0,"wz":true}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0} ',
+    b' {"vx":0.1,"vy":0.0,"wz":0.0}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0}x',
+    b"[0.1,0.0,0.0]",
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"vx":0.2}',
+    b'{"vx":1e999,"vy":0.0,"wz":0.0}',
+    b'\xff{"vx":0.1}',
+]
+
+
+def test_every_json_twist_is_read_as_the_decoder_reads_it(
+    service: ZenohIO, client: PpfClient
+) -> None:
+    """The callback's own reading of the usual JSON twist gives the decoder's command, and
+    every other payload the decoder's rejection (reason and count)."""
+    receive_twist(service, lambda: client.send_twist(0.0, 0.0, 0.0))
+    settle(service, lambda v: client.send_twist(v, 0.0, 0.0))
+    for payload in JSON_TWISTS:
+        try:
+            expected: TwistCommand | RejectReason = twist_from_json(payload)
+        except CommandError as err:
+            expected = reason_for(err)
+        failures = service.stats()["decode_failures"]
+        client.put(client.keys.cmd_vel, payload)
+        got: list[Any] = []
+
+        def arrived(failures: int = failures, got: list[Any] = got) -> bool:
+            batch = service.take_inputs()
+            got.extend(r for r, _n, _d in batch.rejections)
+            if batch.twist is not None:
+                got.append(batch.twist[0])
+            return bool(got) or service.stats()["decode_failures"] > failures
+
+        wait_for(arrived, f"the service's answer to {payload!r}")
+        if not got:  # the failure was counted before its rejection was taken
+            got.extend(r for r, _n, _d in service.take_inputs().rejections)
+        assert got == [expected], payload
 
 
 def test_garbage_is_counted_and_never_passed_on(service: ZenohIO, client: PpfClient) -> None:

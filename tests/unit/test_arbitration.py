@@ -358,3 +358,31 @@ def test_any_table_loads_or_is_a_config_error(table: dict[str, object]) -> None:
         return
     for enc in CommandEncoding:
         assert cfg.input_for(enc, "whoever").encoding is enc
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from([JSON, RMW, BRIDGE]),
+            st.sampled_from(["a", "b", "teleop-keyboard"]),
+            st.sampled_from([0.0, 0.01, 0.2, 0.5, 0.51, 1.0]),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_the_repeat_shortcut_decides_as_the_full_rules(
+    offers: list[tuple[CommandEncoding, str, float]],
+) -> None:
+    """offer's shortcut for a repeat of the last accepted sender gives what the full rules
+    give (the twin forgets the shortcut before every offer): verdicts, counts and state."""
+    fast, full = Arbiter(), Arbiter()
+    now = 0.0
+    for encoding, source, dt in offers:
+        now += dt
+        full._repeat = None
+        a, b = fast.offer(encoding, source, now), full.offer(encoding, source, now)
+        assert (a.verdict, a.input, a.source) == (b.verdict, b.input, b.source)
+        assert fast.snapshot(now) == full.snapshot(now)
+        assert fast._state == full._state  # holders, holding periods (ties), last seen
