@@ -267,24 +267,37 @@ def twist_from_cdr(
     """
     if encoding is CommandEncoding.JSON:
         raise ValueError("twist_from_cdr: encoding must be CDR_BRIDGE or CDR_RMW, got JSON")
-    what = f"cmd_vel CDR ({encoding.value})"
-    if len(payload) != CDR_TWIST_BYTES:
-        raise MalformedCommandError(
-            f"{what}: expected {CDR_TWIST_BYTES} bytes, got {len(payload)}: {payload[:16].hex()}"
-        )
-    header = bytes(payload[:4])
-    if header == CDR_LE_HEADER:
+    # the usual case in few operations (a command arrives on a thread with cold caches);
+    # the message names are built only for an error
+    header = payload[:4]
+    if len(payload) == CDR_TWIST_BYTES and header == CDR_LE_HEADER:
         values = _CDR_LE.unpack_from(payload, 4)
-    elif header == CDR_BE_HEADER:
+    elif len(payload) == CDR_TWIST_BYTES and header == CDR_BE_HEADER:
         values = _CDR_BE.unpack_from(payload, 4)
+    elif len(payload) != CDR_TWIST_BYTES:
+        raise MalformedCommandError(
+            f"cmd_vel CDR ({encoding.value}): expected {CDR_TWIST_BYTES} bytes, got "
+            f"{len(payload)}: {payload[:16].hex()}"
+        )
     else:
         raise MalformedCommandError(
-            f"{what}: encapsulation header {header.hex(' ')} is neither CDR_LE (00 01 00 00) "
-            "nor CDR_BE (00 00 00 00)"
+            f"cmd_vel CDR ({encoding.value}): encapsulation header {bytes(header).hex(' ')} is "
+            "neither CDR_LE (00 01 00 00) nor CDR_BE (00 00 00 00)"
         )
-    if not all(math.isfinite(v) for v in values):
-        raise NonFiniteCommandError(f"{what}: values must be finite, got {values!r}")
-    return TwistCommand(values[0], values[1], values[5], encoding, encoding.value, None)
+    vx, vy, vz, ax, ay, wz = values
+    isfinite = math.isfinite
+    if not (
+        isfinite(vx)
+        and isfinite(vy)
+        and isfinite(vz)
+        and isfinite(ax)
+        and isfinite(ay)
+        and isfinite(wz)
+    ):
+        raise NonFiniteCommandError(
+            f"cmd_vel CDR ({encoding.value}): values must be finite, got {values!r}"
+        )
+    return TwistCommand(vx, vy, wz, encoding, encoding._value_, None)
 
 
 _ESTOP_KEYS = frozenset({"stop", "source"})

@@ -165,6 +165,13 @@ class RosEdge:
         Returns None for a sample that is not for this node (counted per RosReject); raises
         MalformedCommandError / NonFiniteCommandError for bytes that do not decode.
         """
+        got = self.command_and_sender(key, payload, attachment)
+        return None if got is None else got[0]
+
+    def command_and_sender(
+        self, key: str, payload: bytes, attachment: bytes | None
+    ) -> tuple[TwistCommand, str] | None:
+        """`command_from_rmw`, and the sender: its publisher GID (hex) from the attachment."""
         chunks = key.split("/")
         domain, type_name, type_hash = chunks[0], chunks[-2], chunks[-1]
         if not domain.isdigit() or (self.domain is not None and domain != str(self.domain)):
@@ -193,8 +200,8 @@ class RosEdge:
             )
             return None
         if ros_type is RosType.TWIST:
-            return twist_from_cdr(payload, CommandEncoding.CDR_RMW)
-        return twist_command_from_stamped(payload, CommandEncoding.CDR_RMW)
+            return twist_from_cdr(payload, CommandEncoding.CDR_RMW), meta.gid.hex()
+        return twist_command_from_stamped(payload, CommandEncoding.CDR_RMW), meta.gid.hex()
 
     def _in_order(self, meta: Attachment) -> bool:
         with self._lock:

@@ -53,6 +53,7 @@ from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import (
     _SCAN_JSON,
     ANONYMOUS_ESTOP,
+    CDR_TWIST_BYTES,
     MAX_JSON_BYTES,
     MAX_SOURCE_CHARS,
     CommandEncoding,
@@ -64,10 +65,10 @@ from ppf_driver.service.codecs import (
     estop_from_payload,
     log_safe,
     reset_from_json,
+    twist_from_cdr,
     twist_from_json,
 )
 from ppf_driver.service.command_filter import CommandFilter, InputBatch, RejectReason, reason_for
-from ppf_driver.service.rmw_attachment import attachment_from_bytes
 from ppf_driver.service.ros_graph import RosSettings
 from ppf_driver.service.ros_io import RosEdge
 from ppf_driver.service.ros_messages import (
@@ -97,6 +98,7 @@ INPUT_CAPS = {
     "status query": MAX_JSON_BYTES,
 }
 _JSON_TWIST_CAP = INPUT_CAPS["cmd_vel"]
+_BRIDGE_TWIST_CAP = INPUT_CAPS["cmd_vel bridge"]
 _JSON = CommandEncoding.JSON.value  # the source of a JSON command that names none
 
 #: E-stop events kept per cycle (per source the newest engage and the newest release).
@@ -317,16 +319,6 @@ class _Publisher(threading.Thread):
 def _wire(message: Message) -> Mapping[str, Any]:
     """The JSON-ready form of a telemetry message (a StateMessage is shaped here)."""
     return message.to_dict() if isinstance(message, StateMessage) else message
-
-
-def _rmw_sender(sample: zenoh.Sample) -> str | None:
-    """The publisher GID (hex) from an rmw_zenoh attachment; None if absent or unreadable."""
-    if sample.attachment is None:
-        return None
-    try:
-        return attachment_from_bytes(sample.attachment.to_bytes()).gid_hex
-    except CommandError:
-        return None
 
 
 StatusProvider = Callable[[], Mapping[str, Any]]
@@ -613,12 +605,28 @@ class ZenohIO:
             self._callback_error = err
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
-        self._guard(
-            "cmd_vel bridge",
-            lambda: self._put_twist(
-                twist_command_from_bridge(self._payload(sample, "cmd_vel bridge"))
-            ),
-        )
+        # written out as _on_json_twist (the same checks as _guard and _payload, in order)
+        try:
+            payload = sample.payload
+            size = len(payload)
+            if size > _BRIDGE_TWIST_CAP:
+                with self._lock:
+                    self._oversize["cmd_vel bridge"] += 1
+                check_size(size, _BRIDGE_TWIST_CAP, "cmd_vel bridge")
+            raw = payload.to_bytes()
+            self._put_twist(
+                twist_from_cdr(raw, CommandEncoding.CDR_BRIDGE)
+                if size == CDR_TWIST_BYTES
+                else twist_command_from_bridge(raw)
+            )
+        except CommandError as err:
+            self._rejects.add(reason_for(err), log_safe(str(err), 200))
+            self._inputs_pending = True
+            with self._lock:
+                self._decode_failures += 1
+        except Exception as err:  # a bug: keep it for check(), never lose it
+            _log.exception("zenoh callback cmd_vel bridge failed")
+            self._callback_error = err
 
     def _on_rmw_twist(self, sample: zenoh.Sample) -> None:
         def handle() -> None:
@@ -626,9 +634,9 @@ class ZenohIO:
             # arbitration knows the sender by the attachment's GID.
             payload = self._payload(sample, "cmd_vel rmw")
             attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-            command = self._ros.command_from_rmw(str(sample.key_expr), payload, attachment)
-            if command is not None:
-                self._put_twist(command, _rmw_sender(sample))
+            got = self._ros.command_and_sender(str(sample.key_expr), payload, attachment)
+            if got is not None:
+                self._put_twist(*got)
 
         self._guard("cmd_vel rmw", handle)
 
