@@ -83,8 +83,8 @@ def chromium_clients(url: str, n: int, ready: mp.Event, stop: mp.Event) -> None:
 
 def jitter_of(service: KinematicService) -> np.ndarray:
     t = service.loop.timing
-    n = min(t._n, t._periods.size)
-    return np.abs(t._periods[:n] - t.period_s)
+    n = min(t._n, len(t._periods))
+    return np.abs(np.frombuffer(t._periods, count=n) - t.period_s)
 
 
 def main() -> int:

@@ -195,6 +195,7 @@ class DriverService:
         self._wall_clock_ns = wall_clock_ns
         self._period = config.service.period_s  # looked up once, used every cycle
         self._telemetry_divisor = config.service.telemetry_divisor
+        self._telemetry_left = self._telemetry_divisor  # cycles to the next telemetry cycle
         self._ros_period = 1.0 / config.zenoh.ros_rate_hz
         self._ros_due = -math.inf
         self.loop = FixedRateLoop(
@@ -230,10 +231,13 @@ class DriverService:
         )
         self._reset_report = ResetReport()
         self._stop_requested = threading.Event()
+        self._stop_asked = False  # the same, for the loop's test each cycle (one attribute)
         self._zero_cycles_left: int | None = None
         self._shutdown_deadline = 0.0
         self._done = threading.Event()
         self._watchdog_every = 1
+        self._watchdog_on = False  # a notify socket: the loop feeds the watchdog (start())
+        self._reset_started = False  # a reset runs, its end not handled yet (_reset.running)
         self._error: BaseException | None = None
         self._timing_cache: dict[str, Any] | None = None
         self._timing_due = -math.inf
@@ -257,6 +261,7 @@ class DriverService:
             meas = self.driver.measurements()
             self.controller.reset(meas.steer_angle)
             interval = self.notifier.watchdog_interval_s
+            self._watchdog_on = self.notifier.enabled  # (without a socket watchdog() is a no-op)
             if interval is not None:
                 # Feed at least twice per watchdog interval.
                 self._watchdog_every = max(1, int(interval / 2 / self.config.service.period_s))
@@ -283,6 +288,7 @@ class DriverService:
     def request_stop(self) -> None:
         """Graceful stop (SIGTERM): zero command for a few cycles, then `stop()` finishes."""
         self._stop_requested.set()
+        self._stop_asked = True
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the loop has ended (graceful stop done, or an error); True if ended."""
@@ -326,18 +332,23 @@ class DriverService:
 
     # ------------------------------------------------------------------ the cycle
     def _cycle(self, now: float, dt: float) -> None:
-        """One control cycle, as a sequence of small steps (each below)."""
-        self.zenoh.check()
+        """One control cycle, as a sequence of small steps (each below). What happens only
+        when something was handed over (Zenoh inputs, a reset request or its end, a status
+        query, a stop, the ROS and telemetry periods) is behind one test each."""
+        reset_request = self.zenoh.poll(self.filter, now)  # nothing to do: one flag
         meas = self.driver.measurements(now)
-        self._finish_reset(now, meas.steer_angle)
-        command = self._take_command(now)
+        if self._reset_started:
+            self._finish_reset(now, meas.steer_angle)
+        command = self.filter.step(now, self._period)
+        if self.filter.latch.version != self._estop_version:
+            self._persist_estop()
         chain = self.driver.state  # at the start of the cycle (ppf/state.drive_chain)
         decision = decide_target(
             command.twist,
             command.state,
             chain,
-            resetting=self._reset.running,
-            stop_requested=self._begin_shutdown(now),
+            resetting=self._reset_started,
+            stop_requested=self._stop_asked and self._begin_shutdown(now),
             held=self._held_for_fault,
         )
         cycle = self._control(decision, command, meas.steer_angle)
@@ -348,19 +359,18 @@ class DriverService:
             cycle, meas.steer_angle, meas.steer_rate, meas.drive_rate, slip=motion.slip
         )
         self._cycle_count += 1
-        self._publish_ros(now, pose, motion, meas)
-        self._take_reset_request(now, meas, command, decision)
-        self._publish_telemetry(now, cycle, command, meas, motion, pose, chain)
-        self._keep_status(now)
-        self._finish_shutdown(now, motion, cycle)
-
-    def _take_command(self, now: float) -> FilterOutput:
-        """Zenoh inputs into the command filter; its output this cycle (e-stop persisted)."""
-        self.zenoh.feed(self.filter, now)
-        command = self.filter.step(now, self._period)
-        if self.filter.latch.version != self._estop_version:
-            self._persist_estop()
-        return command
+        if now >= self._ros_due:
+            self._publish_ros(now, pose, motion, meas)
+        if reset_request is not None:
+            self._take_reset_request(reset_request, now, meas, command, decision)
+        self._telemetry_left -= 1
+        if self._telemetry_left <= 0:
+            self._telemetry_left = self._telemetry_divisor
+            self._publish_telemetry(now, cycle, command, meas, motion, pose, chain)
+        if self._status_wanted or self._watchdog_on:
+            self._keep_status(now)
+        if self._zero_cycles_left is not None:
+            self._finish_shutdown(now, motion, cycle)
 
     def _begin_shutdown(self, now: float) -> bool:
         """Whether a graceful stop runs (its zero-command cycles start on the first call)."""
@@ -397,9 +407,7 @@ class DriverService:
 
     def _publish_ros(self, now: float, pose: Pose2D, motion: Motion, meas: Any) -> None:
         """odom, tf and joint_states for ROS 2, on a grid of the ROS period (no drift, no
-        burst after a late cycle)."""
-        if now < self._ros_due:
-            return
+        burst after a late cycle); _cycle calls it once the period is due."""
         self._ros_due = max(self._ros_due + self._ros_period, now)
         if not self.zenoh.ros_wanted():
             return  # nobody reads odom, tf nor joint_states: no sample built
@@ -416,12 +424,16 @@ class DriverService:
         )
 
     def _take_reset_request(
-        self, now: float, meas: Any, command: FilterOutput, decision: TargetDecision
+        self,
+        request: tuple[ResetCommand, float],
+        now: float,
+        meas: Any,
+        command: FilterOutput,
+        decision: TargetDecision,
     ) -> None:
-        request = self.zenoh.take_reset()
-        if request is not None:
-            commanded = command.twist if decision.operational else ZERO_TWIST
-            self._request_reset(request, now, moving_speed(self.undercarriage, meas, commanded))
+        """A reset request taken this cycle (ZenohIO.poll), judged on this cycle's motion."""
+        commanded = command.twist if decision.operational else ZERO_TWIST
+        self._request_reset(request, now, moving_speed(self.undercarriage, meas, commanded))
 
     def _publish_telemetry(
         self,
@@ -433,10 +445,8 @@ class DriverService:
         pose: Pose2D,
         chain: DriveChainState,
     ) -> None:
-        """ppf/odom and ppf/state every telemetry_divisor-th cycle, each only for a reader
-        (no message building for nobody)."""
-        if self._cycle_count % self._telemetry_divisor != 0:
-            return
+        """ppf/odom and ppf/state every telemetry_divisor-th cycle (_cycle counts), each only
+        for a reader (no message building for nobody)."""
         if self.zenoh.wanted("odom"):
             self.zenoh.publish_odom(odom_message(now, pose, motion.twist))
         if self.zenoh.wanted("state"):
@@ -478,7 +488,7 @@ class DriverService:
         the systemd watchdog."""
         if self._status_wanted:
             self._refresh_status()
-        if self._cycle_count % self._watchdog_every == 0:
+        if self._watchdog_on and self._cycle_count % self._watchdog_every == 0:
             self.notifier.watchdog()
 
     def _finish_shutdown(self, now: float, motion: Motion, cycle: CycleCommand) -> None:
@@ -516,6 +526,7 @@ class DriverService:
         self.filter.disarm(now, "fault reset")
         self._set_reset_report(ResetState.RUNNING, command, now, "recovering the drives")
         self._reset.start(command)
+        self._reset_started = True
 
     @property
     def resetting(self) -> bool:
@@ -526,6 +537,7 @@ class DriverService:
         finished = self._reset.finished()
         if finished is None:
             return
+        self._reset_started = False
         command, error = finished
         if error is not None and not isinstance(error, PpfError):
             raise PpfError(f"the fault reset failed: {error!r}") from error

@@ -37,7 +37,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from enum import Enum
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -177,9 +177,8 @@ class InputBatch:
     zero: tuple[TwistCommand, float] | None = None
 
 
-@dataclass(frozen=True)
-class FilterOutput:
-    """The filter's answer for one cycle.
+class FilterOutput(NamedTuple):
+    """The filter's answer for one cycle (a named tuple: built every cycle, in one C call).
 
     twist: (3,) target (vx, vy, wz) for the controller this cycle (m/s, m/s, rad/s), ramped.
     requested: (3,) the command in force before the ramp (zero when stale, stopped or none).
@@ -237,6 +236,7 @@ class CommandFilter:
         self._counts: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
         self._accepted = 0
         self._logs: dict[RejectReason, _ReasonLog] = {r: _ReasonLog() for r in RejectReason}
+        self._watch = bool(self.estop_settings.deadman)  # deadman stations to supervise
 
     # ------------------------------------------------------------------------------- inputs
 
@@ -344,12 +344,13 @@ class CommandFilter:
 
     def step(self, now: float, dt: float, inputs: InputBatch | None = None) -> FilterOutput:
         """The target twist for the cycle at `now` (s), ramped over `dt` (s) from the last one."""
-        if not (math.isfinite(dt) and dt > 0):
+        if not 0.0 < dt < math.inf:  # False for NaN too
             raise ValueError(f"CommandFilter.step: dt must be a finite number > 0, got {dt!r}")
         if inputs is not None:
             self.ingest(inputs, now)
         latch = self.latch
-        latch.watch(now)
+        if self._watch:  # (without deadman stations watch() does nothing)
+            latch.watch(now)
         engaged = latch.engaged
         if engaged:
             self._held = None
@@ -377,13 +378,13 @@ class CommandFilter:
             self._requested_key = requested
             self._requested_array = _frozen_array(requested)
         return FilterOutput(
-            twist=self._out_array,
-            requested=self._requested_array,
-            state=state,
-            command_age=age,
-            source=None if held is None else held.source,
-            estop=engaged,
-            clamped=bool(held is not None and held.clamped and state is CommandState.ACTIVE),
+            self._out_array,
+            self._requested_array,
+            state,
+            age,
+            None if held is None else held.source,
+            engaged,
+            held is not None and held.clamped and state is CommandState.ACTIVE,
         )
 
     # ------------------------------------------------------------------------------ counters

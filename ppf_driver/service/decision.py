@@ -19,7 +19,7 @@ the filter's ramped twist (`limit_speed`), so that the stop follows the filter's
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,10 +54,10 @@ class SetPoints(enum.Enum):
     NONE = "none"  # nothing: a fault reset's thread holds the drive chain
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class TargetDecision:
+class TargetDecision(NamedTuple):
     """target (3,) twist (m/s, m/s, rad/s) for the controller; `limit_speed`: bound the
-    controller's rho by the filter's twist (a stopping command state)."""
+    controller's rho by the filter's twist (a stopping command state). A named tuple: built
+    every cycle, in one C call."""
 
     target: FloatArray
     action: ControllerAction
@@ -86,16 +86,16 @@ def decide_target(
     limit = command_state is CommandState.ESTOP or command_state is CommandState.STALE
     if operational:
         return TargetDecision(
-            target=ZERO_TWIST if stop_requested else twist,
-            action=ControllerAction.RESUME if held else ControllerAction.RUN,
-            setpoints=SetPoints.COMMAND,
-            limit_speed=limit,
+            ZERO_TWIST if stop_requested else twist,
+            ControllerAction.RESUME if held else ControllerAction.RUN,
+            SetPoints.COMMAND,
+            limit,
         )
     return TargetDecision(
-        target=ZERO_TWIST,
-        action=ControllerAction.HELD if held else ControllerAction.HOLD,
-        setpoints=SetPoints.NONE if resetting else SetPoints.QUICK_STOP,
-        limit_speed=limit,
+        ZERO_TWIST,
+        ControllerAction.HELD if held else ControllerAction.HOLD,
+        SetPoints.NONE if resetting else SetPoints.QUICK_STOP,
+        limit,
     )
 
 

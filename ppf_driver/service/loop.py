@@ -41,6 +41,7 @@ class FixedRateLoop:
         self._on_error = on_error
         self._clock = clock
         self._stop = threading.Event()
+        self._stopping = False  # what the loop tests each cycle (Event.is_set is Python code)
         # Held while the loop runs; stop() releases it, which ends the loop's sleep at once.
         # (Lock.acquire with a timeout is one C call; Event.wait is a Condition in Python, a
         # quarter more CPU per sleep.)
@@ -56,6 +57,7 @@ class FixedRateLoop:
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
+        self._stopping = True
         self._stop.set()
         with self._wake_lock:
             if self._wake.locked():
@@ -91,16 +93,17 @@ class FixedRateLoop:
     # -------------------------------------------------------------- the thread
     def _run(self) -> None:
         period = self.period_s
-        due = self._clock()
+        clock, wake = self._clock, self._wake.acquire
+        due = clock()
         last = due - period
         try:
-            while not self._stop.is_set():
-                now = self._clock()
+            while not self._stopping:
+                now = clock()
                 if now < due:
                     # Sleep to the absolute deadline; stop() releases the lock at once.
-                    if self._wake.acquire(timeout=due - now) or self._stop.is_set():
+                    if wake(timeout=due - now) or self._stopping:
                         break
-                    now = self._clock()
+                    now = clock()
                 late = now - due
                 if late > period:
                     skipped = int(late // period)
@@ -109,11 +112,10 @@ class FixedRateLoop:
                     log.warning(
                         "control loop woke %.1f ms late: %d deadline(s) missed", late * 1e3, skipped
                     )
-                self._cycle(now, now - last)
+                self._cycle(now, now - last)  # (looked up each time: benchmarks wrap it)
                 last = now
-                done = self._clock()
                 due += period
-                self.timing.record(now, done, due)
+                self.timing.record(now, clock(), due)
         except BaseException as err:
             self._error = err
             log.exception("control loop stopped by an exception")

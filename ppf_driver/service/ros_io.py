@@ -80,6 +80,8 @@ class RosEdge:
         self.joint_names = settings.joints(num_wheels)
         self._encoder = RosEncoder(settings.odom_frame, settings.base_frame, self.joint_names)
         self._wall_ns = wall_clock_ns
+        #: called by the publisher thread after it stored a failure (ZenohIO's attention)
+        self.on_error: Callable[[], None] | None = None
         cmd = "/" + cmd_vel_topic.strip("/")
         self.subscriptions = (RosTopic(cmd, RosType.TWIST), RosTopic(cmd, RosType.TWIST_STAMPED))
         self.odom = RosTopic(settings.topic("odom"), RosType.ODOMETRY)
@@ -128,7 +130,7 @@ class RosEdge:
                 )
                 output.on_matching(which, pub.matching_status)
             outputs.append(output)
-        self._thread = _RosPublisher(outputs, self._encode, self._wall_ns)
+        self._thread = _RosPublisher(outputs, self._encode, self._wall_ns, self.on_error)
         self._thread.start()
 
     def close(self) -> None:
@@ -286,8 +288,10 @@ class _RosPublisher(threading.Thread):
         outputs: list[_Output],
         encode: Callable[[RosTopic, OdometrySample], bytes],
         wall_ns: Callable[[], int],
+        on_error: Callable[[], None] | None = None,
     ) -> None:
         super().__init__(name="ppf-ros-pub", daemon=True)
+        self._on_error = on_error
         self.outputs = outputs
         self._encode = encode
         self._wall_ns = wall_ns
@@ -341,3 +345,5 @@ class _RosPublisher(threading.Thread):
         except BaseException as err:  # stored; ZenohIO.check() re-raises it
             self.error = err
             _log.exception("ROS publisher thread failed")
+            if self._on_error is not None:
+                self._on_error()

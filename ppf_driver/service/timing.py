@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +46,9 @@ class TimingSummary:
 
 
 class LoopTiming:
-    """Keeps the last `window` periods and work times in ring buffers (no allocation per cycle).
+    """Keeps the last `window` periods and work times in ring buffers (no allocation per cycle;
+    array.array: a store is one C call, a numpy item store costs several; the summary reads
+    them as numpy arrays without a copy).
 
     A cycle whose work ends after its next deadline is an overrun; a wake-up later than one full
     period after its deadline is a missed deadline (the loop then re-anchors, skipping cycles
@@ -56,8 +59,9 @@ class LoopTiming:
         if not period_s > 0:
             raise ValueError(f"period_s: must be > 0, got {period_s!r}")
         self.period_s = float(period_s)
-        self._periods = np.zeros(window)
-        self._work = np.zeros(window)
+        self._periods = array("d", bytes(8 * window))
+        self._work = array("d", bytes(8 * window))
+        self._window = window
         self._n = 0
         self._last_wake: float | None = None
         self.cycles = 0
@@ -66,9 +70,10 @@ class LoopTiming:
 
     def record(self, wake: float, done: float, next_deadline: float) -> None:
         """Record one cycle: when it woke, when its work was done, and its next deadline."""
-        i = self._n % self._periods.size
-        if self._last_wake is not None:
-            self._periods[i] = wake - self._last_wake
+        last = self._last_wake
+        if last is not None:
+            i = self._n % self._window
+            self._periods[i] = wake - last
             self._work[i] = done - wake
             self._n += 1
         self._last_wake = wake
@@ -80,11 +85,11 @@ class LoopTiming:
         self.missed_deadlines += count
 
     def summary(self) -> TimingSummary:
-        n = min(self._n, self._periods.size)
+        n = min(self._n, self._window)
         if n == 0:
             return TimingSummary(self.cycles, self.overruns, self.missed_deadlines, *([0.0] * 6))
-        jitter = np.abs(self._periods[:n] - self.period_s)
-        work = self._work[:n]
+        jitter = np.abs(np.frombuffer(self._periods, count=n) - self.period_s)
+        work = np.frombuffer(self._work, count=n).copy()  # (the loop goes on writing)
         j50, j99 = quantiles(jitter, (0.50, 0.99))
         w50, w99 = quantiles(work, (0.50, 0.99))
         return TimingSummary(

@@ -274,10 +274,16 @@ Message = StateMessage | Mapping[str, Any]
 
 
 class _Publisher(threading.Thread):
-    """Background telemetry publisher: latest-wins slot per key, JSON encoding, put()."""
+    """Background telemetry publisher: latest-wins slot per key, JSON encoding, put().
+    on_error: called (in this thread) after a failure was stored in `error`."""
 
-    def __init__(self, publishers: Mapping[str, zenoh.Publisher]) -> None:
+    def __init__(
+        self,
+        publishers: Mapping[str, zenoh.Publisher],
+        on_error: Callable[[], None] | None = None,
+    ) -> None:
         super().__init__(name="ppf-zenoh-pub", daemon=True)
+        self._on_error = on_error
         self._publishers = dict(publishers)
         self._lock = threading.Lock()
         self._pending: dict[str, Message] = {}
@@ -314,6 +320,8 @@ class _Publisher(threading.Thread):
         except BaseException as err:  # stored and re-raised by ZenohIO.check()
             self.error = err
             _log.exception("telemetry publisher thread failed")
+            if self._on_error is not None:
+                self._on_error()
 
 
 def _wire(message: Message) -> Mapping[str, Any]:
@@ -385,6 +393,11 @@ class ZenohIO:
         # to take, and feed() skips the locks and the batch (a set that races with the clear
         # is seen by the next take).
         self._inputs_pending = False
+        # Set by every callback and publisher thread after it handed something over (an
+        # input, a reset request, an error), cleared by poll(): while it is False the loop's
+        # poll() is one attribute test.
+        self.attention = False
+        self._ros.on_error = self._attend
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
@@ -446,7 +459,7 @@ class ZenohIO:
                 status = pub.matching_status  # a MatchingStatus (the stubs say bool)
                 self._matching[name] = bool(getattr(status, "matching", status))
             if self._background:
-                self._pub_thread = _Publisher(self._publishers)
+                self._pub_thread = _Publisher(self._publishers, on_error=self._attend)
                 self._pub_thread.start()
             self._token = session.liveliness().declare_token(k.alive)
             self._ros.open(session)
@@ -506,6 +519,20 @@ class ZenohIO:
         if self._inputs_pending:
             command_filter.ingest(self.take_inputs(), now)
 
+    def poll(self, command_filter: CommandFilter, now: float) -> tuple[ResetCommand, float] | None:
+        """The loop's one call per cycle: if anything was handed over since the last poll
+        (`attention`), check(), feed() and take_reset() (the reset request is returned);
+        else nothing at all."""
+        if not self.attention:
+            return None
+        self.attention = False  # before the takes: a hand-over racing with them is seen next
+        self.check()
+        self.feed(command_filter, now)
+        return self.take_reset()
+
+    def _attend(self) -> None:
+        self.attention = True
+
     def take_reset(self) -> tuple[ResetCommand, float] | None:
         """The newest valid reset request since the last call (and its arrival time), or None."""
         return self._reset.take()
@@ -515,12 +542,13 @@ class ZenohIO:
             fn()
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = True
+            self._inputs_pending = self.attention = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
+            self.attention = True
 
     def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
         """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
@@ -549,10 +577,10 @@ class ZenohIO:
                     if not (command.vx or command.vy or command.wz):
                         self._zero.put(event)  # the re-arm gate must see it, even if replaced
                     self._twist.put(event)
-                    self._inputs_pending = True
+                    self._inputs_pending = self.attention = True
                 return
         self._rejects.add(*rejection)
-        self._inputs_pending = True
+        self._inputs_pending = self.attention = True
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
         # _guard, _payload and the decoder's usual case written out: a twist arrives every
@@ -597,12 +625,13 @@ class ZenohIO:
             self._put_twist(command if command is not None else twist_from_json(raw))
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = True
+            self._inputs_pending = self.attention = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback cmd_vel failed")
             self._callback_error = err
+            self.attention = True
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         # written out as _on_json_twist (the same checks as _guard and _payload, in order)
@@ -621,12 +650,13 @@ class ZenohIO:
             )
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = True
+            self._inputs_pending = self.attention = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback cmd_vel bridge failed")
             self._callback_error = err
+            self.attention = True
 
     def _on_rmw_twist(self, sample: zenoh.Sample) -> None:
         def handle() -> None:
@@ -658,7 +688,7 @@ class ZenohIO:
         except Exception as err:  # still a stop, whatever failed
             command = EstopCommand(True, ANONYMOUS_ESTOP, f"undecodable ({type(err).__name__})")
         self._estop.put(command, at)
-        self._inputs_pending = True
+        self._inputs_pending = self.attention = True
         with self._lock:
             self._received["estop"] += 1
             if command.failsafe is not None:
@@ -680,8 +710,10 @@ class ZenohIO:
         except Exception as err:
             _log.exception("zenoh callback reset failed")
             self._callback_error = err
+            self.attention = True
             return
         self._reset.put((command, at))
+        self.attention = True
 
     # ---------------------------------------------------------------------------- status
 
