@@ -594,7 +594,7 @@ def test_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
     service.publish_state({"wheels": np.zeros(4)})  # a numpy array is not JSON: a loop bug
     wait_for(lambda: not service._pub_thread.is_alive(), "the publisher thread to fail")  # type: ignore[union-attr]
     with pytest.raises(PpfError, match="publisher"):
-        service.check()
+        service.poll(CommandFilter(), time.monotonic())  # the loop's path: it raised attention
 
 
 def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
@@ -608,7 +608,7 @@ def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
     service.publish_ros(bad)
     wait_for(lambda: service._ros.error is not None, "the ROS publisher thread to fail")
     with pytest.raises(PpfError, match=r"ROS publisher thread failed.*8 names for 6 positions"):
-        service.check()
+        service.poll(CommandFilter(), time.monotonic())  # the loop's path: it raised attention
     reader.undeclare()
 
 
@@ -642,7 +642,39 @@ def test_callback_error_is_not_lost(port: int) -> None:
     ):
         wait_for(lambda: calls[0] > 0, "a callback", lambda: c.send_twist(0.1, 0.0, 0.0))
         with pytest.raises(PpfError, match="clock broke"):
-            io.check()
+            io.poll(CommandFilter(), time.monotonic())  # the loop's path: it raised attention
+
+
+def test_poll_takes_what_the_callbacks_handed_over_and_nothing_else(
+    service: ZenohIO, client: PpfClient
+) -> None:
+    """poll() is the loop's one call: the twist, e-stop and reset of the callbacks reach the
+    filter and the loop; with nothing handed over since the last poll it takes nothing."""
+    f = CommandFilter()
+    wait_for(
+        lambda: (service.poll(f, time.monotonic()), f.accepted)[1] > 0,
+        "a twist through poll",
+        lambda: client.send_twist(0.1, 0.0, 0.0),
+    )
+    settle(service, lambda v: client.send_twist(v, 0.0, 0.0))  # (take_inputs, not poll)
+    service.poll(f, time.monotonic())
+    assert not service.attention
+    accepted = f.accepted
+    assert service.poll(f, time.monotonic()) is None
+    assert f.accepted == accepted
+    got: list[Any] = []
+    wait_for(
+        lambda: got.append(service.poll(f, time.monotonic())) or got[-1] is not None,
+        "a reset request through poll",
+        client.reset,
+    )
+    assert got[-1][0].source == client.source
+    wait_for(
+        lambda: (service.poll(f, time.monotonic()), f.estop)[1],
+        "the e-stop through poll",
+        lambda: client.estop(True),
+    )
+    service.check()
 
 
 def test_session_from_a_json5_file(tmp_path: Any) -> None:
