@@ -161,8 +161,7 @@ def screen_twist(config: FilterConfig, command: TwistCommand) -> tuple[RejectRea
     return None
 
 
-@dataclass(frozen=True)
-class InputBatch:
+class InputBatch(NamedTuple):
     """What the Zenoh edge received since the last cycle (see ZenohIO.take_inputs).
 
     twist: the newest decoded velocity command and its arrival time (s), or None.
@@ -201,8 +200,7 @@ class _ReasonLog:
     suppressed: int = 0
 
 
-@dataclass
-class _Held:
+class _Held(NamedTuple):
     twist: tuple[float, float, float]
     received_at: float
     source: str
@@ -242,26 +240,35 @@ class CommandFilter:
 
     def offer_twist(self, command: TwistCommand, received_at: float) -> RejectReason | None:
         """Validate a velocity command that arrived at `received_at` (s); None if accepted."""
-        values = command.as_tuple()
+        vx, vy, wz = command.vx, command.vy, command.wz
         previous = self._seen(command.source, received_at)
         if self.latch.engaged or received_at < self._released_at:
             return self._reject(
                 RejectReason.DURING_ESTOP,
-                f"{log_safe(command.source)}: {values} arrived while the e-stop was held",
+                f"{log_safe(command.source)}: {(vx, vy, wz)} arrived while the e-stop was held",
                 received_at,
             )
-        rejection = screen_twist(self.config, command)
-        if rejection is not None:
+        # screen_twist's tests, written out (its ratio is limit_ratio's, used below)
+        config = self.config
+        isfinite = math.isfinite
+        finite = isfinite(vx) and isfinite(vy) and isfinite(wz)
+        ratio = math.inf
+        if finite:
+            ratio = max(
+                math.hypot(vx, vy) / config.max_linear_speed, abs(wz) / config.max_angular_speed
+            )
+        if not finite or ratio > 1.0 + config.clamp_margin:
+            rejection = screen_twist(config, command)
+            assert rejection is not None  # the same tests
             return self._reject(*rejection, received_at)
-        gated = self._gate(command, previous, received_at)
-        if gated is not None:
-            return gated
+        if self._disarmed_at is not None:
+            gated = self._gate(command, previous, received_at)
+            if gated is not None:
+                return gated
         if self._held is not None and received_at < self._held.received_at:
             return None  # older than the command in force: latest wins, nothing to do
-        ratio = limit_ratio(self.config, values)
         clamped = ratio > 1.0
-        if clamped:
-            values = (values[0] / ratio, values[1] / ratio, values[2] / ratio)
+        values = (vx / ratio, vy / ratio, wz / ratio) if clamped else (vx, vy, wz)
         self._held = _Held(values, received_at, command.source, clamped)
         self._accepted += 1
         return None

@@ -222,8 +222,11 @@ class RosEdge:
         outputs now, so that the loop builds a sample only for a reader (counted in
         stats()["unread"] when not); True before open(), so that such a submit still runs."""
         thread = self._thread
-        if thread is None or any(o.matching for o in thread.outputs):
+        if thread is None:
             return True
+        for o in thread.outputs:  # (a loop, not any() of a generator: no frame per output)
+            if o.rmw_matching or o.bridge_matching:
+                return True
         self._unread += 1
         return False
 
