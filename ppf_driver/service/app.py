@@ -366,7 +366,10 @@ class DriverService:
         self._telemetry_left -= 1
         if self._telemetry_left <= 0:
             self._telemetry_left = self._telemetry_divisor
-            self._publish_telemetry(now, cycle, command, meas, motion, pose, chain)
+            if self.zenoh.telemetry_read:
+                self._publish_telemetry(now, cycle, command, meas, motion, pose, chain)
+            else:  # no reader of ppf/odom nor ppf/state: counted as two unread messages
+                self.zenoh.telemetry_unread_cycles += 1
         if self._status_wanted or self._watchdog_on:
             self._keep_status(now)
         if self._zero_cycles_left is not None:

@@ -415,6 +415,11 @@ class ZenohIO:
         self._queries = 0
         self._direct_published = {"odom": 0, "state": 0}
         self._unread = {"odom": 0, "state": 0}  # telemetry not built: no subscriber (wanted)
+        # Whether any telemetry publisher has a reader (True when unknown, before open()):
+        # while not, the loop asks no wanted() but counts its telemetry cycles here (both
+        # messages unread, added to stats()["telemetry_unread"]).
+        self.telemetry_read = True
+        self.telemetry_unread_cycles = 0
         self._matching: dict[str, bool] = {}  # per publisher: a subscriber matches (listener)
 
     # -------------------------------------------------------------------------- lifecycle
@@ -458,6 +463,7 @@ class ZenohIO:
                 )
                 status = pub.matching_status  # a MatchingStatus (the stubs say bool)
                 self._matching[name] = bool(getattr(status, "matching", status))
+            self.telemetry_read = any(self._matching.values())
             if self._background:
                 self._pub_thread = _Publisher(self._publishers, on_error=self._attend)
                 self._pub_thread.start()
@@ -734,7 +740,8 @@ class ZenohIO:
             out["telemetry_replaced"] = dict(self._pub_thread.replaced)
         else:
             out["published"] = dict(self._direct_published)
-        out["telemetry_unread"] = dict(self._unread)
+        skipped = self.telemetry_unread_cycles
+        out["telemetry_unread"] = {name: n + skipped for name, n in self._unread.items()}
         out["keys"] = self.keys.as_dict()
         out["ros"] = self._ros.stats()
         if self._session is not None:
@@ -797,6 +804,7 @@ class ZenohIO:
 
     def _on_matching(self, name: str, status: Any) -> None:
         self._matching[name] = bool(getattr(status, "matching", status))
+        self.telemetry_read = any(self._matching.values())
 
     def publish_state(self, message: StateMessage | Mapping[str, Any]) -> None:
         """Publish a ``{prefix}/state`` message: a telemetry.StateMessage (shaped to JSON by
