@@ -174,6 +174,8 @@ class EstopLatch:
 
     def __post_init__(self) -> None:
         self._holders: dict[str, str] = dict(self.restored.holders)
+        #: The stop holds (any holder). An attribute kept with the holders, read every cycle.
+        self.engaged = bool(self._holders)
         self._last_engage = -math.inf
         self._released_at = -math.inf
         self._deadman_seen: dict[str, float] = {}
@@ -214,6 +216,7 @@ class EstopLatch:
         else:
             _log.warning("e-stop also held by %s (%s)", log_safe(source), log_safe(reason, 200))
         self._holders[source] = log_safe(reason, 160)
+        self.engaged = True
         self._engages += 1
         self.version += 1
 
@@ -241,6 +244,7 @@ class EstopLatch:
                 at,
             )
             return False
+        self.engaged = bool(self._holders)
         self.version += 1
         if self._holders:
             _log.warning(
@@ -282,10 +286,6 @@ class EstopLatch:
             log.suppressed += 1
 
     # ------------------------------------------------------------------------------- state
-
-    @property
-    def engaged(self) -> bool:
-        return bool(self._holders)
 
     @property
     def released_at(self) -> float:

@@ -397,6 +397,7 @@ class ZenohIO:
         # input, a reset request, an error), cleared by poll(): while it is False the loop's
         # poll() is one attribute test.
         self.attention = False
+        self._failed = False  # set with attention by every error hand-over: poll() checks
         self._ros.on_error = self._attend
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
@@ -522,8 +523,20 @@ class ZenohIO:
     def feed(self, command_filter: CommandFilter, now: float) -> None:
         """take_inputs() into `command_filter` (shorthand for the loop); nothing to do when
         nothing arrived since the last take (the filter's stale timer runs in its step)."""
-        if self._inputs_pending:
-            command_filter.ingest(self.take_inputs(), now)
+        if self._inputs_pending:  # take_inputs and ingest, in line (the same orders)
+            self._inputs_pending = False
+            # the twist before the e-stop events: an e-stop left for the next cycle is
+            # newer than every twist taken now
+            zero, twist = self._zero.take(), self._twist.take()
+            estop, rejections = self._estop.take(), self._rejects.take()
+            for reason, count, detail in rejections:
+                command_filter.count_rejected(reason, count, detail, now)
+            for command, at in estop:
+                command_filter.offer_estop(command, at)
+            if zero is not None and zero is not twist:
+                command_filter.offer_twist(*zero)
+            if twist is not None:
+                command_filter.offer_twist(*twist)
 
     def poll(self, command_filter: CommandFilter, now: float) -> tuple[ResetCommand, float] | None:
         """The loop's one call per cycle: if anything was handed over since the last poll
@@ -532,12 +545,14 @@ class ZenohIO:
         if not self.attention:
             return None
         self.attention = False  # before the takes: a hand-over racing with them is seen next
-        self.check()
+        if self._failed:
+            self.check()
         self.feed(command_filter, now)
         return self.take_reset()
 
     def _attend(self) -> None:
-        self.attention = True
+        """A publisher thread stored its failure."""
+        self._failed = self.attention = True
 
     def take_reset(self) -> tuple[ResetCommand, float] | None:
         """The newest valid reset request since the last call (and its arrival time), or None."""
@@ -554,7 +569,7 @@ class ZenohIO:
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
-            self.attention = True
+            self._failed = self.attention = True
 
     def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
         """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
@@ -637,7 +652,7 @@ class ZenohIO:
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback cmd_vel failed")
             self._callback_error = err
-            self.attention = True
+            self._failed = self.attention = True
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         # written out as _on_json_twist (the same checks as _guard and _payload, in order)
@@ -662,7 +677,7 @@ class ZenohIO:
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback cmd_vel bridge failed")
             self._callback_error = err
-            self.attention = True
+            self._failed = self.attention = True
 
     def _on_rmw_twist(self, sample: zenoh.Sample) -> None:
         def handle() -> None:
@@ -716,7 +731,7 @@ class ZenohIO:
         except Exception as err:
             _log.exception("zenoh callback reset failed")
             self._callback_error = err
-            self.attention = True
+            self._failed = self.attention = True
             return
         self._reset.put((command, at))
         self.attention = True
