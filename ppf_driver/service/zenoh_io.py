@@ -616,10 +616,9 @@ class ZenohIO:
                 with self._lock:
                     self._oversize["cmd_vel"] += 1
                 check_size(size, _JSON_TWIST_CAP, "cmd_vel")
-            raw = payload.to_bytes()
             command = None
             try:
-                text = raw.decode("utf-8")
+                text = payload.to_string()  # UTF-8, strict (else the decoder says so)
                 obj, end = _SCAN_JSON(text, 0)
             except Exception:  # not the usual case: the decoder says what is wrong
                 obj, end = None, -1
@@ -643,7 +642,9 @@ class ZenohIO:
                     )
                 ):
                     command = TwistCommand(vx, vy, wz, CommandEncoding.JSON, source, stamp)
-            self._put_twist(command if command is not None else twist_from_json(raw))
+            if command is None:
+                command = twist_from_json(payload.to_bytes())
+            self._put_twist(command)
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
             self._inputs_pending = self.attention = True

@@ -309,6 +309,8 @@ JSON_TWISTS = [
     b'{"vx":0.1,"vy":0.0,"wz":0.0,"vx":0.2}',
     b'{"vx":1e999,"vy":0.0,"wz":0.0}',
     b'\xff{"vx":0.1}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"\xed\xa0\x80"}',  # a surrogate: not UTF-8
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"\xc0\xaf"}',  # an overlong '/': not UTF-8
 ]
 
 
