@@ -290,7 +290,7 @@ class NotifyListener(Worker):
 
 
 def row_stalled_loop(rig: Rig, notify: NotifyListener, stall_s: float | None = None) -> FaultRow:
-    """A cycle blocks (the loop's Zenoh check hangs): the watchdog pings stop, the drives stop
+    """A cycle blocks (the loop's Zenoh poll hangs): the watchdog pings stop, the drives stop
     on their own heartbeat consumer; under systemd, WatchdogSec then kills and restarts the
     service. Here the stall ends instead: the chain is in FAULT (the drives quick-stopped) and
     a reset recovers."""
@@ -299,17 +299,17 @@ def row_stalled_loop(rig: Rig, notify: NotifyListener, stall_s: float | None = N
     entered = threading.Event()
     release = threading.Event()
     stalled_at: list[float] = []
-    original = rig.service.zenoh.check
+    original = rig.service.zenoh.poll
 
-    def stalling_check() -> None:
+    def stalling_poll(*args: Any) -> Any:  # ZenohIO.poll: the loop's one Zenoh call a cycle
         if not release.is_set():
             stalled_at.append(time.monotonic())
             entered.set()
             release.wait(DEADLINE)
-        original()
+        return original(*args)
 
     def inject() -> None:
-        rig.service.zenoh.check = stalling_check  # type: ignore[method-assign]
+        rig.service.zenoh.poll = stalling_poll  # type: ignore[method-assign, assignment]
         entered.wait(5.0)
 
     m = drive_and_inject(rig, inject, "the stalled loop")
@@ -319,7 +319,7 @@ def row_stalled_loop(rig: Rig, notify: NotifyListener, stall_s: float | None = N
     pings_during = notify.pings(after=t_stall, before=t_release)
     pings_before = notify.pings(before=t_stall)
     release.set()
-    rig.service.zenoh.check = original  # type: ignore[method-assign]
+    rig.service.zenoh.poll = original  # type: ignore[method-assign]
     losses = rig.sim.heartbeat_losses()
     wait_for(lambda: bool(notify.pings(after=t_release)), "watchdog pings after the stall")
     held = chain(rig)
