@@ -37,7 +37,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from enum import Enum
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -161,8 +161,7 @@ def screen_twist(config: FilterConfig, command: TwistCommand) -> tuple[RejectRea
     return None
 
 
-@dataclass(frozen=True)
-class InputBatch:
+class InputBatch(NamedTuple):
     """What the Zenoh edge received since the last cycle (see ZenohIO.take_inputs).
 
     twist: the newest decoded velocity command and its arrival time (s), or None.
@@ -177,9 +176,8 @@ class InputBatch:
     zero: tuple[TwistCommand, float] | None = None
 
 
-@dataclass(frozen=True)
-class FilterOutput:
-    """The filter's answer for one cycle.
+class FilterOutput(NamedTuple):
+    """The filter's answer for one cycle (a named tuple: built every cycle, in one C call).
 
     twist: (3,) target (vx, vy, wz) for the controller this cycle (m/s, m/s, rad/s), ramped.
     requested: (3,) the command in force before the ramp (zero when stale, stopped or none).
@@ -202,8 +200,7 @@ class _ReasonLog:
     suppressed: int = 0
 
 
-@dataclass
-class _Held:
+class _Held(NamedTuple):
     twist: tuple[float, float, float]
     received_at: float
     source: str
@@ -237,31 +234,41 @@ class CommandFilter:
         self._counts: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
         self._accepted = 0
         self._logs: dict[RejectReason, _ReasonLog] = {r: _ReasonLog() for r in RejectReason}
+        self._watch = bool(self.estop_settings.deadman)  # deadman stations to supervise
 
     # ------------------------------------------------------------------------------- inputs
 
     def offer_twist(self, command: TwistCommand, received_at: float) -> RejectReason | None:
         """Validate a velocity command that arrived at `received_at` (s); None if accepted."""
-        values = command.as_tuple()
+        vx, vy, wz = command.vx, command.vy, command.wz
         previous = self._seen(command.source, received_at)
         if self.latch.engaged or received_at < self._released_at:
             return self._reject(
                 RejectReason.DURING_ESTOP,
-                f"{log_safe(command.source)}: {values} arrived while the e-stop was held",
+                f"{log_safe(command.source)}: {(vx, vy, wz)} arrived while the e-stop was held",
                 received_at,
             )
-        rejection = screen_twist(self.config, command)
-        if rejection is not None:
+        # screen_twist's tests, written out (its ratio is limit_ratio's, used below)
+        config = self.config
+        isfinite = math.isfinite
+        finite = isfinite(vx) and isfinite(vy) and isfinite(wz)
+        ratio = math.inf
+        if finite:
+            ratio = max(
+                math.hypot(vx, vy) / config.max_linear_speed, abs(wz) / config.max_angular_speed
+            )
+        if not finite or ratio > 1.0 + config.clamp_margin:
+            rejection = screen_twist(config, command)
+            assert rejection is not None  # the same tests
             return self._reject(*rejection, received_at)
-        gated = self._gate(command, previous, received_at)
-        if gated is not None:
-            return gated
+        if self._disarmed_at is not None:
+            gated = self._gate(command, previous, received_at)
+            if gated is not None:
+                return gated
         if self._held is not None and received_at < self._held.received_at:
             return None  # older than the command in force: latest wins, nothing to do
-        ratio = limit_ratio(self.config, values)
         clamped = ratio > 1.0
-        if clamped:
-            values = (values[0] / ratio, values[1] / ratio, values[2] / ratio)
+        values = (vx / ratio, vy / ratio, wz / ratio) if clamped else (vx, vy, wz)
         self._held = _Held(values, received_at, command.source, clamped)
         self._accepted += 1
         return None
@@ -344,12 +351,13 @@ class CommandFilter:
 
     def step(self, now: float, dt: float, inputs: InputBatch | None = None) -> FilterOutput:
         """The target twist for the cycle at `now` (s), ramped over `dt` (s) from the last one."""
-        if not (math.isfinite(dt) and dt > 0):
+        if not 0.0 < dt < math.inf:  # False for NaN too
             raise ValueError(f"CommandFilter.step: dt must be a finite number > 0, got {dt!r}")
         if inputs is not None:
             self.ingest(inputs, now)
         latch = self.latch
-        latch.watch(now)
+        if self._watch:  # (without deadman stations watch() does nothing)
+            latch.watch(now)
         engaged = latch.engaged
         if engaged:
             self._held = None
@@ -377,13 +385,13 @@ class CommandFilter:
             self._requested_key = requested
             self._requested_array = _frozen_array(requested)
         return FilterOutput(
-            twist=self._out_array,
-            requested=self._requested_array,
-            state=state,
-            command_age=age,
-            source=None if held is None else held.source,
-            estop=engaged,
-            clamped=bool(held is not None and held.clamped and state is CommandState.ACTIVE),
+            self._out_array,
+            self._requested_array,
+            state,
+            age,
+            None if held is None else held.source,
+            engaged,
+            held is not None and held.clamped and state is CommandState.ACTIVE,
         )
 
     # ------------------------------------------------------------------------------ counters

@@ -80,6 +80,8 @@ class RosEdge:
         self.joint_names = settings.joints(num_wheels)
         self._encoder = RosEncoder(settings.odom_frame, settings.base_frame, self.joint_names)
         self._wall_ns = wall_clock_ns
+        #: called by the publisher thread after it stored a failure (ZenohIO's attention)
+        self.on_error: Callable[[], None] | None = None
         cmd = "/" + cmd_vel_topic.strip("/")
         self.subscriptions = (RosTopic(cmd, RosType.TWIST), RosTopic(cmd, RosType.TWIST_STAMPED))
         self.odom = RosTopic(settings.topic("odom"), RosType.ODOMETRY)
@@ -128,7 +130,7 @@ class RosEdge:
                 )
                 output.on_matching(which, pub.matching_status)
             outputs.append(output)
-        self._thread = _RosPublisher(outputs, self._encode, self._wall_ns)
+        self._thread = _RosPublisher(outputs, self._encode, self._wall_ns, self.on_error)
         self._thread.start()
 
     def close(self) -> None:
@@ -165,6 +167,13 @@ class RosEdge:
         Returns None for a sample that is not for this node (counted per RosReject); raises
         MalformedCommandError / NonFiniteCommandError for bytes that do not decode.
         """
+        got = self.command_and_sender(key, payload, attachment)
+        return None if got is None else got[0]
+
+    def command_and_sender(
+        self, key: str, payload: bytes, attachment: bytes | None
+    ) -> tuple[TwistCommand, str] | None:
+        """`command_from_rmw`, and the sender: its publisher GID (hex) from the attachment."""
         chunks = key.split("/")
         domain, type_name, type_hash = chunks[0], chunks[-2], chunks[-1]
         if not domain.isdigit() or (self.domain is not None and domain != str(self.domain)):
@@ -193,8 +202,8 @@ class RosEdge:
             )
             return None
         if ros_type is RosType.TWIST:
-            return twist_from_cdr(payload, CommandEncoding.CDR_RMW)
-        return twist_command_from_stamped(payload, CommandEncoding.CDR_RMW)
+            return twist_from_cdr(payload, CommandEncoding.CDR_RMW), meta.gid.hex()
+        return twist_command_from_stamped(payload, CommandEncoding.CDR_RMW), meta.gid.hex()
 
     def _in_order(self, meta: Attachment) -> bool:
         with self._lock:
@@ -213,8 +222,11 @@ class RosEdge:
         outputs now, so that the loop builds a sample only for a reader (counted in
         stats()["unread"] when not); True before open(), so that such a submit still runs."""
         thread = self._thread
-        if thread is None or any(o.matching for o in thread.outputs):
+        if thread is None:
             return True
+        for o in thread.outputs:  # (a loop, not any() of a generator: no frame per output)
+            if o.rmw_matching or o.bridge_matching:
+                return True
         self._unread += 1
         return False
 
@@ -279,8 +291,10 @@ class _RosPublisher(threading.Thread):
         outputs: list[_Output],
         encode: Callable[[RosTopic, OdometrySample], bytes],
         wall_ns: Callable[[], int],
+        on_error: Callable[[], None] | None = None,
     ) -> None:
         super().__init__(name="ppf-ros-pub", daemon=True)
+        self._on_error = on_error
         self.outputs = outputs
         self._encode = encode
         self._wall_ns = wall_ns
@@ -334,3 +348,5 @@ class _RosPublisher(threading.Thread):
         except BaseException as err:  # stored; ZenohIO.check() re-raises it
             self.error = err
             _log.exception("ROS publisher thread failed")
+            if self._on_error is not None:
+                self._on_error()

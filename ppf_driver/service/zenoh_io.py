@@ -36,6 +36,7 @@ Keys (prefix ``ppf`` by default, see ZenohKeys):
 from __future__ import annotations
 
 import logging
+import math
 import re
 import threading
 import time
@@ -50,8 +51,11 @@ import zenoh
 from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.arbitration import Arbiter
 from ppf_driver.service.codecs import (
+    _SCAN_JSON,
     ANONYMOUS_ESTOP,
+    CDR_TWIST_BYTES,
     MAX_JSON_BYTES,
+    MAX_SOURCE_CHARS,
     CommandEncoding,
     EstopCommand,
     ResetCommand,
@@ -61,10 +65,10 @@ from ppf_driver.service.codecs import (
     estop_from_payload,
     log_safe,
     reset_from_json,
+    twist_from_cdr,
     twist_from_json,
 )
 from ppf_driver.service.command_filter import CommandFilter, InputBatch, RejectReason, reason_for
-from ppf_driver.service.rmw_attachment import attachment_from_bytes
 from ppf_driver.service.ros_graph import RosSettings
 from ppf_driver.service.ros_io import RosEdge
 from ppf_driver.service.ros_messages import (
@@ -94,6 +98,8 @@ INPUT_CAPS = {
     "status query": MAX_JSON_BYTES,
 }
 _JSON_TWIST_CAP = INPUT_CAPS["cmd_vel"]
+_BRIDGE_TWIST_CAP = INPUT_CAPS["cmd_vel bridge"]
+_JSON = CommandEncoding.JSON.value  # the source of a JSON command that names none
 
 #: E-stop events kept per cycle (per source the newest engage and the newest release).
 _MAX_ESTOP_SOURCES = 32
@@ -268,10 +274,16 @@ Message = StateMessage | Mapping[str, Any]
 
 
 class _Publisher(threading.Thread):
-    """Background telemetry publisher: latest-wins slot per key, JSON encoding, put()."""
+    """Background telemetry publisher: latest-wins slot per key, JSON encoding, put().
+    on_error: called (in this thread) after a failure was stored in `error`."""
 
-    def __init__(self, publishers: Mapping[str, zenoh.Publisher]) -> None:
+    def __init__(
+        self,
+        publishers: Mapping[str, zenoh.Publisher],
+        on_error: Callable[[], None] | None = None,
+    ) -> None:
         super().__init__(name="ppf-zenoh-pub", daemon=True)
+        self._on_error = on_error
         self._publishers = dict(publishers)
         self._lock = threading.Lock()
         self._pending: dict[str, Message] = {}
@@ -308,21 +320,13 @@ class _Publisher(threading.Thread):
         except BaseException as err:  # stored and re-raised by ZenohIO.check()
             self.error = err
             _log.exception("telemetry publisher thread failed")
+            if self._on_error is not None:
+                self._on_error()
 
 
 def _wire(message: Message) -> Mapping[str, Any]:
     """The JSON-ready form of a telemetry message (a StateMessage is shaped here)."""
     return message.to_dict() if isinstance(message, StateMessage) else message
-
-
-def _rmw_sender(sample: zenoh.Sample) -> str | None:
-    """The publisher GID (hex) from an rmw_zenoh attachment; None if absent or unreadable."""
-    if sample.attachment is None:
-        return None
-    try:
-        return attachment_from_bytes(sample.attachment.to_bytes()).gid_hex
-    except CommandError:
-        return None
 
 
 StatusProvider = Callable[[], Mapping[str, Any]]
@@ -376,7 +380,6 @@ class ZenohIO:
         self._background = background_publish
         self._twist_screen = twist_screen
         self._arbiter = arbiter
-        self._arb_lock = threading.Lock()  # offer + slot put in arrival order
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._token: zenoh.LivelinessToken | None = None
@@ -390,9 +393,17 @@ class ZenohIO:
         # to take, and feed() skips the locks and the batch (a set that races with the clear
         # is seen by the next take).
         self._inputs_pending = False
+        # Set by every callback and publisher thread after it handed something over (an
+        # input, a reset request, an error), cleared by poll(): while it is False the loop's
+        # poll() is one attribute test.
+        self.attention = False
+        self._failed = False  # set with attention by every error hand-over: poll() checks
+        self._ros.on_error = self._attend
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_thread: _Publisher | None = None
         self._callback_error: BaseException | None = None
+        # The counters below, and the arbiter's offer with the slot put after it (so that
+        # commands enter the slot in arrival order): one lock, taken once per command.
         self._lock = threading.Lock()
         self._received: dict[str, int] = {e.value: 0 for e in CommandEncoding} | {
             "estop": 0,
@@ -405,6 +416,11 @@ class ZenohIO:
         self._queries = 0
         self._direct_published = {"odom": 0, "state": 0}
         self._unread = {"odom": 0, "state": 0}  # telemetry not built: no subscriber (wanted)
+        # Whether any telemetry publisher has a reader (True when unknown, before open()):
+        # while not, the loop asks no wanted() but counts its telemetry cycles here (both
+        # messages unread, added to stats()["telemetry_unread"]).
+        self.telemetry_read = True
+        self.telemetry_unread_cycles = 0
         self._matching: dict[str, bool] = {}  # per publisher: a subscriber matches (listener)
 
     # -------------------------------------------------------------------------- lifecycle
@@ -448,8 +464,9 @@ class ZenohIO:
                 )
                 status = pub.matching_status  # a MatchingStatus (the stubs say bool)
                 self._matching[name] = bool(getattr(status, "matching", status))
+            self.telemetry_read = any(self._matching.values())
             if self._background:
-                self._pub_thread = _Publisher(self._publishers)
+                self._pub_thread = _Publisher(self._publishers, on_error=self._attend)
                 self._pub_thread.start()
             self._token = session.liveliness().declare_token(k.alive)
             self._ros.open(session)
@@ -506,8 +523,36 @@ class ZenohIO:
     def feed(self, command_filter: CommandFilter, now: float) -> None:
         """take_inputs() into `command_filter` (shorthand for the loop); nothing to do when
         nothing arrived since the last take (the filter's stale timer runs in its step)."""
-        if self._inputs_pending:
-            command_filter.ingest(self.take_inputs(), now)
+        if self._inputs_pending:  # take_inputs and ingest, in line (the same orders)
+            self._inputs_pending = False
+            # the twist before the e-stop events: an e-stop left for the next cycle is
+            # newer than every twist taken now
+            zero, twist = self._zero.take(), self._twist.take()
+            estop, rejections = self._estop.take(), self._rejects.take()
+            for reason, count, detail in rejections:
+                command_filter.count_rejected(reason, count, detail, now)
+            for command, at in estop:
+                command_filter.offer_estop(command, at)
+            if zero is not None and zero is not twist:
+                command_filter.offer_twist(*zero)
+            if twist is not None:
+                command_filter.offer_twist(*twist)
+
+    def poll(self, command_filter: CommandFilter, now: float) -> tuple[ResetCommand, float] | None:
+        """The loop's one call per cycle: if anything was handed over since the last poll
+        (`attention`), check(), feed() and take_reset() (the reset request is returned);
+        else nothing at all."""
+        if not self.attention:
+            return None
+        self.attention = False  # before the takes: a hand-over racing with them is seen next
+        if self._failed:
+            self.check()
+        self.feed(command_filter, now)
+        return self.take_reset()
+
+    def _attend(self) -> None:
+        """A publisher thread stored its failure."""
+        self._failed = self.attention = True
 
     def take_reset(self) -> tuple[ResetCommand, float] | None:
         """The newest valid reset request since the last call (and its arrival time), or None."""
@@ -518,12 +563,13 @@ class ZenohIO:
             fn()
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = True
+            self._inputs_pending = self.attention = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback %s failed", what)
             self._callback_error = err
+            self._failed = self.attention = True
 
     def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
         """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
@@ -535,34 +581,34 @@ class ZenohIO:
         return sample.payload.to_bytes()
 
     def _put_twist(self, command: TwistCommand, sender: str | None = None) -> None:
-        """sender: the rmw GID (hex) if known; else the command's own source names it."""
+        """Screen, count, arbitrate and store one decoded command (its arrival time is taken
+        under the lock, so the slot sees commands in arrival order). sender: the rmw GID (hex)
+        if known; else the command's own source names it."""
         encoding = command.encoding
+        screen = self._twist_screen
+        rejection = screen(command) if screen is not None else None
         with self._lock:
             self._received[encoding._value_] += 1  # .value: a Python-level property
-        rejection = self._twist_screen(command) if self._twist_screen is not None else None
-        if rejection is not None:
-            self._rejects.add(*rejection)
-            self._inputs_pending = True
-            return
-        if self._arbiter is None:
-            self._put_accepted((command, self._clock()))
-            return
-        with self._arb_lock:
-            now = self._clock()
-            source = sender if sender is not None else command.source
-            if self._arbiter.offer(encoding, source, now).accepted:
-                self._put_accepted((command, now))
-
-    def _put_accepted(self, event: tuple[TwistCommand, float]) -> None:
-        command = event[0]
-        if not (command.vx or command.vy or command.wz):
-            self._zero.put(event)  # the re-arm gate must see it, even if replaced at once
-        self._twist.put(event)
-        self._inputs_pending = True
+            if rejection is None:
+                now = self._clock()
+                arbiter = self._arbiter
+                source = sender if sender is not None else command.source
+                if arbiter is None or arbiter.offer(encoding, source, now).accepted:
+                    event = (command, now)
+                    if not (command.vx or command.vy or command.wz):
+                        self._zero.put(event)  # the re-arm gate must see it, even if replaced
+                    self._twist.put(event)
+                    self._inputs_pending = self.attention = True
+                return
+        self._rejects.add(*rejection)
+        self._inputs_pending = self.attention = True
 
     def _on_json_twist(self, sample: zenoh.Sample) -> None:
-        # _guard and _payload written out: a twist arrives every 50 ms or so, on a thread whose
-        # caches are cold by then, where every call layer costs (the same checks, in order)
+        # _guard, _payload and the decoder's usual case written out: a twist arrives every
+        # 50 ms or so, on a thread whose caches are cold by then, where every call layer costs
+        # (the same checks, in order). The usual message, a JSON object of three finite floats
+        # with at most a valid source and a float stamp, is read here; anything else goes to
+        # twist_from_json, which raises what it always raised.
         try:
             payload = sample.payload
             size = len(payload)
@@ -570,23 +616,69 @@ class ZenohIO:
                 with self._lock:
                     self._oversize["cmd_vel"] += 1
                 check_size(size, _JSON_TWIST_CAP, "cmd_vel")
-            self._put_twist(twist_from_json(payload.to_bytes()))
+            command = None
+            try:
+                text = payload.to_string()  # UTF-8, strict (else the decoder says so)
+                obj, end = _SCAN_JSON(text, 0)
+            except Exception:  # not the usual case: the decoder says what is wrong
+                obj, end = None, -1
+            if type(obj) is dict and end == len(text):
+                vx, vy, wz = obj.get("vx"), obj.get("vy"), obj.get("wz")
+                source, stamp = obj.get("source", _JSON), obj.get("stamp")
+                isfinite = math.isfinite
+                if (
+                    type(vx) is float
+                    and type(vy) is float
+                    and type(wz) is float
+                    and isfinite(vx)
+                    and isfinite(vy)
+                    and isfinite(wz)
+                    and type(source) is str
+                    and 0 < len(source) <= MAX_SOURCE_CHARS
+                    and source.isprintable()
+                    and (
+                        (type(stamp) is float and isfinite(stamp))
+                        or (stamp is None and "stamp" not in obj)
+                    )
+                ):
+                    command = TwistCommand(vx, vy, wz, CommandEncoding.JSON, source, stamp)
+            if command is None:
+                command = twist_from_json(payload.to_bytes())
+            self._put_twist(command)
         except CommandError as err:
             self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = True
+            self._inputs_pending = self.attention = True
             with self._lock:
                 self._decode_failures += 1
         except Exception as err:  # a bug: keep it for check(), never lose it
             _log.exception("zenoh callback cmd_vel failed")
             self._callback_error = err
+            self._failed = self.attention = True
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
-        self._guard(
-            "cmd_vel bridge",
-            lambda: self._put_twist(
-                twist_command_from_bridge(self._payload(sample, "cmd_vel bridge"))
-            ),
-        )
+        # written out as _on_json_twist (the same checks as _guard and _payload, in order)
+        try:
+            payload = sample.payload
+            size = len(payload)
+            if size > _BRIDGE_TWIST_CAP:
+                with self._lock:
+                    self._oversize["cmd_vel bridge"] += 1
+                check_size(size, _BRIDGE_TWIST_CAP, "cmd_vel bridge")
+            raw = payload.to_bytes()
+            self._put_twist(
+                twist_from_cdr(raw, CommandEncoding.CDR_BRIDGE)
+                if size == CDR_TWIST_BYTES
+                else twist_command_from_bridge(raw)
+            )
+        except CommandError as err:
+            self._rejects.add(reason_for(err), log_safe(str(err), 200))
+            self._inputs_pending = self.attention = True
+            with self._lock:
+                self._decode_failures += 1
+        except Exception as err:  # a bug: keep it for check(), never lose it
+            _log.exception("zenoh callback cmd_vel bridge failed")
+            self._callback_error = err
+            self._failed = self.attention = True
 
     def _on_rmw_twist(self, sample: zenoh.Sample) -> None:
         def handle() -> None:
@@ -594,9 +686,9 @@ class ZenohIO:
             # arbitration knows the sender by the attachment's GID.
             payload = self._payload(sample, "cmd_vel rmw")
             attachment = None if sample.attachment is None else sample.attachment.to_bytes()
-            command = self._ros.command_from_rmw(str(sample.key_expr), payload, attachment)
-            if command is not None:
-                self._put_twist(command, _rmw_sender(sample))
+            got = self._ros.command_and_sender(str(sample.key_expr), payload, attachment)
+            if got is not None:
+                self._put_twist(*got)
 
         self._guard("cmd_vel rmw", handle)
 
@@ -618,7 +710,7 @@ class ZenohIO:
         except Exception as err:  # still a stop, whatever failed
             command = EstopCommand(True, ANONYMOUS_ESTOP, f"undecodable ({type(err).__name__})")
         self._estop.put(command, at)
-        self._inputs_pending = True
+        self._inputs_pending = self.attention = True
         with self._lock:
             self._received["estop"] += 1
             if command.failsafe is not None:
@@ -640,8 +732,10 @@ class ZenohIO:
         except Exception as err:
             _log.exception("zenoh callback reset failed")
             self._callback_error = err
+            self._failed = self.attention = True
             return
         self._reset.put((command, at))
+        self.attention = True
 
     # ---------------------------------------------------------------------------- status
 
@@ -662,7 +756,8 @@ class ZenohIO:
             out["telemetry_replaced"] = dict(self._pub_thread.replaced)
         else:
             out["published"] = dict(self._direct_published)
-        out["telemetry_unread"] = dict(self._unread)
+        skipped = self.telemetry_unread_cycles
+        out["telemetry_unread"] = {name: n + skipped for name, n in self._unread.items()}
         out["keys"] = self.keys.as_dict()
         out["ros"] = self._ros.stats()
         if self._session is not None:
@@ -673,14 +768,14 @@ class ZenohIO:
         """The arbiter's state (JSON-ready): active input and source, counts per source."""
         if self._arbiter is None:
             return {"enabled": False}
-        with self._arb_lock:
+        with self._lock:
             return self._arbiter.snapshot(self._clock())
 
     def arbitration_active(self) -> dict[str, str] | None:
         """{"input", "source"} of the sender that drives now, None if none (or no arbiter)."""
         if self._arbiter is None:
             return None
-        with self._arb_lock:
+        with self._lock:
             active = self._arbiter.active(self._clock())
         return None if active is None else {"input": active[0], "source": active[1]}
 
@@ -725,6 +820,7 @@ class ZenohIO:
 
     def _on_matching(self, name: str, status: Any) -> None:
         self._matching[name] = bool(getattr(status, "matching", status))
+        self.telemetry_read = any(self._matching.values())
 
     def publish_state(self, message: StateMessage | Mapping[str, Any]) -> None:
         """Publish a ``{prefix}/state`` message: a telemetry.StateMessage (shaped to JSON by

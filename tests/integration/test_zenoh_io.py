@@ -19,13 +19,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ppf_driver.errors import ConfigError, PpfError, ZenohError
+from ppf_driver.errors import CommandError, ConfigError, PpfError, ZenohError
 from ppf_driver.service.client import PpfClient
 from ppf_driver.service.codecs import (
     CommandEncoding,
     EstopCommand,
     OdomMessage,
     TwistCommand,
+    twist_from_json,
     twist_to_cdr,
 )
 from ppf_driver.service.command_filter import (
@@ -33,6 +34,7 @@ from ppf_driver.service.command_filter import (
     CommandState,
     FilterConfig,
     RejectReason,
+    reason_for,
     screen_twist,
 )
 from ppf_driver.service.ros_messages import OdometrySample
@@ -284,6 +286,61 @@ def test_estop_stops_and_holds_until_released(service: ZenohIO, client: PpfClien
         "motion after the release",
         lambda: client.send_twist(0.4, 0.0, 0.0),
     )
+
+
+#: JSON twists the callback reads itself (the usual case) and ones it leaves to the decoder.
+JSON_TWISTS = [
+    b'{"vx":0.25,"vy":-0.5,"wz":0.125}',
+    b'{"vx":0.25,"vy":-0.5,"wz":0.125,"source":"teleop","stamp":12.5}',
+    b'{"vx":0.25,"vy":-0.5,"wz":0.125,"stamp":null}',
+    b'{"vx":1,"vy":0,"wz":0.5,"source":"ints"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":""}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"tab\\there"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"' + b"s" * 65 + b'"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"\\u00e9t\\u00e9"}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":7}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"stamp":Infinity}',
+    b'{"vx":-Infinity,"vy":0.0,"wz":0.0}',
+    b'{"vx":0.1,"vy":0.0,"wz":true}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0} ',
+    b' {"vx":0.1,"vy":0.0,"wz":0.0}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0}x',
+    b"[0.1,0.0,0.0]",
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"vx":0.2}',
+    b'{"vx":1e999,"vy":0.0,"wz":0.0}',
+    b'\xff{"vx":0.1}',
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"\xed\xa0\x80"}',  # a surrogate: not UTF-8
+    b'{"vx":0.1,"vy":0.0,"wz":0.0,"source":"\xc0\xaf"}',  # an overlong '/': not UTF-8
+]
+
+
+def test_every_json_twist_is_read_as_the_decoder_reads_it(
+    service: ZenohIO, client: PpfClient
+) -> None:
+    """The callback's own reading of the usual JSON twist gives the decoder's command, and
+    every other payload the decoder's rejection (reason and count)."""
+    receive_twist(service, lambda: client.send_twist(0.0, 0.0, 0.0))
+    settle(service, lambda v: client.send_twist(v, 0.0, 0.0))
+    for payload in JSON_TWISTS:
+        try:
+            expected: TwistCommand | RejectReason = twist_from_json(payload)
+        except CommandError as err:
+            expected = reason_for(err)
+        failures = service.stats()["decode_failures"]
+        client.put(client.keys.cmd_vel, payload)
+        got: list[Any] = []
+
+        def arrived(failures: int = failures, got: list[Any] = got) -> bool:
+            batch = service.take_inputs()
+            got.extend(r for r, _n, _d in batch.rejections)
+            if batch.twist is not None:
+                got.append(batch.twist[0])
+            return bool(got) or service.stats()["decode_failures"] > failures
+
+        wait_for(arrived, f"the service's answer to {payload!r}")
+        if not got:  # the failure was counted before its rejection was taken
+            got.extend(r for r, _n, _d in service.take_inputs().rejections)
+        assert got == [expected], payload
 
 
 def test_garbage_is_counted_and_never_passed_on(service: ZenohIO, client: PpfClient) -> None:
@@ -539,7 +596,7 @@ def test_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
     service.publish_state({"wheels": np.zeros(4)})  # a numpy array is not JSON: a loop bug
     wait_for(lambda: not service._pub_thread.is_alive(), "the publisher thread to fail")  # type: ignore[union-attr]
     with pytest.raises(PpfError, match="publisher"):
-        service.check()
+        service.poll(CommandFilter(), time.monotonic())  # the loop's path: it raised attention
 
 
 def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
@@ -553,7 +610,7 @@ def test_ros_publisher_thread_error_is_not_lost(service: ZenohIO) -> None:
     service.publish_ros(bad)
     wait_for(lambda: service._ros.error is not None, "the ROS publisher thread to fail")
     with pytest.raises(PpfError, match=r"ROS publisher thread failed.*8 names for 6 positions"):
-        service.check()
+        service.poll(CommandFilter(), time.monotonic())  # the loop's path: it raised attention
     reader.undeclare()
 
 
@@ -587,7 +644,39 @@ def test_callback_error_is_not_lost(port: int) -> None:
     ):
         wait_for(lambda: calls[0] > 0, "a callback", lambda: c.send_twist(0.1, 0.0, 0.0))
         with pytest.raises(PpfError, match="clock broke"):
-            io.check()
+            io.poll(CommandFilter(), time.monotonic())  # the loop's path: it raised attention
+
+
+def test_poll_takes_what_the_callbacks_handed_over_and_nothing_else(
+    service: ZenohIO, client: PpfClient
+) -> None:
+    """poll() is the loop's one call: the twist, e-stop and reset of the callbacks reach the
+    filter and the loop; with nothing handed over since the last poll it takes nothing."""
+    f = CommandFilter()
+    wait_for(
+        lambda: (service.poll(f, time.monotonic()), f.accepted)[1] > 0,
+        "a twist through poll",
+        lambda: client.send_twist(0.1, 0.0, 0.0),
+    )
+    settle(service, lambda v: client.send_twist(v, 0.0, 0.0))  # (take_inputs, not poll)
+    service.poll(f, time.monotonic())
+    assert not service.attention
+    accepted = f.accepted
+    assert service.poll(f, time.monotonic()) is None
+    assert f.accepted == accepted
+    got: list[Any] = []
+    wait_for(
+        lambda: got.append(service.poll(f, time.monotonic())) or got[-1] is not None,
+        "a reset request through poll",
+        client.reset,
+    )
+    assert got[-1][0].source == client.source
+    wait_for(
+        lambda: (service.poll(f, time.monotonic()), f.estop)[1],
+        "the e-stop through poll",
+        lambda: client.estop(True),
+    )
+    service.check()
 
 
 def test_session_from_a_json5_file(tmp_path: Any) -> None:
