@@ -24,6 +24,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -81,6 +82,11 @@ log = logging.getLogger(__name__)
 
 #: Seconds the loop's jitter percentiles are kept before they are recomputed (for ppf/state
 #: and ppf/status): every 10 cycles at 50 Hz, and no more often at higher rates.
+#: sys.setswitchinterval while the service runs (Python's default is 5 ms): the loop thread,
+#: woken for its deadline while another thread runs Python (a status query, telemetry shaping,
+#: a Zenoh callback), gets the GIL within 0.5 ms instead of up to 5 ms, a whole 200 Hz period.
+#: The service owns its process; start() sets it, and says so in the log.
+SWITCH_INTERVAL_S = 0.0005
 _STATUS_PERIOD_S = 0.2
 #: Longest a ppf/status query waits for the loop to build a fresh snapshot (s): at least
 #: this, and at least 1.5 periods at low rates (at most 1.5 s, within a client's 2 s
@@ -249,6 +255,13 @@ class DriverService:
     def start(self) -> None:
         """Zenoh up, drives to operation enabled, loop running, then READY=1 to systemd."""
         self.mode = ServiceMode.STARTING
+        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            log.info(
+                "GIL switch interval %.1f ms (was %.1f)",
+                SWITCH_INTERVAL_S * 1e3,
+                sys.getswitchinterval() * 1e3,
+            )
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.notifier.status("starting: zenoh")
         try:
             self._state_writer.prepare(self.filter.latch.state())

@@ -9,6 +9,7 @@ pose within 2 % of the distance travelled (and of the angle turned).
 from __future__ import annotations
 
 import math
+import sys
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -81,3 +82,14 @@ def test_latest_command_wins_across_encodings(rig: Rig) -> None:
     rig.drive_until(second, rig.reaches(second), "the CDR command", "cdr-bridge")
     state = rig.telemetry.last_state()
     assert state is not None and state["command"]["source"] == "cdr-bridge"
+
+
+def test_the_running_service_hands_the_gil_over_within_half_a_millisecond(rig: Rig) -> None:
+    """A loop thread woken for its deadline waits at most the switch interval for the GIL
+    while another thread runs Python: the service sets 0.5 ms (Python's default is 5 ms, a
+    whole 200 Hz period)."""
+    from ppf_driver.service.app import SWITCH_INTERVAL_S
+
+    assert rig.service.loop.running
+    assert sys.getswitchinterval() == pytest.approx(SWITCH_INTERVAL_S)
+    assert SWITCH_INTERVAL_S <= 0.0005
