@@ -562,14 +562,22 @@ class ZenohIO:
         try:
             fn()
         except CommandError as err:
-            self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = self.attention = True
-            with self._lock:
-                self._decode_failures += 1
+            self._rejected(err)
         except Exception as err:  # a bug: keep it for check(), never lose it
-            _log.exception("zenoh callback %s failed", what)
-            self._callback_error = err
-            self._failed = self.attention = True
+            self._callback_failed(what, err)
+
+    def _rejected(self, err: CommandError) -> None:
+        """A refused input: its reason counted and logged (rate-limited), one decode failure."""
+        self._rejects.add(reason_for(err), log_safe(str(err), 200))
+        self._inputs_pending = self.attention = True
+        with self._lock:
+            self._decode_failures += 1
+
+    def _callback_failed(self, what: str, err: Exception) -> None:
+        """A bug in a callback: logged and kept for the loop (`poll`/`check` re-raise it)."""
+        _log.exception("zenoh callback %s failed", what)
+        self._callback_error = err
+        self._failed = self.attention = True
 
     def _payload(self, sample: zenoh.Sample, what: str) -> bytes:
         """The sample's bytes, after its size cap (OversizeCommandError, counted)."""
@@ -646,14 +654,9 @@ class ZenohIO:
                 command = twist_from_json(payload.to_bytes())
             self._put_twist(command)
         except CommandError as err:
-            self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = self.attention = True
-            with self._lock:
-                self._decode_failures += 1
+            self._rejected(err)
         except Exception as err:  # a bug: keep it for check(), never lose it
-            _log.exception("zenoh callback cmd_vel failed")
-            self._callback_error = err
-            self._failed = self.attention = True
+            self._callback_failed("cmd_vel", err)
 
     def _on_bridge_twist(self, sample: zenoh.Sample) -> None:
         # written out as _on_json_twist (the same checks as _guard and _payload, in order)
@@ -671,14 +674,9 @@ class ZenohIO:
                 else twist_command_from_bridge(raw)
             )
         except CommandError as err:
-            self._rejects.add(reason_for(err), log_safe(str(err), 200))
-            self._inputs_pending = self.attention = True
-            with self._lock:
-                self._decode_failures += 1
+            self._rejected(err)
         except Exception as err:  # a bug: keep it for check(), never lose it
-            _log.exception("zenoh callback cmd_vel bridge failed")
-            self._callback_error = err
-            self._failed = self.attention = True
+            self._callback_failed("cmd_vel bridge", err)
 
     def _on_rmw_twist(self, sample: zenoh.Sample) -> None:
         def handle() -> None:
@@ -730,9 +728,7 @@ class ZenohIO:
                 _log.warning("reset ignored (%d so far): %s", n, log_safe(str(err), 200))
             return
         except Exception as err:
-            _log.exception("zenoh callback reset failed")
-            self._callback_error = err
-            self._failed = self.attention = True
+            self._callback_failed("reset", err)
             return
         self._reset.put((command, at))
         self.attention = True
