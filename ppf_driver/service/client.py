@@ -144,9 +144,14 @@ class PpfClient:
         """Ask for a fault reset (``{prefix}/reset``); refused while the base moves."""
         self.put(self.keys.reset, reset_to_json(source=self.source))
 
-    def put(self, key: str, payload: bytes, *, attachment: bytes | None = None) -> None:
-        """Raw put (tests use it to send garbage)."""
-        self._session.put(key, payload, attachment=attachment)
+    def put(
+        self, key: str, payload: bytes, *, attachment: bytes | None = None, block: bool = False
+    ) -> None:
+        """Raw put (tests use it to send garbage). block: wait for room in the session's
+        send queue instead of Zenoh's default for a put, which drops the sample when the
+        queue stays full (as it does for a burst of megabyte payloads on a loaded machine)."""
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DEFAULT
+        self._session.put(key, payload, attachment=attachment, congestion_control=congestion)
 
     def rmw_attachment(self) -> bytes:
         """The next rmw_zenoh attachment of this client (sequence number, now, its GID)."""

@@ -301,13 +301,25 @@ def test_huge_and_deep_payloads_on_every_key(
     caplog.set_level(logging.INFO)
     for key in ("ppf/cmd_vel", "cmd_vel", rmw, "ppf/reset"):
         for payload in (huge, deep, b"\xff" * 60):
-            rig.client.put(key, payload)
+            # block: Zenoh's default for a put drops a sample its full send queue cannot
+            # take, and a burst of 4 MB payloads fills it on a loaded machine
+            rig.client.put(key, payload, block=True)
+    # each key's huge and deep payloads: over the cap, counted at the edge; the three
+    # velocity keys' six are rejections for the filter too
     rig.wait_for(
-        lambda: sum(rig.status()["zenoh"]["oversize"].values()) >= 7, "the oversize counts"
+        lambda: sum(rig.status()["zenoh"]["oversize"].values()) >= 8, "the oversize counts"
     )
     rig.wait_for(lambda: rig.counters()["rejected_oversize"] >= 6, "the oversize rejections")
     status = rig.status()
-    assert status["zenoh"]["oversize"]["reset"] == 2
+    assert status["zenoh"]["oversize"] == {
+        "cmd_vel": 2,
+        "cmd_vel bridge": 2,
+        "cmd_vel rmw": 2,
+        "estop": 0,
+        "reset": 2,
+        "status query": 0,
+    }, status["zenoh"]["oversize"]
+    assert status["commands"]["rejected_oversize"] == 6
     replies = list(rig.client._session.get("ppf/status", payload=b"x" * 5000, timeout=5.0))
     assert replies and replies[0].err is not None
     assert rig.service.loop.running and rig.service.error is None
