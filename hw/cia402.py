@@ -37,6 +37,7 @@ from hw.protocol import (
 )
 from hw.types import EmcyRecord, Fault, FaultCause, MotorState
 from ppf_driver.errors import BusError, DriveError
+from ppf_driver.named_tuples import new_named_tuple
 
 logger = logging.getLogger(__name__)
 
@@ -367,7 +368,7 @@ class Cia402Protocol(DriveProtocol):
             self._status_count_mv[i] += 1
 
     def _on_heartbeat(self, i: int, state: int) -> None:
-        nmt = c.nmt_state_from_heartbeat(bytes([state]))
+        nmt = c.nmt_state_from_byte(state)
         now = self.clock()
         with self._lock:
             self._hb_time[i] = now
@@ -475,7 +476,7 @@ class Cia402Protocol(DriveProtocol):
             ints, times = self._ints.tolist(), self._times.tolist()
             states = self._motor_states()
             comm_ok = tuple(self._comm_ok)
-        return FeedbackLists(ints, times, states, comm_ok)
+        return new_named_tuple(FeedbackLists, (ints, times, states, comm_ok))
 
     def answer_counts(self) -> tuple[IntArray, IntArray]:
         with self._lock:

@@ -38,14 +38,22 @@ class NmtState(enum.IntEnum):
     UNKNOWN = 0xFF
 
 
+#: NmtState by the heartbeat's state byte (toggle bit masked off): a dict lookup, where
+#: NmtState(value) runs Enum's Python-level __call__ and __new__ for every heartbeat.
+_NMT_BY_VALUE: dict[int, NmtState] = {s.value: s for s in NmtState if s is not NmtState.UNKNOWN}
+
+
+def nmt_state_from_byte(state: int) -> NmtState:
+    """A heartbeat's state byte (the toggle bit masked off here) -> NmtState (UNKNOWN for
+    any other value)."""
+    return _NMT_BY_VALUE.get(state & 0x7F, NmtState.UNKNOWN)
+
+
 def nmt_state_from_heartbeat(data: bytes) -> NmtState:
     """Heartbeat payload (1 byte) -> NmtState (UNKNOWN for anything else)."""
     if len(data) < 1:
         return NmtState.UNKNOWN
-    try:
-        return NmtState(data[0] & 0x7F)
-    except ValueError:
-        return NmtState.UNKNOWN
+    return nmt_state_from_byte(data[0])
 
 
 # ---------------------------------------------------------------- object dictionary indices

@@ -60,6 +60,10 @@ _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 _STALL_GRACE_S = 0.002
 #: The states in which the service's loop cycles: the loop reads the bus itself (`poll`).
 _CYCLIC = frozenset({DriveChainState.OPERATIONAL, DriveChainState.HALTED, DriveChainState.FAULT})
+_OPERATIONAL, _HALTED = DriveChainState.OPERATIONAL, DriveChainState.HALTED
+#: python-can's own BusABC.state (ACTIVE, always): a bus class that keeps it has no state
+_ALWAYS_ACTIVE = can.BusABC.state
+_FAULT_CHAIN = DriveChainState.FAULT
 _ENABLED, _FAULT = MotorState.ENABLED, MotorState.FAULT
 _gt = operator.gt
 _STOPPED, _STARTING = DriveChainState.STOPPED, DriveChainState.STARTING
@@ -268,8 +272,10 @@ class UndercarriageDriver:
         """
         if threading.get_ident() != self._loop_thread:
             return self._protocol.feedback_lists()
-        rx = self._receiver
-        if rx is not None and self._state in _CYCLIC and not rx.drain():
+        rx, state = self._receiver, self._state
+        # `in _CYCLIC` by identity: a set test calls Enum.__hash__, Python code
+        cyclic = state is _OPERATIONAL or state is _HALTED or state is _FAULT_CHAIN
+        if rx is not None and cyclic and not rx.drain():
             rx.request_park()
         snap = self._snap = self._protocol.feedback_lists()
         self._snap_cycle = self.stats.cycles
@@ -596,9 +602,12 @@ class UndercarriageDriver:
             fb = snap.feedback()
             hb_age = now - np.maximum(fb.heartbeat_time, self._watch_since)
             self._find_motor_faults(fb, hb_age, pdo_max, operational, now, found)
-        if self._bus is not None:
+        bus = self._bus
+        # a bus class that keeps BusABC's `state` (SocketPairBus, SocketCAN, virtual) always
+        # says ACTIVE: its Python-level property is not asked every cycle
+        if bus is not None and type(bus).state is not _ALWAYS_ACTIVE:
             try:
-                bus_state = self._bus.state
+                bus_state = bus.state
             except NotImplementedError:
                 bus_state = can.BusState.ACTIVE
             if bus_state is can.BusState.ERROR:

@@ -52,6 +52,7 @@ from ppf_driver.errors import (
     NonFiniteCommandError,
     OversizeCommandError,
 )
+from ppf_driver.named_tuples import new_named_tuple
 from ppf_driver.service.codecs import EstopCommand, TwistCommand, log_safe
 from ppf_driver.service.estop import EstopLatch, EstopSettings, EstopState
 
@@ -177,7 +178,7 @@ class InputBatch(NamedTuple):
 
 
 class FilterOutput(NamedTuple):
-    """The filter's answer for one cycle (a named tuple: built every cycle, in one C call).
+    """The filter's answer for one cycle (built every cycle, by one C call: new_named_tuple).
 
     twist: (3,) target (vx, vy, wz) for the controller this cycle (m/s, m/s, rad/s), ramped.
     requested: (3,) the command in force before the ramp (zero when stale, stopped or none).
@@ -384,14 +385,17 @@ class CommandFilter:
         if requested is not self._requested_key:
             self._requested_key = requested
             self._requested_array = _frozen_array(requested)
-        return FilterOutput(
-            self._out_array,
-            self._requested_array,
-            state,
-            age,
-            None if held is None else held.source,
-            engaged,
-            held is not None and held.clamped and state is CommandState.ACTIVE,
+        return new_named_tuple(
+            FilterOutput,
+            (
+                self._out_array,
+                self._requested_array,
+                state,
+                age,
+                None if held is None else held.source,
+                engaged,
+                held is not None and held.clamped and state is CommandState.ACTIVE,
+            ),
         )
 
     # ------------------------------------------------------------------------------ counters

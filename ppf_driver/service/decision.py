@@ -25,6 +25,7 @@ import numpy as np
 
 from hw.types import DriveChainState
 from ppf_driver.core.validation import FloatArray
+from ppf_driver.named_tuples import new_named_tuple
 from ppf_driver.service.command_filter import CommandState
 
 #: Command states that stop the base: there the controller's speed (rho) may not exceed the
@@ -57,7 +58,7 @@ class SetPoints(enum.Enum):
 class TargetDecision(NamedTuple):
     """target (3,) twist (m/s, m/s, rad/s) for the controller; `limit_speed`: bound the
     controller's rho by the filter's twist (a stopping command state). A named tuple: built
-    every cycle, in one C call."""
+    every cycle, in one C call (new_named_tuple)."""
 
     target: FloatArray
     action: ControllerAction
@@ -85,17 +86,23 @@ def decide_target(
     # identity tests: the same as `in STOPPING_STATES`, without Enum.__hash__ (Python code)
     limit = command_state is CommandState.ESTOP or command_state is CommandState.STALE
     if operational:
-        return TargetDecision(
-            ZERO_TWIST if stop_requested else twist,
-            ControllerAction.RESUME if held else ControllerAction.RUN,
-            SetPoints.COMMAND,
-            limit,
+        return new_named_tuple(
+            TargetDecision,
+            (
+                ZERO_TWIST if stop_requested else twist,
+                ControllerAction.RESUME if held else ControllerAction.RUN,
+                SetPoints.COMMAND,
+                limit,
+            ),
         )
-    return TargetDecision(
-        ZERO_TWIST,
-        ControllerAction.HELD if held else ControllerAction.HOLD,
-        SetPoints.NONE if resetting else SetPoints.QUICK_STOP,
-        limit,
+    return new_named_tuple(
+        TargetDecision,
+        (
+            ZERO_TWIST,
+            ControllerAction.HELD if held else ControllerAction.HOLD,
+            SetPoints.NONE if resetting else SetPoints.QUICK_STOP,
+            limit,
+        ),
     )
 
 

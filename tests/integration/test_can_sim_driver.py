@@ -355,3 +355,27 @@ def test_a_bus_that_goes_away_is_a_bus_error_fault_not_an_exception(rig: Rig):
     assert len(errors) == 1 and errors[0].node is None
     assert "failed" in errors[0].detail
     rig.drv._close_bus()
+
+
+def test_a_bus_that_reports_the_error_state_is_a_bus_off_fault(rig: Rig):
+    # Interfaces that know their controller's state (PCAN, Kvaser...) override BusABC.state;
+    # the driver asks it every cycle. Here the virtual bus is given such a `state`.
+    rig.step(drive=np.full(M, 1.0), n=10)
+    assert rig.drv.state is DriveChainState.OPERATIONAL
+    bus = rig.drv._bus
+    plain = type(bus)
+
+    class ErrorStateBus(plain):  # type: ignore[misc,valid-type]
+        @property
+        def state(self) -> can.BusState:
+            return can.BusState.ERROR
+
+    bus.__class__ = ErrorStateBus
+    try:
+        assert rig.cycles_until_fault(drive=np.full(M, 1.0)) <= 1
+    finally:
+        bus.__class__ = plain
+    check_fault(rig, None, FaultCause.BUS_OFF)
+    assert any("bus.state is ERROR" in f.detail for f in rig.drv.faults())
+    time.sleep(0.05)
+    recover(rig)

@@ -10,6 +10,7 @@ import numpy as np
 from hw import cia402_codec as c
 from hw.config import DEFAULT_CONFIG_PATH, load_hw_config
 from hw.driver import UndercarriageDriver
+from hw.types import DriveChainState
 
 
 def _reference(drv: UndercarriageDriver, t: float) -> dict[str, np.ndarray]:
@@ -59,3 +60,14 @@ def test_measurements_match_the_numpy_formulas_bit_for_bit() -> None:
     early = drv.measurements(0.0)
     ages = np.concatenate([early.steer_age, early.drive_age])
     assert ages[:6].tolist() == [0.0] * 6 and np.all(np.isinf(ages[6:]))
+
+
+def test_the_cyclic_states_tested_by_identity_are_the_cyclic_set() -> None:
+    from hw import driver
+
+    by_identity = {
+        s
+        for s in DriveChainState
+        if s is driver._OPERATIONAL or s is driver._HALTED or s is driver._FAULT_CHAIN
+    }
+    assert by_identity == driver._CYCLIC

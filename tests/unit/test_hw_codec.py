@@ -61,6 +61,17 @@ def test_nmt_state_from_heartbeat():
     assert c.nmt_state_from_heartbeat(b"") is c.NmtState.UNKNOWN
 
 
+def test_nmt_state_from_byte_is_the_enum_of_every_byte():
+    # the lookup table against NmtState's own conversion, for every byte a heartbeat can carry
+    for byte in range(256):
+        try:
+            expected = c.NmtState(byte & 0x7F)
+        except ValueError:
+            expected = c.NmtState.UNKNOWN
+        assert c.nmt_state_from_byte(byte) is expected, byte
+        assert c.nmt_state_from_heartbeat(bytes([byte])) is expected, byte
+
+
 def err(cls: int, d1: int = 0) -> can.Message:
     return can.Message(
         arbitration_id=cls, data=bytes([0, d1, 0, 0, 0, 0, 0, 0]), is_error_frame=True
