@@ -151,6 +151,12 @@ class _SocketIO:
         self._host.send(self._frame)
 
 
+def _cpu_ticks() -> list[int]:
+    """/proc/stat's first line: user, nice, system, idle, iowait, irq, softirq, steal."""
+    with open("/proc/stat") as f:
+        return [int(x) for x in f.readline().split()[1:9]]
+
+
 def _mean_us(fn: Callable[[], object], gap_s: float, calls: int) -> float:
     total = 0
     prepare = getattr(fn, "prepare", None)
@@ -174,6 +180,7 @@ def main() -> None:
     gaps = [g / 1e3 for g in args.gaps]
     items = _work_items()
     items["socket I/O"] = _SocketIO()
+    ticks = _cpu_ticks()
     head = "".join(f"{'gap ' + format(g * 1e3, 'g') + ' ms':>13s}" for g in gaps)
     print(f"thread CPU per call (us, mean of {args.calls}), after a sleep of each gap")
     print(f"{'work':14s}{head}{'cold/warm':>11s}")
@@ -181,6 +188,9 @@ def main() -> None:
         row = [_mean_us(fn, g, args.calls) for g in gaps]
         ratio = row[-1] / row[0] if row[0] > 0 else float("nan")
         print(f"{name:14s}" + "".join(f"{v:13.1f}" for v in row) + f"{ratio:11.1f}")
+    delta = [b - a for a, b in zip(ticks, _cpu_ticks(), strict=True)]
+    steal = 100.0 * delta[7] / sum(delta) if sum(delta) > 0 else math.nan
+    print(f"steal time during the run: {steal:.1f} % of the machine's CPU time (/proc/stat)")
 
 
 if __name__ == "__main__":

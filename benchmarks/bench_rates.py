@@ -36,9 +36,16 @@ temporary directory) and this working tree are measured in turns (REF, this, REF
 the table gets a "tree" column and the ratios this/REF of the medians per rate.
 
 Figures depend on the machine and its load (2 cores shared with other jobs here): the load
-average is printed with each run. The drive supervision is the packaged configuration's,
-unchanged, so a fault here is a real one (a starved simulator process missing two answers);
---loose loosens it so that the whole window runs in operation.
+average is printed with each run, and the steal time over its window ("steal", /proc/stat:
+the share of CPU time the hypervisor gave to other guests while this one's virtual CPUs
+wanted to run). Steal takes a virtual CPU away for several milliseconds at a time, longer
+than a 200 Hz period and than the drives' 4 ms answer timeout, and the guest that runs next
+on the core evicts the service's caches: with steal above a few percent, late wake-ups, missed
+deadlines, higher CPU per cycle and (the simulator being on the same virtual CPUs) missed
+drive answers are the host's, not the service's. The drive supervision is the packaged
+configuration's, unchanged, so a fault here is a real one for the driver (a starved
+simulator process missing two answers); --loose loosens it so that the whole window runs in
+operation.
 """
 
 from __future__ import annotations
@@ -164,12 +171,14 @@ def run_once(
         service.loop.timing = LoopTiming(period, window=int(rate * (seconds + 5)) + 100)
         tid = service.loop._thread.native_id
         load = os.getloadavg()
+        steal0 = _cpu_ticks()
         sim0 = _process_cpu(sim.pid)
         cpu0, loop0, wall0 = time.process_time(), _thread_cpu(tid), time.monotonic()
         time.sleep(seconds)
         cpu, loop_cpu = time.process_time() - cpu0, _thread_cpu(tid) - loop0
         sim_cpu = _process_cpu(sim.pid) - sim0
         wall = time.monotonic() - wall0
+        steal = _steal_pct(steal0, _cpu_ticks())
         timing = service.loop.summary()
         log = service.driver.fault_log()
         faults = [str(f) for f in log]
@@ -187,6 +196,7 @@ def run_once(
         "rate_hz": rate,
         "seconds": round(wall, 2),
         "load": [round(x, 2) for x in load],
+        "steal_pct": round(steal, 1),
         "cycles": timing.cycles,
         "cpu_ms_per_cycle": 1e3 * cpu / cycles,
         "loop_thread_cpu_ms_per_cycle": 1e3 * loop_cpu / cycles,
@@ -207,13 +217,29 @@ def run_once(
     }
 
 
+def _cpu_ticks() -> list[int]:
+    """The machine's CPU time by state, in ticks (/proc/stat's first line: user, nice,
+    system, idle, iowait, irq, softirq, steal, ...)."""
+    with open("/proc/stat") as f:
+        return [int(x) for x in f.readline().split()[1:]]
+
+
+def _steal_pct(before: list[int], after: list[int]) -> float:
+    """Steal time between two _cpu_ticks readings, in % of all CPU time: the share of time
+    the hypervisor ran something else while this guest's virtual CPUs wanted to run (only
+    time not counted by the guest's guest and guest_nice columns, which user includes)."""
+    delta = [a - b for a, b in zip(after[:8], before[:8], strict=True)]
+    total = sum(delta)
+    return 100.0 * delta[7] / total if total > 0 else math.nan
+
+
 def table(runs: list[dict[str, Any]]) -> str:
     trees = any("tree" in r for r in runs)
     head = (
         (f"{'tree':>10} " if trees else "")
         + f"{'rate':>6} {'cycles':>7} {'CPU/cycle':>10} {'loop thr':>9} {'core %':>7} "
         f"{'sim/cyc':>9} {'jit p50':>8} {'jit p99':>8} {'jit max':>8} {'overrun':>8} {'missed':>7} "
-        f"{'faults':>7} {'load':>5}"
+        f"{'faults':>7} {'load':>5} {'steal':>6}"
     )
     lines = [head, "-" * len(head)]
     for r in runs:
@@ -224,7 +250,7 @@ def table(runs: list[dict[str, Any]]) -> str:
             f"{r.get('sim_cpu_ms_per_cycle', math.nan):>6.3f} ms "
             f"{r['jitter_p50_ms']:>5.3f} ms {r['jitter_p99_ms']:>5.3f} ms "
             f"{r['jitter_max_ms']:>5.2f} ms {r['overruns']:>8} {r['missed_deadlines']:>7} "
-            f"{r['fault_count']:>7} {r['load'][0]:>5.2f}"
+            f"{r['fault_count']:>7} {r['load'][0]:>5.2f} {r.get('steal_pct', math.nan):>5.1f}%"
         )
     return "\n".join(lines)
 
