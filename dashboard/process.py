@@ -13,10 +13,17 @@ per-client serialisation and compression) off the control loop's interpreter: on
 shared, not the GIL. zenoh_settings: a dict of Zenoh key paths -> values (as
 ``loopback_settings()`` returns) or the path of a JSON5 file; a zenoh.Config cannot cross a
 process boundary.
+
+The child stops when the parent says so or goes away: it waits on a pipe from the parent,
+whose end of file (the parent closed it, exited, or was killed) means stop as much as the
+parent's word does. (A multiprocessing Event would not do: a child killed while it waits on
+one, by a SIGTERM to the whole process group say, leaves the Event's condition waiting for
+it, and the parent's set() blocks forever.)
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing as mp
@@ -51,12 +58,15 @@ def _child(
     config: DashboardConfig,
     settings: dict[str, Any] | str | None,
     conn: Connection,
-    stop: Any,
+    stop: Connection,
     log_level: int,
 ) -> None:
-    # Ctrl-C in a terminal reaches the whole process group; the parent decides when this child
-    # stops (through `stop`), so the child ignores SIGINT instead of dying with a traceback.
+    # Ctrl-C in a terminal, and the hang-up of a closed terminal, reach the whole process
+    # group; the parent decides when this child stops (through `stop`), so the child ignores
+    # both instead of dying with a traceback. (SIGTERM keeps its default: whoever sends it to
+    # the group means every process.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     logging.basicConfig(level=log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from dashboard.app import DashboardApp
 
@@ -67,7 +77,7 @@ def _child(
         return
     conn.send(("ready", (app.port, app.url)))
     try:
-        stop.wait()
+        stop.poll(None)  # the parent's word, or the end of file when it is gone
     finally:
         app.stop()
 
@@ -83,12 +93,13 @@ class DashboardProcess:
         self.config = config or DashboardConfig()
         self._settings = str(zenoh_settings) if isinstance(zenoh_settings, Path) else zenoh_settings
         ctx = mp.get_context("spawn")
-        self._stop = ctx.Event()
         self._parent, child = ctx.Pipe(duplex=False)
         self._child_conn = child
+        # stop: this end writes (or closes, or dies); the child's end reads
+        self._stop_child, self._stop = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(
             target=_child,
-            args=(self.config, self._settings, child, self._stop, logging.getLogger().level),
+            args=(self.config, self._settings, child, self._stop_child, logging.getLogger().level),
             name="ppf-dashboard",
             daemon=True,
         )
@@ -99,6 +110,7 @@ class DashboardProcess:
         """Start the child and wait until it serves; raises PpfError if it fails or is late."""
         self._proc.start()
         self._child_conn.close()
+        self._stop_child.close()  # the child's end: so that the child sees the end of file
         if not self._parent.poll(timeout):
             self.stop()
             raise PpfError(f"dashboard process: not ready within {timeout} s")
@@ -126,8 +138,12 @@ class DashboardProcess:
         return self._proc.pid
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Ask the child to stop (the dashboard closes cleanly); kill it if it does not."""
-        self._stop.set()
+        """Ask the child to stop (the dashboard closes cleanly); kill it if it does not.
+        Never blocks on a child that is already gone."""
+        if not self._stop.closed:
+            with contextlib.suppress(OSError):  # a dead child's end: nothing to tell
+                self._stop.send("stop")
+            self._stop.close()
         if self._proc.pid is None:
             return
         self._proc.join(timeout)

@@ -7,9 +7,14 @@ move when ppf/state messages arrive and presses the GUI's buttons.
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -229,3 +234,105 @@ def test_dashboard_process_reports_a_start_failure() -> None:
 
     with pytest.raises(PpfError, match="failed to start"):
         DashboardProcess(DashboardConfig(port=0), {"mode": "no-such-mode"}).start()
+
+
+def _stop_within(dash: Any, seconds: float) -> bool:
+    """Whether dash.stop() returned within `seconds` (it runs on a daemon thread)."""
+    done = threading.Event()
+
+    def stop() -> None:
+        dash.stop()
+        done.set()
+
+    threading.Thread(target=stop, daemon=True).start()
+    return done.wait(seconds)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_dashboard_process_stop_returns_when_the_child_was_killed(
+    router: tuple[zenoh.Session, int], sig: signal.Signals
+) -> None:
+    # A SIGTERM to the whole process group (timeout(1), kill -- -PGID, a service manager)
+    # kills the child while it waits to be told to stop; stop() must not wait for it forever.
+    from dashboard.process import DashboardProcess
+    from ppf_driver.service.zenoh_config import loopback_settings
+
+    _, port = router
+    dash = DashboardProcess(DashboardConfig(port=0), loopback_settings(connect=[port])).start()
+    assert dash.pid is not None and dash.alive
+    os.kill(dash.pid, sig)
+    assert wait_for(lambda: not dash.alive, 10)
+    assert _stop_within(dash, 20), "DashboardProcess.stop() hangs on a killed child"
+
+
+def test_dashboard_process_ignores_the_terminals_hang_up(
+    router: tuple[zenoh.Session, int],
+) -> None:
+    # A closed terminal sends SIGHUP to the whole group: the parent decides (the demo stops
+    # gracefully on it), the child keeps serving until told.
+    from dashboard.process import DashboardProcess
+    from ppf_driver.service.zenoh_config import loopback_settings
+
+    _, port = router
+    dash = DashboardProcess(DashboardConfig(port=0), loopback_settings(connect=[port])).start()
+    try:
+        assert dash.pid is not None
+        os.kill(dash.pid, signal.SIGHUP)
+        os.kill(dash.pid, signal.SIGINT)
+        time.sleep(1.0)
+        assert dash.alive
+        client = ViserWsClient(dash.url)
+        try:
+            assert wait_for(lambda: client.find("GuiButtonMessage", label="E-STOP"), 30)
+        finally:
+            client.close()
+    finally:
+        assert _stop_within(dash, 20)
+    assert not dash.alive
+
+
+_ORPHAN_PARENT = """
+import sys, time
+from dashboard.config import DashboardConfig
+from dashboard.process import DashboardProcess
+from ppf_driver.service.zenoh_config import loopback_settings
+dash = DashboardProcess(DashboardConfig(port=0), loopback_settings(connect=[int(sys.argv[1])]))
+dash.start()
+print("dashboard pid", dash.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_the_dashboard_process_ends_when_its_parent_is_killed(
+    router: tuple[zenoh.Session, int],
+) -> None:
+    # A parent killed with SIGKILL runs no clean-up: the child sees the end of its stop pipe
+    # and exits, instead of serving (and holding its port) for nobody.
+    _, port = router
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _ORPHAN_PARENT, str(port)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert parent.stdout is not None
+        line = ""
+        while not line.startswith("dashboard pid"):  # (viser prints its banner there too)
+            line = parent.stdout.readline()
+            assert line, "the parent ended before its dashboard served"
+        child = int(line.split()[-1])
+        assert _pid_alive(child)
+        parent.kill()
+        parent.wait(10)
+        assert wait_for(lambda: not _pid_alive(child), 20), "the dashboard outlived its parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait()
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether `pid` runs (a zombie, dead but not reaped, counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

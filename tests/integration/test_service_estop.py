@@ -345,6 +345,51 @@ def test_a_newline_in_a_source_cannot_forge_a_log_line(
 
 # --------------------------------------------------------------------------------- SIGHUP
 @pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_the_demo_with_its_dashboard_stops_on_a_signal_to_its_whole_group(
+    tmp_path: Path, sig: signal.Signals
+) -> None:
+    # timeout(1), `kill -- -PGID`, a closed terminal or a service manager signal every process
+    # of the group at once: the demo, its simulator and its dashboard child. The demo must
+    # still end (it once hung in DashboardProcess.stop on a dashboard killed mid-wait).
+    port = free_port()
+    args = [sys.executable, "-m", "ppf_driver.cli", "demo", "--port", str(port)]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        args,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+        cwd=tmp_path,
+    )
+    try:
+        lines: list[str] = []
+        assert proc.stdout is not None
+        end = time.monotonic() + 90
+        while time.monotonic() < end:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "dashboard at http" in line:
+                break
+        assert any("dashboard at http" in x for x in lines), lines
+        os.killpg(proc.pid, sig)
+        out, _ = proc.communicate(timeout=45)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    text = "".join(lines) + out
+    assert f"signal {sig.name}: stopping" in text, text
+    assert "service stopped" in text, text
+    assert proc.returncode == 0, text
+
+
+# --------------------------------------------------------------------------------- SIGHUP
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["run", "demo"])
 def test_sighup_stops_gracefully(tmp_path: Path, command: str) -> None:
     port = free_port()
