@@ -58,16 +58,16 @@ _FAULT_LOG_LEN = 256
 _FRAME_BITS = [cia402_codec.frame_bits(dlc) for dlc in range(9)]
 #: When answers to the last SYNC are missing, wait at most this long (s) before judging.
 _STALL_GRACE_S = 0.002
-#: The states in which the service's loop cycles: the loop reads the bus itself (`poll`).
-_CYCLIC = frozenset({DriveChainState.OPERATIONAL, DriveChainState.HALTED, DriveChainState.FAULT})
+_STOPPED, _STARTING = DriveChainState.STOPPED, DriveChainState.STARTING
 _OPERATIONAL, _HALTED = DriveChainState.OPERATIONAL, DriveChainState.HALTED
+_FAULT_CHAIN = DriveChainState.FAULT
+#: The states in which the service's loop cycles: the loop reads the bus itself (`poll`,
+#: which tests the three by identity).
+_CYCLIC = frozenset({DriveChainState.OPERATIONAL, DriveChainState.HALTED, DriveChainState.FAULT})
 #: python-can's own BusABC.state (ACTIVE, always): a bus class that keeps it has no state
 _ALWAYS_ACTIVE = can.BusABC.state
-_FAULT_CHAIN = DriveChainState.FAULT
 _ENABLED, _FAULT = MotorState.ENABLED, MotorState.FAULT
 _gt = operator.gt
-_STOPPED, _STARTING = DriveChainState.STOPPED, DriveChainState.STARTING
-_OPERATIONAL = DriveChainState.OPERATIONAL
 
 
 def _setpoints(steer_rate: ArrayLike, drive_rate: ArrayLike, m: int) -> np.ndarray:

@@ -344,6 +344,23 @@ def test_a_newline_in_a_source_cannot_forge_a_log_line(
 
 
 # --------------------------------------------------------------------------------- SIGHUP
+def _read_until(proc: subprocess.Popen[str], markers: tuple[str, ...]) -> list[str]:
+    """The child's output lines up to the first that holds one of `markers` (90 s at most);
+    fails the test if it ends or stays silent first."""
+    lines: list[str] = []
+    assert proc.stdout is not None
+    end = time.monotonic() + 90
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if any(m in line for m in markers):
+            break
+    assert any(m in x for x in lines for m in markers), lines
+    return lines
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_the_demo_with_its_dashboard_stops_on_a_signal_to_its_whole_group(
@@ -365,17 +382,7 @@ def test_the_demo_with_its_dashboard_stops_on_a_signal_to_its_whole_group(
         cwd=tmp_path,
     )
     try:
-        lines: list[str] = []
-        assert proc.stdout is not None
-        end = time.monotonic() + 90
-        while time.monotonic() < end:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "dashboard at http" in line:
-                break
-        assert any("dashboard at http" in x for x in lines), lines
+        lines = _read_until(proc, ("dashboard at http",))
         os.killpg(proc.pid, sig)
         out, _ = proc.communicate(timeout=45)
     finally:
@@ -404,17 +411,7 @@ def test_sighup_stops_gracefully(tmp_path: Path, command: str) -> None:
         args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     try:
-        lines: list[str] = []
-        assert proc.stdout is not None
-        end = time.monotonic() + 90
-        while time.monotonic() < end:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "service running" in line or "service up" in line:
-                break
-        assert any("service running" in x or "service up" in x for x in lines), lines
+        lines = _read_until(proc, ("service running", "service up"))
         proc.send_signal(signal.SIGHUP)
         out, _ = proc.communicate(timeout=30)
     finally:
