@@ -14,8 +14,8 @@ only sleeps):
   loop's own LoopTiming over the whole window); drive faults.
 
     .venv/bin/python benchmarks/bench_rates.py [--seconds 20] [--rates 50 200 500]
-        [--loose] [--subscribe] [--fifo PRIO] [--baseline REF [--repeat 2]]
-        [--json benchmarks/results/rates.json]
+        [--loose] [--subscribe] [--fifo PRIO] [--probe PRIO] [--pin-sim CPU]
+        [--baseline REF [--repeat 2]] [--json benchmarks/results/rates.json]
 
 The simulator process's own CPU per cycle (/proc/<pid>/stat) is printed beside the service's
 ("sim/cycle"): it does not count in the service's figures, but it shares the two cores.
@@ -25,6 +25,17 @@ unit runs the service (`CPUSchedulingPolicy=fifo`, `CPUSchedulingPriority=50`; t
 stands in for drives that answer in real time). The command publisher (a remote client) stays
 SCHED_OTHER. Needs CAP_SYS_NICE (root here). Without it every process is SCHED_OTHER, as a
 development machine runs `ppf-driver demo`.
+
+--probe PRIO: over the same window, one empty loop per CPU (bench_host_stalls.py: the
+service's own FixedRateLoop with nothing to do, pinned, under SCHED_FIFO PRIO, 99 above the
+service's 50) at the same rate; the table gets its missed deadlines ("host miss", the worst
+CPU's) and its longest period error ("host max"), the JSON every probe's figures and stalls,
+and, when the window faulted, what the probes were going through at the first fault ("the
+host probes were stalled then"). What an empty loop misses, the host took.
+
+--pin-sim CPU: the simulator process on that CPU alone and the service process on the others
+(the command publisher anywhere): the simulated drives do not wait for the service's threads
+or the service for theirs, as real drives, which have CPUs of their own.
 
 --subscribe: the publisher process also subscribes to ppf/state and ppf/odom (as the
 dashboard does), so the telemetry of every cycle is built and sent; without it nobody reads
@@ -65,6 +76,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_host_stalls
 
 RESULTS = Path(__file__).resolve().parent / "results" / "rates.json"
 CMD_RATE = 20.0
@@ -111,9 +125,15 @@ def _set_fifo(priority: int) -> None:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
+#: the CPUs this script may use, read before --pin-sim narrows them
+EVERY_CPU = sorted(os.sched_getaffinity(0))
+
+
 def _as_other() -> None:
-    """preexec_fn of a child that must not inherit SCHED_FIFO (the command publisher)."""
+    """preexec_fn of the command publisher (a remote client): neither SCHED_FIFO nor the
+    service's CPUs inherited."""
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.sched_setaffinity(0, EVERY_CPU)
 
 
 def _thread_cpu(native_id: int | None) -> float:
@@ -141,6 +161,8 @@ def run_once(
     loose: bool = False,
     subscribe: bool = False,
     fifo: int | None = None,
+    probe: int | None = None,
+    pin_sim: int | None = None,
 ) -> dict[str, Any]:
     from ppf_driver.service.app import DriverService
     from ppf_driver.service.config import DEFAULT_CONFIG, config_from_document
@@ -155,18 +177,31 @@ def run_once(
     config = config_from_document(doc, "bench", DEFAULT_CONFIG.parent)
     if fifo is not None:
         _set_fifo(fifo)  # before any thread or child: the simulator and every thread inherit it
-    sim = SimProcess(doc).start()
+    every_cpu = _cpus()
+    if pin_sim is not None:  # the simulator inherits {pin_sim}; then this process the rest
+        os.sched_setaffinity(0, {pin_sim})
+    try:
+        sim = SimProcess(doc).start()
+    finally:
+        if pin_sim is not None:
+            os.sched_setaffinity(0, set(every_cpu) - {pin_sim} or set(every_cpu))
     port = _free_port()
     service = DriverService(config, bus=sim.bus, zenoh_config=loopback_config(listen_port=port))
     pub = None
+    probes: list[subprocess.Popen[str]] = []
+    host: list[dict[str, Any]] = []
     try:
         service.start()
         pub = subprocess.Popen(
             [sys.executable, __file__, "--publisher", str(port), str(seconds + WARMUP + 2)]
             + (["--subscribe"] if subscribe else []),
-            preexec_fn=_as_other if fifo is not None else None,
+            preexec_fn=_as_other if fifo is not None or pin_sim is not None else None,
         )
+        if probe is not None:  # started (and their imports done) during the warm-up
+            probes = bench_host_stalls.start_probes(rate, seconds, _cpus(), probe)
         time.sleep(WARMUP)
+        if probe is not None:
+            bench_host_stalls.go(probes)
         period = config.service.period_s
         service.loop.timing = LoopTiming(period, window=int(rate * (seconds + 5)) + 100)
         tid = service.loop._thread.native_id
@@ -183,7 +218,12 @@ def run_once(
         log = service.driver.fault_log()
         faults = [str(f) for f in log]
         first_fault = min((f.time for f in log), default=math.nan) - wall0
+        if probe is not None:
+            host = bench_host_stalls.collect(probes, 30.0)
+            probes = []
     finally:
+        for child in probes:  # left by a failure: never left running
+            child.kill()
         if pub is not None and pub.poll() is None:
             pub.wait(10)
         service.request_stop()
@@ -202,6 +242,7 @@ def run_once(
         "loop_thread_cpu_ms_per_cycle": 1e3 * loop_cpu / cycles,
         "sim_cpu_ms_per_cycle": 1e3 * sim_cpu / cycles,
         "scheduling": f"SCHED_FIFO {fifo}" if fifo is not None else "SCHED_OTHER",
+        "simulator_cpus": [pin_sim] if pin_sim is not None else every_cpu,
         "cpu_share_pct": 100.0 * cpu / wall,
         "jitter_p50_ms": 1e3 * timing.jitter_p50,
         "jitter_p99_ms": 1e3 * timing.jitter_p99,
@@ -214,7 +255,17 @@ def run_once(
         "supervision": "loose" if loose else "packaged",
         "readers": "ppf/state + ppf/odom" if subscribe else "none",
         "code": str(Path(sys.modules[DriverService.__module__].__file__ or "?").parent.parent),
-    }
+    } | (_host_figures(host, wall0 + first_fault) if host else {})
+
+
+def _host_figures(host: list[dict[str, Any]], fault_at: float) -> dict[str, Any]:
+    """The probes' results, their summary, and the stalls of their CPUs at the first fault."""
+    at_fault = bench_host_stalls.stalls_at(host, fault_at) if math.isfinite(fault_at) else {}
+    return {"host": host, **bench_host_stalls.summary(host), "host_stalls_at_fault": at_fault}
+
+
+def _cpus() -> list[int]:
+    return list(EVERY_CPU)
 
 
 def _cpu_ticks() -> list[int]:
@@ -235,11 +286,13 @@ def _steal_pct(before: list[int], after: list[int]) -> float:
 
 def table(runs: list[dict[str, Any]]) -> str:
     trees = any("tree" in r for r in runs)
+    probed = any("host" in r for r in runs)
     head = (
         (f"{'tree':>10} " if trees else "")
         + f"{'rate':>6} {'cycles':>7} {'CPU/cycle':>10} {'loop thr':>9} {'core %':>7} "
         f"{'sim/cyc':>9} {'jit p50':>8} {'jit p99':>8} {'jit max':>8} {'overrun':>8} {'missed':>7} "
         f"{'faults':>7} {'load':>5} {'steal':>6}"
+        + (f" {'host miss':>9} {'host max':>9}" if probed else "")
     )
     lines = [head, "-" * len(head)]
     for r in runs:
@@ -251,6 +304,12 @@ def table(runs: list[dict[str, Any]]) -> str:
             f"{r['jitter_p50_ms']:>5.3f} ms {r['jitter_p99_ms']:>5.3f} ms "
             f"{r['jitter_max_ms']:>5.2f} ms {r['overruns']:>8} {r['missed_deadlines']:>7} "
             f"{r['fault_count']:>7} {r['load'][0]:>5.2f} {r.get('steal_pct', math.nan):>5.1f}%"
+            + (
+                f" {r.get('probe_missed_max', '-'):>9} "
+                f"{r.get('probe_jitter_max_ms', math.nan):>6.2f} ms"
+                if probed
+                else ""
+            )
         )
     return "\n".join(lines)
 
@@ -269,13 +328,22 @@ def export_tree(ref: str) -> Path:
 
 
 def run_in(
-    tree: Path, rate: float, seconds: float, loose: bool, subscribe: bool, fifo: int | None
+    tree: Path,
+    rate: float,
+    seconds: float,
+    loose: bool,
+    subscribe: bool,
+    fifo: int | None,
+    probe: int | None = None,
+    pin_sim: int | None = None,
 ) -> dict:
     """run_once in a fresh process with `tree` first on its PYTHONPATH."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     argv = [sys.executable, __file__, "--worker", str(rate), str(seconds)]
     argv += (["--loose"] if loose else []) + (["--subscribe"] if subscribe else [])
     argv += ["--fifo", str(fifo)] if fifo is not None else []
+    argv += ["--probe", str(probe)] if probe is not None else []
+    argv += ["--pin-sim", str(pin_sim)] if pin_sim is not None else []
     for attempt in (1, 2):  # once more after a failed start (a starved simulator, say)
         done = subprocess.run(argv, env=env, capture_output=True, text=True, cwd=tree)
         if done.returncode == 0:
@@ -324,6 +392,20 @@ def main() -> int:
         metavar="PRIO",
         help="service and simulator under SCHED_FIFO PRIO (as the systemd unit: 50)",
     )
+    parser.add_argument(
+        "--probe",
+        type=int,
+        metavar="PRIO",
+        help="beside the service, an empty loop per CPU under SCHED_FIFO PRIO "
+        "(bench_host_stalls.py): what the host let any loop do in the same window",
+    )
+    parser.add_argument(
+        "--pin-sim",
+        type=int,
+        metavar="CPU",
+        help="the simulator process on CPU alone, the service on the others (drives that do "
+        "not share the service's CPUs, as real ones)",
+    )
     parser.add_argument("--baseline", metavar="REF", help="also measure git revision REF")
     parser.add_argument("--repeat", type=int, default=2, help="runs per tree and rate")
     parser.add_argument("--json", type=Path, default=RESULTS)
@@ -336,7 +418,13 @@ def main() -> int:
     logging.basicConfig(level=logging.ERROR)
     if args.worker:
         r = run_once(
-            float(args.worker[0]), float(args.worker[1]), args.loose, args.subscribe, args.fifo
+            float(args.worker[0]),
+            float(args.worker[1]),
+            args.loose,
+            args.subscribe,
+            args.fifo,
+            args.probe,
+            args.pin_sim,
         )
         print(json.dumps(r))
         return 0
@@ -352,13 +440,30 @@ def main() -> int:
                         flush=True,
                     )
                     r = run_in(
-                        tree.resolve(), rate, args.seconds, args.loose, args.subscribe, args.fifo
+                        tree.resolve(),
+                        rate,
+                        args.seconds,
+                        args.loose,
+                        args.subscribe,
+                        args.fifo,
+                        args.probe,
+                        args.pin_sim,
                     )
                     runs.append(r | {"tree": name})
     else:
         for rate in args.rates:
             print(f"running {rate:g} Hz, {args.seconds:g} s ...", file=sys.stderr, flush=True)
-            runs.append(run_once(rate, args.seconds, args.loose, args.subscribe, args.fifo))
+            runs.append(
+                run_once(
+                    rate,
+                    args.seconds,
+                    args.loose,
+                    args.subscribe,
+                    args.fifo,
+                    args.probe,
+                    args.pin_sim,
+                )
+            )
     print(table(runs))
     if args.baseline:
         print(ratios(runs, args.baseline, "this"))
@@ -369,6 +474,12 @@ def main() -> int:
                 f"{r['rate_hz']:g} Hz: FAULT {r['first_fault_s']:.1f} s into the window "
                 f"(the rest ran faulted, holding zero speed): {r['faults'][:2]}"
             )
+            if "host" in r:
+                at = r["host_stalls_at_fault"]
+                print(
+                    "  the host probes were stalled then: "
+                    + (", ".join(f"CPU {c} for {ms:.1f} ms" for c, ms in at.items()) or "none")
+                )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(
         json.dumps({"benchmark": "bench_rates", "argv": sys.argv[1:], "runs": runs}, indent=2)

@@ -115,6 +115,13 @@ BENCHMARKS: tuple[Bench, ...] = (
         json_arg="--json",
     ),
     Bench(
+        "bench_host_stalls.py",
+        "the host's floor: the service's loop with an empty cycle, one per CPU, SCHED_FIFO 99",
+        short=("--seconds", "5", "--rates", "50", "200"),
+        full=("--seconds", "60"),
+        json_arg="--json",
+    ),
+    Bench(
         "bench_dashboard.py",
         "dashboard impact: loop jitter with 0 and N dashboard clients",
         short=("--clients", "ws", "-n", "2", "--phase", "5", "--rounds", "1"),
