@@ -190,18 +190,28 @@ def summary(probes: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def table(probes: list[dict[str, Any]]) -> str:
-    head = (
-        f"{'rate':>6} {'cpu':>3} {'wakes':>7} {'missed':>7} {'overrun':>8} {'jit p50':>8} "
-        f"{'jit p99':>8} {'jit max':>8} {'stalls':>7} {'CPU/wake':>9} {'steal':>6}"
-    )
-    lines = [head, "-" * len(head)]
-    for p in probes:
-        lines.append(
-            f"{p['rate_hz']:>4g}Hz {p['cpu']:>3} {p['cycles']:>7} {p['missed_deadlines']:>7} "
-            f"{p['overruns']:>8} {p['jitter_p50_ms']:>5.3f} ms {p['jitter_p99_ms']:>5.3f} ms "
-            f"{p['jitter_max_ms']:>5.2f} ms {len(p['stalls']):>7} "
-            f"{p['cpu_us_per_wake']:>6.1f} us {p['steal_pct']:>5.1f}%"
+    """One row per probe, columns apart by two spaces (run_all.py reads it as a table)."""
+    names = ("rate", "cpu", "wakes", "missed", "overrun", "jit p50", "jit p99", "jit max")
+    names += ("stalls", "CPU/wake", "steal")
+    rows = [
+        (
+            f"{p['rate_hz']:g}Hz",
+            str(p["cpu"]),
+            str(p["cycles"]),
+            str(p["missed_deadlines"]),
+            str(p["overruns"]),
+            f"{p['jitter_p50_ms']:.3f} ms",
+            f"{p['jitter_p99_ms']:.3f} ms",
+            f"{p['jitter_max_ms']:.2f} ms",
+            str(len(p["stalls"])),
+            f"{p['cpu_us_per_wake']:.1f} us",
+            f"{p['steal_pct']:.1f}%",
         )
+        for p in probes
+    ]
+    widths = [max(len(c) for c in col) for col in zip(names, *rows, strict=True)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(names, widths, strict=True))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     return "\n".join(lines)
 
 
