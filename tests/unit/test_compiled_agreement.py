@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 pytest.importorskip("numba")
 
-from ppf_driver.core import compiled
+from ppf_driver.core import base_controller, compiled
 from ppf_driver.core.angles import wrap_angle
 from ppf_driver.core.base_controller import BaseController, CycleCommand
 from ppf_driver.core.controllers import (
@@ -28,6 +28,7 @@ from ppf_driver.core.controllers import (
 )
 from ppf_driver.core.controllers.limits import (
     MotionLimits,
+    VelocityBounds,
     curvature_speed_cap,
     icm_velocity_bounds,
     mid_step_jacobian,
@@ -64,8 +65,8 @@ def _compiled() -> None:
     compiled.warm_up(UC, PARAMS)
 
 
-def close(a: Any, b: Any, what: str) -> None:
-    """|a - b| <= 1e-10 * max(1, |a|) elementwise (inf only where both are inf)."""
+def close(a: Any, b: Any, what: str, slack: float = 0.0) -> None:
+    """|a - b| <= (1e-10 + slack) * max(1, |a|) elementwise (inf only where both are inf)."""
     x = np.asarray(a, dtype=np.float64)
     y = np.asarray(b, dtype=np.float64)
     assert x.shape == y.shape, what
@@ -73,7 +74,56 @@ def close(a: Any, b: Any, what: str) -> None:
     assert np.array_equal(x[inf], y[inf]), f"{what}: {x} vs {y}"
     err = np.abs(x[~inf] - y[~inf])
     scale = np.maximum(1.0, np.abs(x[~inf]))
-    assert np.all(err <= TOL * scale), f"{what}: largest difference {err.max():.3g}: {x} vs {y}"
+    assert np.all(err <= (TOL + slack) * scale), (
+        f"{what}: largest difference {err.max():.3g} (slack {slack:.3g}): {x} vs {y}"
+    )
+
+
+class _Conditioning:
+    """How far the reference's ICM velocity projection moves when the rows of its bounds move
+    by 1e-15 relative (a few random draws), the largest since the last `take`.
+
+    The projection is the one step of the cycle whose answer can be ill-conditioned: a corner
+    of two nearly parallel bound lines moves by eps / sin(angle between them). There, two
+    correct implementations that round differently disagree by about that much, whatever
+    their quality (in a case hypothesis found, the reference's own answer moved by 2.4e-8
+    under such noise and the two paths differed by 6e-10). The rates that follow from the
+    projected velocity are compared with PROJECTION_SLACK times it added to the tolerance;
+    it is 0 to rounding where the projection is well-conditioned, so elsewhere the test stays
+    at 1e-10."""
+
+    def __init__(self) -> None:
+        self.worst = 0.0
+
+    def take(self) -> float:
+        worst, self.worst = self.worst, 0.0
+        return worst
+
+
+CONDITIONING = _Conditioning()
+PROJECTION_SLACK = 100.0
+#: the command's fields computed from the projected ICM velocity
+PROJECTED = frozenset({"icm_rate", "steer_rate_demand", "steer_rate_cmd", "drive_rate_cmd"})
+_PROJECT = base_controller.project_velocity
+
+
+def _measured_projection(bounds: Any, v_target: Any, **kwargs: Any) -> Any:
+    out = _PROJECT(bounds, v_target, **kwargs)
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        rows = bounds.a * (1.0 + 1e-15 * rng.standard_normal(bounds.a.shape))
+        moved = _PROJECT(dataclasses.replace(bounds, a=rows), v_target, **kwargs)[0]
+        CONDITIONING.worst = max(CONDITIONING.worst, float(np.max(np.abs(moved - out[0]))))
+    return out
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _projection_conditioning() -> Any:
+    """The reference controller's project_velocity measured as it runs (`_Conditioning`)."""
+    patch = pytest.MonkeyPatch()
+    patch.setattr(base_controller, "project_velocity", _measured_projection)
+    yield
+    patch.undo()
 
 
 angle = st.floats(-math.pi, math.pi)
@@ -325,6 +375,9 @@ def both(kind: ControllerKind, unlimited: bool) -> tuple[BaseController, BaseCon
 
 
 def same_command(a: Any, b: Any) -> None:
+    """Every field of two commands within 1e-10 (the projected rates: plus the slack of the
+    reference's projections since the last comparison, `_Conditioning`)."""
+    slack = PROJECTION_SLACK * CONDITIONING.take()
     for name in CycleCommand.__dataclass_fields__:
         x, y = (
             (c[name] for c in (a, b))
@@ -334,7 +387,7 @@ def same_command(a: Any, b: Any) -> None:
         if isinstance(x, bool):
             assert x == y, name
         else:
-            close(x, y, name)
+            close(x, y, name, slack if name in PROJECTED else 0.0)
 
 
 twist_st = st.one_of(
@@ -389,6 +442,24 @@ def test_the_comparison_can_fail() -> None:
     """The tolerance check itself rejects a difference above 1e-10."""
     with pytest.raises(AssertionError):
         close(np.array([1.0, 2.0]), np.array([1.0, 2.0 + 1e-8]), "x")
+
+
+def test_a_well_conditioned_projection_gives_no_slack() -> None:
+    """Bound lines at right angles: the projection's answer does not move under 1e-15 noise
+    of the rows beyond rounding, so the projected rates keep the 1e-10 tolerance."""
+    bounds = VelocityBounds(
+        np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([-0.1, -0.1]), np.array([0.1, 0.1]), 2
+    )
+    CONDITIONING.take()
+    v, _ = _measured_projection(bounds, np.array([0.5, 0.3]))
+    assert np.allclose(v, [0.1, 0.1])
+    assert PROJECTION_SLACK * CONDITIONING.take() < 1e-12
+
+
+def test_the_reference_controller_is_measured() -> None:
+    """The module's reference controllers run the measured projection (else the slack would
+    be 0 everywhere and the ill-conditioned cases would fail)."""
+    assert base_controller.project_velocity is _measured_projection
 
 
 # ----------------------------------------------------------------------------- the fused cycle
@@ -493,6 +564,9 @@ def same_service_cycle(a: tuple[Any, Any, Any], b: tuple[Any, Any, Any]) -> None
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@example(  # the final public step projects onto nearly parallel bound lines (see _Conditioning)
+    sections=[((0.0, 0.0, 1.0), 10)], start=[0.0, 1.0, 2.0, 0.0], noise=0.0, unlimited=False, seed=0
+)
 @given(
     sections=st.lists(st.tuples(twist_st, st.integers(1, 30)), min_size=1, max_size=5),
     start=st.lists(st.floats(-4.0, 4.0), min_size=M, max_size=M),
