@@ -50,8 +50,12 @@ def _cpu_line(cpu: int) -> list[int]:
     raise ValueError(f"no CPU {cpu} in /proc/stat")
 
 
-def _steal_pct(before: list[int], after: list[int]) -> float:
-    delta = [a - b for a, b in zip(after, before, strict=True)]
+def steal_pct(before: list[int], after: list[int]) -> float:
+    """Steal time between two readings of a /proc/stat line (the machine's or one CPU's), in %
+    of all CPU time: the share of time the hypervisor ran something else while this guest's
+    virtual CPUs wanted to run (only time not counted by the guest's guest and guest_nice
+    columns, which user includes)."""
+    delta = [a - b for a, b in zip(after[:8], before[:8], strict=True)]
     total = sum(delta)
     return 100.0 * delta[7] / total if total > 0 else math.nan
 
@@ -109,7 +113,7 @@ def probe(
         "jitter_p99_ms": 1e3 * timing.jitter_p99,
         "jitter_max_ms": 1e3 * timing.jitter_max,
         "cpu_us_per_wake": 1e6 * used / n,
-        "steal_pct": round(_steal_pct(ticks0, _cpu_line(cpu)), 1),
+        "steal_pct": round(steal_pct(ticks0, _cpu_line(cpu)), 1),
         "stalls": [[round(t, 4), round(1e3 * d, 2)] for t, d in stalls],
     }
 

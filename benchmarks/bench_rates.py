@@ -177,7 +177,7 @@ def run_once(
     config = config_from_document(doc, "bench", DEFAULT_CONFIG.parent)
     if fifo is not None:
         _set_fifo(fifo)  # before any thread or child: the simulator and every thread inherit it
-    every_cpu = _cpus()
+    every_cpu = list(EVERY_CPU)
     if pin_sim is not None:  # the simulator inherits {pin_sim}; then this process the rest
         os.sched_setaffinity(0, {pin_sim})
     try:
@@ -198,7 +198,7 @@ def run_once(
             preexec_fn=_as_other if fifo is not None or pin_sim is not None else None,
         )
         if probe is not None:  # started (and their imports done) during the warm-up
-            probes = bench_host_stalls.start_probes(rate, seconds, _cpus(), probe)
+            probes = bench_host_stalls.start_probes(rate, seconds, EVERY_CPU, probe)
         time.sleep(WARMUP)
         if probe is not None:
             bench_host_stalls.go(probes)
@@ -213,7 +213,7 @@ def run_once(
         cpu, loop_cpu = time.process_time() - cpu0, _thread_cpu(tid) - loop0
         sim_cpu = _process_cpu(sim.pid) - sim0
         wall = time.monotonic() - wall0
-        steal = _steal_pct(steal0, _cpu_ticks())
+        steal = bench_host_stalls.steal_pct(steal0, _cpu_ticks())
         timing = service.loop.summary()
         log = service.driver.fault_log()
         faults = [str(f) for f in log]
@@ -264,24 +264,11 @@ def _host_figures(host: list[dict[str, Any]], fault_at: float) -> dict[str, Any]
     return {"host": host, **bench_host_stalls.summary(host), "host_stalls_at_fault": at_fault}
 
 
-def _cpus() -> list[int]:
-    return list(EVERY_CPU)
-
-
 def _cpu_ticks() -> list[int]:
     """The machine's CPU time by state, in ticks (/proc/stat's first line: user, nice,
     system, idle, iowait, irq, softirq, steal, ...)."""
     with open("/proc/stat") as f:
         return [int(x) for x in f.readline().split()[1:]]
-
-
-def _steal_pct(before: list[int], after: list[int]) -> float:
-    """Steal time between two _cpu_ticks readings, in % of all CPU time: the share of time
-    the hypervisor ran something else while this guest's virtual CPUs wanted to run (only
-    time not counted by the guest's guest and guest_nice columns, which user includes)."""
-    delta = [a - b for a, b in zip(after[:8], before[:8], strict=True)]
-    total = sum(delta)
-    return 100.0 * delta[7] / total if total > 0 else math.nan
 
 
 def table(runs: list[dict[str, Any]]) -> str:
@@ -331,13 +318,14 @@ def run_in(
     tree: Path,
     rate: float,
     seconds: float,
-    loose: bool,
-    subscribe: bool,
-    fifo: int | None,
+    *,
+    loose: bool = False,
+    subscribe: bool = False,
+    fifo: int | None = None,
     probe: int | None = None,
     pin_sim: int | None = None,
 ) -> dict:
-    """run_once in a fresh process with `tree` first on its PYTHONPATH."""
+    """run_once in a fresh process with `tree` first on its PYTHONPATH (the same options)."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     argv = [sys.executable, __file__, "--worker", str(rate), str(seconds)]
     argv += (["--loose"] if loose else []) + (["--subscribe"] if subscribe else [])
@@ -416,16 +404,16 @@ def main() -> int:
         publisher_main(int(args.publisher[0]), float(args.publisher[1]), args.subscribe)
         return 0
     logging.basicConfig(level=logging.ERROR)
+    # the options of every run, in this process (run_once) or in a worker (run_in)
+    options: dict[str, Any] = {
+        "loose": args.loose,
+        "subscribe": args.subscribe,
+        "fifo": args.fifo,
+        "probe": args.probe,
+        "pin_sim": args.pin_sim,
+    }
     if args.worker:
-        r = run_once(
-            float(args.worker[0]),
-            float(args.worker[1]),
-            args.loose,
-            args.subscribe,
-            args.fifo,
-            args.probe,
-            args.pin_sim,
-        )
+        r = run_once(float(args.worker[0]), float(args.worker[1]), **options)
         print(json.dumps(r))
         return 0
     runs = []
@@ -439,31 +427,12 @@ def main() -> int:
                         file=sys.stderr,
                         flush=True,
                     )
-                    r = run_in(
-                        tree.resolve(),
-                        rate,
-                        args.seconds,
-                        args.loose,
-                        args.subscribe,
-                        args.fifo,
-                        args.probe,
-                        args.pin_sim,
-                    )
+                    r = run_in(tree.resolve(), rate, args.seconds, **options)
                     runs.append(r | {"tree": name})
     else:
         for rate in args.rates:
             print(f"running {rate:g} Hz, {args.seconds:g} s ...", file=sys.stderr, flush=True)
-            runs.append(
-                run_once(
-                    rate,
-                    args.seconds,
-                    args.loose,
-                    args.subscribe,
-                    args.fifo,
-                    args.probe,
-                    args.pin_sim,
-                )
-            )
+            runs.append(run_once(rate, args.seconds, **options))
     print(table(runs))
     if args.baseline:
         print(ratios(runs, args.baseline, "this"))

@@ -63,7 +63,7 @@ _OPERATIONAL, _HALTED = DriveChainState.OPERATIONAL, DriveChainState.HALTED
 _FAULT_CHAIN = DriveChainState.FAULT
 #: The states in which the service's loop cycles: the loop reads the bus itself (`poll`,
 #: which tests the three by identity).
-_CYCLIC = frozenset({DriveChainState.OPERATIONAL, DriveChainState.HALTED, DriveChainState.FAULT})
+_CYCLIC = frozenset({_OPERATIONAL, _HALTED, _FAULT_CHAIN})
 #: python-can's own BusABC.state (ACTIVE, always): a bus class that keeps it has no state
 _ALWAYS_ACTIVE = can.BusABC.state
 _ENABLED, _FAULT = MotorState.ENABLED, MotorState.FAULT
